@@ -1,0 +1,38 @@
+# moedrive: the two commands a newcomer needs.
+#   make demo   - set up, record data in the embedded simulator, train + evaluate the four ablations, write the report
+#   make test   - set up, lint, run the whole test suite
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.moedrive-installed
+
+.PHONY: install test lint format demo bench clean
+
+$(STAMP): pyproject.toml setup.py plugins/moedrive-example-plugin/pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade --quiet pip
+	$(PY) -m pip install --quiet -e ".[dev,sim,launchers]"
+	$(PY) -m pip install --quiet -e plugins/moedrive-example-plugin
+	touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: $(STAMP)
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+test: lint
+	$(PY) -m pytest -q
+
+demo: $(STAMP)
+	SDL_VIDEODRIVER=offscreen $(VENV)/bin/moedrive demo
+
+bench: $(STAMP)
+	$(VENV)/bin/moedrive bench --out outputs/bench/bench.json
+
+clean:
+	rm -rf outputs multirun .pytest_cache

@@ -1,0 +1,200 @@
+"""Registries of the parts a driving policy is composed of: encoders, routers and experts.
+
+A part is a class registered under a short name together with a dataclass holding its configuration. Hydra
+config nodes select a part with ``name:`` and carry the dataclass' fields beside it::
+
+    @register_router("my_router", config=MyRouterConfig)
+    class MyRouter(Router): ...
+
+Third-party packages register parts by exposing a module under the ``moedrive.plugins`` entry-point group;
+the group is loaded on first use of any registry, so a plugin needs no import from the user.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import fnmatch
+import importlib.metadata
+import logging
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+log = logging.getLogger(__name__)
+
+ENTRY_POINT_GROUP = "moedrive.plugins"
+
+T = TypeVar("T")
+
+
+class RegistryError(KeyError):
+    """Unknown or duplicate part names; the message is meant for the user."""
+
+    def __str__(self) -> str:  # KeyError would otherwise print the message in quotes
+        return str(self.args[0]) if self.args else ""
+
+
+class PluginLoadError(ImportError):
+    """A plugin entry point could not be imported; names the plugin."""
+
+
+@dataclass(frozen=True)
+class Entry(Generic[T]):
+    name: str
+    cls: type[T]
+    config_cls: type
+    module: str
+    plugin: str | None  # distribution that provided it, None for built-ins
+
+    def default_config(self) -> dict[str, Any]:
+        """The part's configuration with every default, as a plain dict including ``name``."""
+        cfg = dataclasses.asdict(self.config_cls())
+        return {"name": self.name, **cfg}
+
+
+_plugins_loaded = False
+_loading_plugin: str | None = None
+
+
+def load_plugins(force: bool = False) -> list[str]:
+    """Import every module registered under the ``moedrive.plugins`` entry-point group (once).
+
+    Returns the entry-point names loaded. A plugin that fails to import raises :class:`PluginLoadError`
+    naming it, rather than disappearing silently.
+    """
+    global _plugins_loaded, _loading_plugin
+    if _plugins_loaded and not force:
+        return []
+    _plugins_loaded = True
+    _import_builtin_parts()
+    loaded = []
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        dist = ep.dist.name if ep.dist is not None else ep.name
+        _loading_plugin = dist
+        try:
+            ep.load()
+        except Exception as exc:  # noqa: BLE001 - re-raised with the plugin's name
+            raise PluginLoadError(
+                f"moedrive plugin {ep.name!r} (from {dist}, entry point {ep.value!r}) failed to load: {exc}"
+            ) from exc
+        finally:
+            _loading_plugin = None
+        loaded.append(ep.name)
+    return loaded
+
+
+def _import_builtin_parts() -> None:
+    # Importing these modules runs their registration decorators.
+    importlib.import_module("moedrive.models.encoders")
+    importlib.import_module("moedrive.models.routers")
+    importlib.import_module("moedrive.models.experts")
+
+
+class Registry(Generic[T]):
+    """A name -> part table with a structured config per part."""
+
+    def __init__(self, kind: str, base: type | None = None) -> None:
+        self.kind = kind
+        self.base = base
+        self._entries: dict[str, Entry[T]] = {}
+
+    # -- registration -------------------------------------------------------------------------------------
+    def register(self, name: str, config: type | None = None) -> Callable[[type[T]], type[T]]:
+        """Class decorator registering ``cls`` under ``name`` with the dataclass ``config``."""
+
+        def decorator(cls: type[T]) -> type[T]:
+            if self.base is not None and not issubclass(cls, self.base):
+                raise TypeError(f"{self.kind} {name!r}: {cls.__qualname__} must subclass {self.base.__name__}")
+            config_cls = config if config is not None else getattr(cls, "Config", None)
+            if config_cls is None or not dataclasses.is_dataclass(config_cls):
+                raise TypeError(f"{self.kind} {name!r} needs a dataclass config (config=... or a nested Config)")
+            if "name" in {f.name for f in dataclasses.fields(config_cls)}:
+                raise TypeError(f"{self.kind} {name!r}: 'name' is reserved in part configs")
+            if name in self._entries:
+                old = self._entries[name]
+                raise RegistryError(
+                    f"duplicate {self.kind} name {name!r}: already registered by {old.module}.{old.cls.__qualname__}"
+                    f", registered again by {cls.__module__}.{cls.__qualname__}"
+                )
+            self._entries[name] = Entry(name, cls, config_cls, cls.__module__, _loading_plugin)
+            return cls
+
+        return decorator
+
+    def unregister(self, name: str) -> None:
+        """Remove a part (used by tests that register throw-away parts)."""
+        self._entries.pop(name, None)
+
+    # -- lookup ---------------------------------------------------------------------------------------------
+    def _ensure_loaded(self) -> None:
+        load_plugins()
+
+    def get(self, name: str) -> Entry[T]:
+        self._ensure_loaded()
+        try:
+            return self._entries[name]
+        except KeyError:
+            known = sorted(self._entries)
+            close = difflib.get_close_matches(name, known, n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise RegistryError(f"unknown {self.kind} {name!r}.{hint} Known {self.kind}s: {', '.join(known)}") from None
+
+    def list(self, pattern: str = "*") -> list[str]:
+        """Registered names matching a shell-style pattern, sorted."""
+        self._ensure_loaded()
+        return sorted(n for n in self._entries if fnmatch.fnmatchcase(n, pattern))
+
+    def entries(self) -> list[Entry[T]]:
+        self._ensure_loaded()
+        return [self._entries[n] for n in sorted(self._entries)]
+
+    def __contains__(self, name: object) -> bool:
+        self._ensure_loaded()
+        return name in self._entries
+
+    # -- building -------------------------------------------------------------------------------------------
+    def config_from(self, node: Mapping[str, Any]) -> tuple[Entry[T], Any]:
+        """Validate a config node (a mapping with ``name``) against the part's dataclass."""
+        node = dict(node)
+        if "name" not in node:
+            raise RegistryError(f"{self.kind} config needs a 'name' key; got keys {sorted(node)}")
+        entry = self.get(str(node.pop("name")))
+        fields = {f.name for f in dataclasses.fields(entry.config_cls)}
+        unknown = sorted(set(node) - fields)
+        if unknown:
+            raise RegistryError(
+                f"{self.kind} {entry.name!r} has no option(s) {unknown}; its options are {sorted(fields)}"
+            )
+        return entry, entry.config_cls(**node)
+
+    def build(self, node: Mapping[str, Any], **kwargs: Any) -> T:
+        """Instantiate the part a config node names: ``cls(config, **kwargs)``."""
+        entry, config = self.config_from(node)
+        return entry.cls(config, **kwargs)
+
+
+def _lazy_base(kind: str) -> Registry[Any]:
+    return Registry(kind)
+
+
+ENCODERS: Registry[Any] = _lazy_base("encoder")
+ROUTERS: Registry[Any] = _lazy_base("router")
+EXPERTS: Registry[Any] = _lazy_base("expert")
+
+REGISTRIES: dict[str, Registry[Any]] = {"encoders": ENCODERS, "routers": ROUTERS, "experts": EXPERTS}
+
+
+def register_encoder(name: str, config: type | None = None) -> Callable[[type[T]], type[T]]:
+    """Register an encoder (image or measurement) under ``name``."""
+    return ENCODERS.register(name, config)
+
+
+def register_router(name: str, config: type | None = None) -> Callable[[type[T]], type[T]]:
+    """Register a router under ``name``."""
+    return ROUTERS.register(name, config)
+
+
+def register_expert(name: str, config: type | None = None) -> Callable[[type[T]], type[T]]:
+    """Register an expert bank under ``name``."""
+    return EXPERTS.register(name, config)
