@@ -105,10 +105,14 @@ class Registry(Generic[T]):
 
         def decorator(cls: type[T]) -> type[T]:
             if self.base is not None and not issubclass(cls, self.base):
-                raise TypeError(f"{self.kind} {name!r}: {cls.__qualname__} must subclass {self.base.__name__}")
+                raise TypeError(
+                    f"{self.kind} {name!r}: {cls.__qualname__} must subclass {self.base.__name__}"
+                )
             config_cls = config if config is not None else getattr(cls, "Config", None)
             if config_cls is None or not dataclasses.is_dataclass(config_cls):
-                raise TypeError(f"{self.kind} {name!r} needs a dataclass config (config=... or a nested Config)")
+                raise TypeError(
+                    f"{self.kind} {name!r} needs a dataclass config (config=... or a nested Config)"
+                )
             if "name" in {f.name for f in dataclasses.fields(config_cls)}:
                 raise TypeError(f"{self.kind} {name!r}: 'name' is reserved in part configs")
             if name in self._entries:
@@ -138,7 +142,9 @@ class Registry(Generic[T]):
             known = sorted(self._entries)
             close = difflib.get_close_matches(name, known, n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise RegistryError(f"unknown {self.kind} {name!r}.{hint} Known {self.kind}s: {', '.join(known)}") from None
+            raise RegistryError(
+                f"unknown {self.kind} {name!r}.{hint} Known {self.kind}s: {', '.join(known)}"
+            ) from None
 
     def list(self, pattern: str = "*") -> list[str]:
         """Registered names matching a shell-style pattern, sorted."""

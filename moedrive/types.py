@@ -71,6 +71,18 @@ class RoutingDecision:
     logits: Tensor | None = None  # [B, N]
     probs: Tensor | None = None  # [B, N]
     uncertainty: Tensor | None = None  # [B]
+    topk_assignment: Tensor | None = None  # i64 [B, k] when more than one expert runs per sample
+    topk_gate: Tensor | None = None  # [B, k]
+
+    def slots(self) -> list[tuple[Tensor, Tensor | None]]:
+        """(expert index per sample, gate per sample) for each expert a sample runs: one slot for top-1."""
+        if self.topk_assignment is None:
+            return [(self.assignment, self.gate)]
+        gates = self.topk_gate
+        return [
+            (self.topk_assignment[:, j], None if gates is None else gates[:, j])
+            for j in range(self.topk_assignment.shape[1])
+        ]
 
 
 @dataclass
