@@ -1,0 +1,41 @@
+"""Datasets: ``synthetic`` (procedural, for tests and a first run) and ``bench2drive`` (real-format clips).
+
+``build_dataset(cfg, split)`` picks the dataset named by ``cfg["name"]``; splits are ``train``, ``val``, ``test``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from torch.utils.data import Dataset
+
+
+def _synthetic(cfg: dict[str, Any], split: str) -> Dataset:
+    from moedrive.data.synthetic import build_synthetic_dataset
+
+    return build_synthetic_dataset(cfg, split)
+
+
+def _bench2drive(cfg: dict[str, Any], split: str) -> Dataset:
+    from moedrive.data.bench2drive import build_bench2drive_dataset
+
+    return build_bench2drive_dataset(cfg, split)
+
+
+DATASETS: dict[str, Callable[[dict[str, Any], str], Dataset]] = {
+    "synthetic": _synthetic,
+    "bench2drive": _bench2drive,
+}
+
+SPLITS = ("train", "val", "test")
+
+
+def build_dataset(cfg: Mapping[str, Any], split: str) -> Dataset:
+    cfg = dict(cfg)
+    name = cfg.pop("name", None)
+    if name not in DATASETS:
+        raise ValueError(f"unknown dataset {name!r}; known datasets: {sorted(DATASETS)}")
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; use one of {SPLITS}")
+    return DATASETS[name](cfg, split)
