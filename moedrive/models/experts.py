@@ -59,6 +59,9 @@ class StackedLinear(nn.Module):
         weight, bias = gathered
         return torch.baddbmm(bias[:, :, None], weight, x[:, :, None])[:, :, 0]
 
+    def expert(self, x: Tensor, e: int) -> Tensor:
+        return F.linear(x, self.weight[e], self.bias[e])
+
 
 class LoRALinear(nn.Module):
     """One shared ``Linear`` plus a rank-``r`` adapter ``(alpha / r) B_e A_e`` for each adapted expert.
@@ -114,6 +117,13 @@ class LoRALinear(nn.Module):
         low_rank = torch.bmm(a, x[:, :, None])
         return F.linear(x, self.weight, self.bias) + torch.bmm(b, low_rank)[:, :, 0]
 
+    def expert(self, x: Tensor, e: int) -> Tensor:
+        base = F.linear(x, self.weight, self.bias)
+        if not bool(self.adapted[e]):
+            return base
+        slot = int(self.slot_of_expert[e])
+        return base + self.scale * F.linear(F.linear(x, self.lora_a[slot]), self.lora_b[slot])
+
 
 BankLayer = StackedLinear | LoRALinear
 
@@ -130,6 +140,13 @@ class GRUExpertConfig:
     feature_dim: int = TEACHER_FEATURE_DIM
     value_hidden: int = 256
     dropout: float = 0.5
+    dispatch: str = "auto"
+    """How routed samples reach their experts: ``gather`` (per-sample weights, no host sync; best at batch 1),
+    ``grouped`` (samples sorted by expert, one dense matmul per expert; best for batches), ``auto`` (gather for a
+    single sample, grouped otherwise)."""
+
+
+DISPATCH_MODES = ("auto", "gather", "grouped")
 
 
 class ExpertBank(nn.Module):
@@ -141,6 +158,8 @@ class ExpertBank(nn.Module):
             raise ValueError(
                 f"expert GRU hidden size {config.hidden} must equal the planner feature size {input_dim} (h0 = feature)"
             )
+        if config.dispatch not in DISPATCH_MODES:
+            raise ValueError(f"experts.dispatch={config.dispatch!r}; use one of {DISPATCH_MODES}")
         self.config = config
         self.names = list(names)
         hidden = config.hidden
@@ -165,20 +184,52 @@ class ExpertBank(nn.Module):
     def forward(self, feature: Tensor, target_point: Tensor, index: Tensor | None = None) -> ExpertOutput:
         """Decode with expert ``index[b]`` for sample ``b``, or with every expert when ``index`` is None."""
         if index is None:
-            apply: Callable[[BankLayer, Tensor], Tensor] = lambda layer, x: layer.all(x)  # noqa: E731
             target = target_point.expand(self.num_experts, *target_point.shape)
-        else:
-            index = index.to(torch.long)
-            cache: dict[int, tuple[Tensor, Tensor]] = {}
+            return self._decode(feature, target, lambda layer, x: layer.all(x))
+        index = index.to(torch.long)
+        dispatch = self.config.dispatch
+        if dispatch == "auto":
+            dispatch = "gather" if index.shape[0] == 1 or self.num_experts == 1 else "grouped"
+        if dispatch == "grouped":
+            return self._grouped(feature, target_point, index)
+        cache: dict[int, tuple[Tensor, Tensor]] = {}
 
-            def apply(layer: BankLayer, x: Tensor) -> Tensor:
-                key = id(layer)
-                if key not in cache:  # gather each layer's weights once per forward, not once per GRU step
-                    cache[key] = layer.gather(index)
-                return layer.select(x, cache[key])
+        def apply(layer: BankLayer, x: Tensor) -> Tensor:
+            key = id(layer)
+            if key not in cache:  # gather each layer's weights once per forward, not once per GRU step
+                cache[key] = layer.gather(index)
+            return layer.select(x, cache[key])
 
-            target = target_point
-        return self._decode(feature, target, apply)
+        return self._decode(feature, target_point, apply)
+
+    def _grouped(self, feature: Tensor, target_point: Tensor, index: Tensor) -> ExpertOutput:
+        """Sort samples by expert and run each expert once on its contiguous group (one host sync per batch)."""
+        order = torch.argsort(index, stable=True)
+        counts = torch.bincount(index, minlength=self.num_experts).tolist()
+        feature, target_point = feature[order], target_point[order]
+        parts: list[ExpertOutput] = []
+        start = 0
+        for expert, count in enumerate(counts):
+            if count == 0:
+                continue
+            rows = slice(start, start + count)
+            start += count
+            parts.append(
+                self._decode(feature[rows], target_point[rows], lambda layer, x, e=expert: layer.expert(x, e))
+            )
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(order.numel(), device=order.device)
+
+        def merge(values: list[Tensor | None]) -> Tensor | None:
+            if values[0] is None:
+                return None
+            return torch.cat(values, dim=0)[inverse]  # type: ignore[arg-type]
+
+        return ExpertOutput(
+            waypoints=merge([p.waypoints for p in parts]),  # type: ignore[arg-type]
+            value=merge([p.value for p in parts]),
+            feature=merge([p.feature for p in parts]),
+        )
 
     def _decode(
         self, feature: Tensor, target: Tensor, apply: Callable[[BankLayer, Tensor], Tensor]

@@ -1,0 +1,44 @@
+# moedrive's primary config. Compose with e.g.
+#   moedrive fit experiment=geminus data=synthetic trainer.max_epochs=3
+defaults:
+  - model: tcp
+  - data: synthetic
+  - trainer: cpu
+  - experiment: geminus
+  - _self_
+
+command: fit          # set by the CLI verb (fit / validate / test / predict)
+seed: 0
+experiment_name: ${hydra:runtime.choices.experiment}
+run_name: ${experiment_name}_${data.dataset.name}
+ckpt_path: null       # test/validate/predict: the checkpoint to evaluate; fit: resume from it
+resume: true          # fit: resume from <run dir>/checkpoints/last.ckpt when it exists
+
+loss:                 # paper weights (Section IV.A)
+  traj: 1.0
+  feature: 0.05
+  value: 0.001
+  global_expert: 1.0
+  adaptive: 1.0
+  scenario: 1.0
+  speed: 0.05
+  balance: 0.01
+
+optimizer:            # paper: Adam 1e-4, weight decay 1e-7, lr halved after epoch 30
+  lr: 1.0e-4
+  weight_decay: 1.0e-7
+  lr_milestones: [30]
+  lr_gamma: 0.5
+
+checkpoint:
+  monitor: val/l2_avg
+  mode: min
+
+hydra:
+  run:
+    dir: outputs/${command}/${run_name}
+  sweep:
+    dir: multirun/${command}/${data.dataset.name}
+    subdir: ${experiment_name}
+  job:
+    chdir: false

@@ -1,0 +1,5 @@
+# @package _global_
+# GEMINUS: Global Expert + five scene experts, dual-aware routing (tau = 0.5).
+defaults:
+  - override /model/router: dual_aware
+  - override /model/experts: gru

@@ -1,0 +1,5 @@
+# @package _global_
+# ScenarioMoE-E2E: five scene experts, scenario-aware routing.
+defaults:
+  - override /model/router: scenario_aware
+  - override /model/experts: gru

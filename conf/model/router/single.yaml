@@ -1,0 +1,2 @@
+name: single
+expert_name: global

@@ -1,0 +1,7 @@
+# Vanilla MoE gate (Switch): top-1, load-balancing loss, output scaled by the gate value.
+name: topk
+num_experts: 5
+k: 1
+hidden: []
+gate_scaling: value
+name_prefix: expert_

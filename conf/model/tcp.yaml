@@ -1,0 +1,10 @@
+# TCP's trajectory branch (ResNet-34 on 256x900, measurement encoder, join to 256) with a routed expert bank.
+defaults:
+  - image_encoder: resnet34
+  - measurement_encoder: tcp_measurement
+  - router: dual_aware
+  - experts: gru
+
+join: [512, 512, 256]
+speed_head: [256, 256]
+speed_dropout: 0.5

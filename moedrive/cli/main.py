@@ -1,0 +1,82 @@
+"""The ``moedrive`` command: Lightning's verbs through Hydra, plus the tools around them.
+
+moedrive fit|validate|test|predict [hydra overrides]   train / evaluate (see docs/configuration.md)
+moedrive tau-sweep [hydra overrides] ckpt_path=...      open-loop figures for tau = 0.0 ... 1.0 in one pass
+moedrive plugins list [PATTERN]                         registered encoders, routers, experts
+moedrive data index ROOT [--out DIR] [--strict]         index Bench2Drive clips
+moedrive b2d-score RESULTS.json [--json OUT]            Bench2Drive DS / SR / abilities
+moedrive sim record ...                                  record expert clips in the embedded simulator
+moedrive drive ...                                       closed-loop evaluation in the embedded simulator
+moedrive bench [--out FILE]                              performance benchmarks (ratios)
+moedrive demo                                            the main job: record, train, evaluate, report
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Callable
+
+from moedrive.registry import PluginLoadError, RegistryError
+
+
+def _tool(module: str, function: str = "main") -> Callable[[list[str]], int]:
+    def run(argv: list[str]) -> int:
+        return int(getattr(importlib.import_module(module), function)(argv) or 0)
+
+    return run
+
+
+def _sim(argv: list[str]) -> int:
+    if not argv or argv[0] != "record":
+        print("usage: moedrive sim record --out DIR [--routes-per-type N] [--seed S]", file=sys.stderr)
+        return 2
+    return _tool("moedrive.cli.sim", "record_main")(argv[1:])
+
+
+def _data(argv: list[str]) -> int:
+    return _tool("moedrive.cli.data")(argv)
+
+
+TOOLS: dict[str, Callable[[list[str]], int]] = {
+    "plugins": _tool("moedrive.cli.plugins"),
+    "data": _data,
+    "b2d-score": _tool("moedrive.cli.b2d_score"),
+    "sim": _sim,
+    "drive": _tool("moedrive.cli.sim", "drive_main"),
+    "bench": _tool("moedrive.bench.cli"),
+    "demo": _tool("moedrive.demo"),
+    "tau-sweep": _tool("moedrive.cli.tau_sweep"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from moedrive.cli.hydra_app import VERBS, ConfigSelectionError
+    from moedrive.cli.hydra_app import main as hydra_main
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(__doc__)
+        return 0
+    verb, rest = args[0], args[1:]
+    if verb.startswith("command=") and verb.split("=", 1)[1] in VERBS:  # re-invoked by a DDP launcher
+        verb, rest = verb.split("=", 1)[1], rest
+    try:
+        if verb in VERBS:
+            return hydra_main(verb, rest)
+        if verb in TOOLS:
+            return TOOLS[verb](rest)
+    except (ConfigSelectionError, RegistryError, PluginLoadError) as exc:
+        print(f"moedrive: error: {exc}", file=sys.stderr)
+        return 2
+    known = [*VERBS, *TOOLS]
+    import difflib
+
+    close = difflib.get_close_matches(verb, known, n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    print(f"moedrive: unknown command {verb!r}.{hint} Commands: {', '.join(known)}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

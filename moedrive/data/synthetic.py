@@ -1,0 +1,169 @@
+"""A procedural, seeded driving dataset whose images reveal the scenario and whose waypoints depend on it.
+
+Each sample belongs to one of the five GEMINUS subsets. Its image is a small top-down-like picture: a grey road
+with noise plus a coloured cue whose colour and place identify the subset (the paper's Fig. 6 expert colours).
+Its future waypoints follow a subset-specific manoeuvre at the sampled speed: merging drifts left, overtaking
+swerves out and back, emergency braking decelerates hard, give-way creeps forward, traffic-sign stops at a line.
+So routing is learnable from the image, and an expert that knows the subset predicts better than one that
+averages. A small ``ambiguous_fraction`` has no cue (the Global Expert's case); ``overlap_fraction`` of merging
+and emergency-brake samples also carry the traffic-sign cue and label (as Bench2Drive's overlapping subsets do).
+
+Everything is generated in memory from ``seed`` and the split, so two runs see identical data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from moedrive.scenarios import (
+    EMERGENCY_BRAKE,
+    GIVE_WAY,
+    MERGING,
+    OVERTAKING,
+    SUBSETS,
+    TRAFFIC_SIGN,
+    single_label,
+)
+from moedrive.types import NUM_COMMANDS, NUM_WAYPOINTS, WAYPOINT_DT
+
+CUE_COLOURS = {  # RGB, the paper's expert colours
+    MERGING: (255, 220, 50),
+    OVERTAKING: (200, 100, 255),
+    EMERGENCY_BRAKE: (240, 80, 80),
+    GIVE_WAY: (0, 150, 255),
+    TRAFFIC_SIGN: (100, 200, 0),
+}
+# Cue boxes as fractions of the image (top, bottom, left, right); the ego drives to the right from the left edge.
+CUE_BOXES = {
+    MERGING: (0.05, 0.25, 0.30, 0.70),
+    OVERTAKING: (0.40, 0.60, 0.55, 0.70),
+    EMERGENCY_BRAKE: (0.40, 0.60, 0.25, 0.35),
+    GIVE_WAY: (0.75, 0.95, 0.45, 0.60),
+    TRAFFIC_SIGN: (0.05, 0.20, 0.85, 0.95),
+}
+_SPLIT_IDS = {"train": 0, "val": 1, "test": 2}
+
+
+@dataclass
+class SyntheticConfig:
+    num_samples: dict[str, int] = field(default_factory=lambda: {"train": 2000, "val": 400, "test": 400})
+    image_size: list[int] = field(default_factory=lambda: [32, 64])
+    """(H, W) of the generated images."""
+    seed: int = 0
+    ambiguous_fraction: float = 0.05
+    overlap_fraction: float = 0.1
+    label_rule: str = "last"
+    noise: float = 12.0
+    """Std of the per-pixel noise (0-255 scale)."""
+    teacher: bool = False
+    """Also emit teacher feature/value targets (a fixed random projection of the waypoints) to exercise distillation."""
+
+
+def manoeuvre(subset: int, speed: float, times: np.ndarray) -> np.ndarray:
+    """Cumulative (forward, right) waypoints of a subset's manoeuvre at ``speed`` m/s for the given times."""
+    forward = speed * times
+    right = np.zeros_like(times)
+    if subset == MERGING:
+        right = -3.5 * np.clip(times / 2.0, 0, 1) ** 2
+    elif subset == OVERTAKING:
+        right = -3.0 * np.sin(np.pi * times / 2.5)
+    elif subset == EMERGENCY_BRAKE:
+        decel = 6.0
+        t_stop = speed / decel
+        t = np.minimum(times, t_stop)
+        forward = speed * t - 0.5 * decel * t**2
+    elif subset == GIVE_WAY:
+        forward = 0.3 * speed * times
+        right = 0.4 * times**2
+    elif subset == TRAFFIC_SIGN:
+        forward = np.minimum(speed * times, 3.0)
+    return np.stack([forward, right], axis=-1).astype(np.float32)
+
+
+class SyntheticDrivingDataset(Dataset):
+    """In-memory synthetic samples following moedrive's batch contract (see :mod:`moedrive.types`)."""
+
+    def __init__(self, config: SyntheticConfig, split: str) -> None:
+        if split not in _SPLIT_IDS:
+            raise ValueError(f"unknown split {split!r}; use one of {sorted(_SPLIT_IDS)}")
+        if split not in config.num_samples:
+            raise ValueError(f"synthetic data: num_samples has no entry for split {split!r}")
+        self.config = config
+        self.split = split
+        n = int(config.num_samples[split])
+        height, width = (int(v) for v in config.image_size)
+        rng = np.random.default_rng([config.seed, _SPLIT_IDS[split]])
+        times = WAYPOINT_DT * np.arange(1, NUM_WAYPOINTS + 1)
+
+        subsets = rng.integers(0, len(SUBSETS), n)
+        ambiguous = rng.random(n) < config.ambiguous_fraction
+        overlap = (rng.random(n) < config.overlap_fraction) & np.isin(subsets, (MERGING, EMERGENCY_BRAKE))
+        speed = rng.uniform(2.0, 10.0, n).astype(np.float32)
+
+        images = np.full((n, height, width, 3), 110, dtype=np.float32)
+        images[:, int(0.3 * height) : int(0.7 * height)] = 70  # the road
+        images += rng.normal(0.0, config.noise, images.shape)
+        for i in range(n):
+            if ambiguous[i]:
+                continue
+            cues = [int(subsets[i])] + ([TRAFFIC_SIGN] if overlap[i] else [])
+            for cue in cues:
+                top, bottom, left, right = CUE_BOXES[cue]
+                images[
+                    i, int(top * height) : int(bottom * height), int(left * width) : int(right * width)
+                ] = CUE_COLOURS[cue]
+        self.image = (
+            torch.from_numpy(np.clip(images, 0, 255).astype(np.uint8)).permute(0, 3, 1, 2).contiguous()
+        )
+        self.speed = torch.from_numpy(speed)
+        self.waypoints = torch.from_numpy(
+            np.stack([manoeuvre(int(s), float(v), times) for s, v in zip(subsets, speed)])
+        )
+        self.target_point = torch.from_numpy(
+            np.stack([rng.uniform(15.0, 30.0, n), rng.uniform(-2.0, 2.0, n)], axis=1).astype(np.float32)
+        )
+        self.command = torch.nn.functional.one_hot(
+            torch.from_numpy(rng.integers(0, NUM_COMMANDS, n)), NUM_COMMANDS
+        ).float()
+        multi = np.zeros((n, len(SUBSETS)), dtype=bool)
+        multi[np.arange(n), subsets] = True
+        multi[overlap, TRAFFIC_SIGN] = True
+        self.scenario_multi = torch.from_numpy(multi)
+        self.scenario = torch.tensor([single_label(np.flatnonzero(row), config.label_rule) for row in multi])
+        self.ambiguous = torch.from_numpy(ambiguous)
+        self.teacher = None
+        if config.teacher:
+            projection = np.random.default_rng(config.seed + 1000).normal(size=(NUM_WAYPOINTS * 2, 1537))
+            teacher = np.tanh(self.waypoints.reshape(n, -1).numpy() @ projection / 8.0).astype(np.float32)
+            self.teacher = torch.from_numpy(teacher)
+
+    def __len__(self) -> int:
+        return len(self.speed)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        sample = {
+            "image": self.image[i],
+            "speed": self.speed[i],
+            "target_point": self.target_point[i],
+            "command": self.command[i],
+            "waypoints": self.waypoints[i],
+            "scenario": self.scenario[i],
+            "scenario_multi": self.scenario_multi[i],
+        }
+        if self.teacher is not None:
+            sample["teacher_feature"] = self.teacher[i, :1536].clamp_min(0)
+            sample["teacher_value"] = self.teacher[i, 1536:]
+        return sample
+
+
+def build_synthetic_dataset(cfg: dict[str, Any], split: str) -> SyntheticDrivingDataset:
+    known = set(SyntheticConfig.__dataclass_fields__)
+    unknown = sorted(set(cfg) - known)
+    if unknown:
+        raise ValueError(f"synthetic data has no option(s) {unknown}; its options are {sorted(known)}")
+    return SyntheticDrivingDataset(SyntheticConfig(**cfg), split)

@@ -1,0 +1,83 @@
+"""The LightningDataModule: a dataset by name (``synthetic`` or ``bench2drive``) and its loaders."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from moedrive.data import build_dataset
+from moedrive.training.module import _plain
+
+
+def auto_workers() -> int:
+    """One loader worker per spare core (at most 8)."""
+    return max(0, min(8, (os.cpu_count() or 1) - 1))
+
+
+class DrivingDataModule(L.LightningDataModule):
+    """Loaders over train / val / test splits of one dataset.
+
+    Args:
+        dataset: the dataset config node (``name`` plus the dataset's options).
+        batch_size: training batch size (paper: 96).
+        eval_batch_size: batch size for validation/test/predict (default: ``batch_size``).
+        num_workers: loader workers; ``-1`` picks one per spare core.
+        pin_memory: pin host memory; ``None`` pins when CUDA is available.
+    """
+
+    def __init__(
+        self,
+        dataset: dict[str, Any],
+        batch_size: int = 96,
+        eval_batch_size: int | None = None,
+        num_workers: int = -1,
+        pin_memory: bool | None = None,
+    ) -> None:
+        super().__init__()
+        dataset = _plain(dataset)
+        self.save_hyperparameters(
+            {"dataset": dataset, "batch_size": batch_size, "eval_batch_size": eval_batch_size}
+        )
+        self.dataset_config = dataset
+        self.batch_size = batch_size
+        self.eval_batch_size = eval_batch_size or batch_size
+        self.num_workers = auto_workers() if num_workers < 0 else num_workers
+        self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
+        self._datasets: dict[str, Dataset] = {}
+
+    def dataset(self, split: str) -> Dataset:
+        if split not in self._datasets:
+            self._datasets[split] = build_dataset(self.dataset_config, split)
+        return self._datasets[split]
+
+    def setup(self, stage: str | None = None) -> None:
+        needed = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
+        for split in needed.get(stage or "fit", ("train", "val")):
+            self.dataset(split)
+
+    def _loader(self, split: str, shuffle: bool, batch_size: int) -> DataLoader:
+        return DataLoader(
+            self.dataset(split),
+            batch_size=batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.num_workers > 0,
+            drop_last=False,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", True, self.batch_size)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", False, self.eval_batch_size)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", False, self.eval_batch_size)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader("test", False, self.eval_batch_size)
