@@ -1,0 +1,297 @@
+"""Bench2Drive / CARLA leaderboard agent driving a moedrive checkpoint (GEMINUS and its ablations).
+
+Run it with Bench2Drive's evaluation scripts (docs/carla_agent.md): ``TEAM_AGENT`` is this file, ``TEAM_CONFIG``
+an agent config (:mod:`moedrive.agents.config`). Each step, as TCP's Bench2Drive agent does and as training saw it:
+
+1. Camera ``rgb_front`` (1600x900, FOV 70, at x 0.80 m, z 1.60 m): CARLA's BGRA frame -> RGB, re-encoded as a
+   JPEG of the dataset's quality (20) and decoded, then :func:`moedrive.data.bench2drive.camera.prepare_camera`
+   with the checkpoint's ``image_size`` and ``camera_crop``.
+2. GNSS ``[lat, lon, alt]`` -> CARLA world ``(x, y)`` (:func:`moedrive.agents.geo.gps_to_xy`, geo reference solved
+   from the first route point); IMU compass (last of the 7 values; NaN -> 0); speedometer ``{"speed": m/s}``.
+3. Route planner (min 4 m, max 50 m) over the leaderboard's downsampled global plan -> next route point and its
+   command (CARLA RoadOption int); the point in the ego frame (forward, right) is the target point.
+4. :meth:`moedrive.inference.Planner.plan` -> waypoints and the expert that drove; TCP's PID controller
+   (:class:`moedrive.control.PIDController`) -> throttle, steer, brake.
+5. A per-step row (step, expert, uncertainty, throttle, steer, brake, ...) goes to the expert log
+   (:mod:`moedrive.agents.expert_log`).
+
+Importing this module needs neither CARLA nor the leaderboard: the base class comes from
+:mod:`moedrive.agents.leaderboard_compat` (the leaderboard's ``AutonomousAgent`` when importable, else a stand-in
+with the same methods), the checkpoint is loaded in :meth:`MoEDriveAgent.setup`, and ``run_step`` returns a
+``carla.VehicleControl`` only when ``carla`` can be imported (else a dataclass with throttle/steer/brake).
+"""
+
+from __future__ import annotations
+
+import datetime
+import io
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from moedrive.agents.config import AgentConfig, load_agent_config, split_agent_config_path
+from moedrive.agents.expert_log import ExpertLog
+from moedrive.agents.geo import clean_compass, gps_to_xy, solve_geo_reference, world_to_ego
+from moedrive.agents.leaderboard_compat import AutonomousAgent, Track, make_control
+from moedrive.agents.route_planner import RoutePlanner, command_value
+from moedrive.control import PIDController
+from moedrive.data.bench2drive.camera import prepare_camera
+
+CAMERA_ID = "rgb_front"
+IMU_ID = "imu"
+GPS_ID = "gps"
+SPEED_ID = "speed"
+ROUTE_MIN_DISTANCE = 4.0
+ROUTE_MAX_DISTANCE = 50.0
+
+
+def get_entry_point() -> str:
+    """The leaderboard looks the agent class up by this name."""
+    return "MoEDriveAgent"
+
+
+class SensorDataError(ValueError):
+    """Sensor input the agent cannot use; the message names the sensor id."""
+
+
+def load_planner(checkpoint: str | Path, device: str, overrides: dict[str, Any]) -> Any:
+    """Load a checkpoint through the inference API (imported here, so importing this module stays light)."""
+    from moedrive.inference import Planner
+
+    return Planner.from_checkpoint(checkpoint, device=device, overrides=overrides or None)
+
+
+def bgra_to_rgb(image: np.ndarray) -> np.ndarray:
+    """CARLA camera data (``uint8 [H, W, 4]`` BGRA, or BGR) -> ``uint8 [H, W, 3]`` RGB."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise SensorDataError(
+            f"camera {CAMERA_ID!r}: expected uint8 [H, W, 4] BGRA, got {image.dtype} {list(image.shape)}"
+        )
+    return np.ascontiguousarray(image[..., 2::-1])
+
+
+def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """Encode and decode as JPEG (the dataset's frames are quality-20 JPEGs; TCP's agent does the same)."""
+    buffer = io.BytesIO()
+    Image.fromarray(rgb).save(buffer, format="JPEG", quality=int(quality))
+    buffer.seek(0)
+    with Image.open(buffer) as decoded:
+        return np.asarray(decoded.convert("RGB"))
+
+
+def _sensor(input_data: dict[str, Any], sensor_id: str) -> Any:
+    try:
+        entry = input_data[sensor_id]
+    except KeyError:
+        raise SensorDataError(
+            f"sensor {sensor_id!r} missing from input_data (have {sorted(input_data)})"
+        ) from None
+    if not isinstance(entry, tuple | list) or len(entry) != 2:
+        raise SensorDataError(f"sensor {sensor_id!r}: expected (frame, data), got {type(entry).__name__}")
+    return entry[1]
+
+
+def _world_xy(transform: Any) -> tuple[float, float]:
+    location = getattr(transform, "location", None)
+    if location is not None:
+        return float(location.x), float(location.y)
+    return float(transform[0]), float(transform[1])
+
+
+def _gps_latlon(entry: Any) -> tuple[float, float]:
+    if isinstance(entry, dict):
+        return float(entry["lat"]), float(entry["lon"])
+    return float(entry[0]), float(entry[1])
+
+
+def zoo_postprocess(throttle: float, steer: float, brake: float, speed: float) -> tuple[float, float, float]:
+    """Bench2DriveZoo's TCP agent's caps after the PID: throttle <= 0.05 above 1.5 m/s (1.0 m/s while steering
+    more than 0.07), else <= 0.5; any brake becomes full brake with zero throttle."""
+    speed_threshold = 1.0 if abs(steer) > 0.07 else 1.5
+    throttle = float(np.clip(throttle, 0.0, 0.05 if speed > speed_threshold else 0.5))
+    if brake > 0:
+        brake = 1.0
+    if brake > 0.5:
+        throttle = 0.0
+    return throttle, steer, brake
+
+
+class MoEDriveAgent(AutonomousAgent):
+    """Leaderboard agent: camera + GNSS + IMU + speedometer -> moedrive planner -> TCP PID -> vehicle control."""
+
+    def setup(self, path_to_conf_file: str) -> None:
+        self.track = Track.SENSORS
+        config_path, save_name = split_agent_config_path(path_to_conf_file)
+        self.config: AgentConfig = load_agent_config(config_path)
+        stamp = datetime.datetime.now().strftime("%m_%d_%H_%M_%S")
+        self.save_name = save_name or f"moedrive_{stamp}"
+        self.planner = load_planner(
+            self.config.checkpoint, self.config.resolved_device(), self.config.model_overrides()
+        )
+        self.controller = PIDController()
+        save_path = os.environ.get("SAVE_PATH")
+        self.route_dir = Path(save_path) / self.save_name if save_path else None
+        log_dir = self.config.log_dir or self.route_dir or Path("agent_logs")
+        self.expert_log = ExpertLog(log_dir, self.save_name, self.config.log_format)
+        self.route_planner: RoutePlanner | None = None
+        self.geo_reference = (0.0, 0.0)
+        self.step = -1
+        self.metric_info: dict[int, Any] = {}
+        self.last: dict[str, Any] = {}
+
+    def sensors(self) -> list[dict[str, Any]]:
+        return [
+            {
+                "type": "sensor.camera.rgb",
+                "x": 0.80, "y": 0.0, "z": 1.60, "roll": 0.0, "pitch": 0.0, "yaw": 0.0,
+                "width": 1600, "height": 900, "fov": 70,
+                "id": CAMERA_ID,
+            },
+            {
+                "type": "sensor.other.imu",
+                "x": -1.4, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0,
+                "sensor_tick": 0.05,
+                "id": IMU_ID,
+            },
+            {
+                "type": "sensor.other.gnss",
+                "x": -1.4, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0,
+                "sensor_tick": 0.01,
+                "id": GPS_ID,
+            },
+            {"type": "sensor.speedometer", "reading_frequency": 20, "id": SPEED_ID},
+        ]  # fmt: skip
+
+    # -- route ------------------------------------------------------------------------------------------------
+
+    def _init_route(self) -> None:
+        plan = getattr(self, "_global_plan", None)
+        if not plan:
+            raise RuntimeError("no global plan: the leaderboard calls set_global_plan before the first step")
+        world = getattr(self, "_global_plan_world_coord", None)
+        if world:
+            lat, lon = _gps_latlon(plan[0][0])
+            x, y = _world_xy(world[0][0])
+            try:
+                self.geo_reference = solve_geo_reference(lat, lon, x, y)
+            except ValueError:
+                self.geo_reference = (0.0, 0.0)  # same offset for ego and route: target points stay right
+        lat_ref, lon_ref = self.geo_reference
+        route = [(gps_to_xy(*_gps_latlon(gps), lat_ref, lon_ref), command) for gps, command in plan]
+        self.route_planner = RoutePlanner(ROUTE_MIN_DISTANCE, ROUTE_MAX_DISTANCE)
+        self.route_planner.set_route(route)
+
+    # -- per step ---------------------------------------------------------------------------------------------
+
+    def tick(self, input_data: dict[str, Any]) -> dict[str, Any]:
+        """Sensor data -> the model inputs and the ego state of this step."""
+        rgb = bgra_to_rgb(_sensor(input_data, CAMERA_ID))
+        if self.config.jpeg_quality is not None:
+            rgb = jpeg_roundtrip(rgb, self.config.jpeg_quality)
+        image = prepare_camera(rgb, self.planner.image_size, self.planner.camera_crop)
+
+        gps = np.asarray(_sensor(input_data, GPS_ID), dtype=np.float64).reshape(-1)
+        if gps.size < 2:
+            raise SensorDataError(f"sensor {GPS_ID!r}: expected [lat, lon, alt], got {gps.tolist()}")
+        imu = np.asarray(_sensor(input_data, IMU_ID), dtype=np.float64).reshape(-1)
+        if imu.size < 1:
+            raise SensorDataError(f"sensor {IMU_ID!r}: expected 7 values (compass last), got {imu.tolist()}")
+        speed_data = _sensor(input_data, SPEED_ID)
+        try:
+            speed = float(speed_data["speed"])
+        except (KeyError, TypeError, ValueError):
+            raise SensorDataError(
+                f"sensor {SPEED_ID!r}: expected {{'speed': m/s}}, got {speed_data!r}"
+            ) from None
+        if not math.isfinite(speed):
+            speed = 0.0
+        compass = clean_compass(imu[-1])
+        if self.route_planner is None:
+            self._init_route()
+        position = gps_to_xy(gps[0], gps[1], *self.geo_reference)
+        next_point, command = self.route_planner.run_step(position)  # type: ignore[union-attr]
+        target = world_to_ego(next_point, position, compass)
+        return {
+            "image": image,
+            "position": position,
+            "compass": compass,
+            "speed": speed,
+            "target_point": target,
+            "command": command_value(command),
+        }
+
+    def run_step(self, input_data: dict[str, Any], timestamp: float) -> Any:
+        self.step += 1
+        tick = self.tick(input_data)
+        plan = self.planner.plan(
+            tick["image"],
+            tick["speed"],
+            tick["target_point"],
+            tick["command"],
+            all_experts=self.config.all_experts,
+        )
+        pid = self.controller.control(plan.waypoints, tick["speed"], tick["target_point"])
+        throttle, steer, brake = pid.throttle, pid.steer, pid.brake
+        if self.config.zoo_postprocess:
+            throttle, steer, brake = zoo_postprocess(throttle, steer, brake, tick["speed"])
+        self.expert_log.write(
+            {
+                "step": self.step,
+                "timestamp": float(timestamp),
+                "expert": plan.expert,
+                "expert_index": int(plan.expert_index),
+                "uncertainty": None if plan.uncertainty is None else float(plan.uncertainty),
+                "throttle": float(throttle),
+                "steer": float(steer),
+                "brake": float(brake),
+                "speed": tick["speed"],
+                "command": tick["command"],
+                "target_x": float(tick["target_point"][0]),
+                "target_y": float(tick["target_point"][1]),
+                "desired_speed": float(pid.desired_speed),
+                "used_target": bool(pid.used_target),
+            }
+        )
+        self.last = {"tick": tick, "plan": plan, "pid": pid}
+        self._record_metric_info()
+        return make_control(throttle, steer, brake)
+
+    def _record_metric_info(self) -> None:
+        """Bench2Drive's efficiency/smoothness script reads ``$SAVE_PATH/<save_name>/metric_info.json`` (the
+        leaderboard base class provides ``get_metric_info`` from the hero actor)."""
+        getter = getattr(self, "get_metric_info", None)
+        if self.route_dir is None or getter is None or getattr(self, "hero_actor", None) is None:
+            return
+        self.metric_info[self.step] = getter()
+        if self.step % 100 == 0:
+            self._write_metric_info()
+
+    def _write_metric_info(self) -> None:
+        if self.route_dir is None or not self.metric_info:
+            return
+        self.route_dir.mkdir(parents=True, exist_ok=True)
+        (self.route_dir / "metric_info.json").write_text(
+            json.dumps(self.metric_info, indent=1), encoding="utf-8"
+        )
+
+    def destroy(self) -> None:
+        log = getattr(self, "expert_log", None)
+        if log is not None:
+            log.close()
+        if hasattr(self, "metric_info"):
+            self._write_metric_info()
+        planner = getattr(self, "planner", None)
+        if planner is not None:
+            self.planner = None
+            device = str(getattr(planner, "device", "cpu"))
+            del planner
+            if device.startswith("cuda"):
+                import torch
+
+                torch.cuda.empty_cache()
