@@ -33,6 +33,7 @@ optimizer:            # paper: Adam 1e-4, weight decay 1e-7, lr halved after epo
 checkpoint:
   monitor: val/l2_avg
   mode: min
+  every_n_train_steps: null   # also save last.ckpt every N steps (resumable mid-epoch)
 
 hydra:
   run:
@@ -42,3 +43,6 @@ hydra:
     subdir: ${experiment_name}
   job:
     chdir: false
+  callbacks:
+    ablation_table:
+      _target_: moedrive.cli.callbacks.AblationTable

@@ -128,6 +128,7 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
         save_top_k=1,
         auto_insert_metric_name=False,
         enable_version_counter=False,
+        every_n_train_steps=cfg.checkpoint.get("every_n_train_steps"),
     )
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     trainer = L.Trainer(
@@ -200,19 +201,41 @@ def _save_predictions(
     }
 
 
+_FLAGS_WITH_VALUE = {"--cfg", "-c", "--package", "-p", "--info", "-i", "--config-path", "-cp", "--config-name", "-cn"}
+_FLAGS_WITH_VALUE |= {"--config-dir", "-cd", "--experimental-rerun", "--shell-completion", "-sc"}
+
+
+def split_hydra_flags(args: list[str]) -> tuple[list[str], list[str]]:
+    """Hydra's own flags (``-m``, ``--cfg job`` ...) apart from ``key=value`` overrides, order kept."""
+    flags, positional = [], []
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        if arg.startswith("-") and "=" not in arg.split("=", 1)[0][:1]:
+            flags.append(arg)
+            if arg in _FLAGS_WITH_VALUE and i + 1 < len(args) and not args[i + 1].startswith("-"):
+                if arg not in ("--info", "-i") or "=" not in args[i + 1]:
+                    flags.append(args[i + 1])
+                    i += 1
+        else:
+            positional.append(arg)
+        i += 1
+    return flags, positional
+
+
 def main(verb: str, overrides: list[str]) -> int:
     """Run a Lightning verb through Hydra with command-line overrides (``-m`` for multirun)."""
     import hydra
 
     register_parts_with_hydra()
-    check_group_overrides([o for o in overrides if not o.startswith("-")])
+    check_group_overrides(split_hydra_flags(overrides)[1])
 
     @hydra.main(config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config", version_base="1.3")
     def _app(cfg: DictConfig) -> None:
         run_verb(cfg)
 
-    argv0 = sys.argv[0]
-    sys.argv = [argv0, f"command={verb}", *overrides]
+    flags, positional = split_hydra_flags(overrides)
+    sys.argv = [sys.argv[0], *flags, f"command={verb}", *positional]
     try:
         _app()
     except SystemExit as exc:  # Hydra exits on its own errors; pass the code through

@@ -108,13 +108,15 @@ class TimmImageEncoder(ImageEncoder):
         if strip_prefix:
             state = {k[len(strip_prefix) :]: v for k, v in state.items() if k.startswith(strip_prefix)}
         own = self.backbone.state_dict()
-        # A classifier of another size (e.g. ImageNet's 1000 classes into a 0-class backbone) is dropped, not forced.
-        state = {
-            k: v
-            for k, v in state.items()
-            if k not in own or own[k].shape == v.shape or not k.startswith("fc")
+        # A classifier of another size (ImageNet's 1000 classes into a 256-d feature) keeps its fresh init.
+        classifier = self.backbone.get_classifier() if hasattr(self.backbone, "get_classifier") else None
+        head_names = {name for name, module in self.backbone.named_modules() if module is classifier and name}
+        resized = {
+            k for k, v in state.items() if k in own and own[k].shape != v.shape and k.rsplit(".", 1)[0] in head_names
         }
+        state = {k: v for k, v in state.items() if k not in resized}
         missing, unexpected = self.backbone.load_state_dict(state, strict=False)
+        missing = [k for k in missing if k not in resized]
         if missing or unexpected:
             raise WeightsLoadError(
                 f"weights {str(path)!r} do not fit timm backbone {self.config.backbone!r}: "

@@ -1,0 +1,1 @@
+"""Example moedrive plugin. Importing ``moedrive_example_plugin.parts`` registers its parts."""

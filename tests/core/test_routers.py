@@ -1,0 +1,80 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from moedrive.models.routers import DualAwareRouter, normalized_entropy
+from moedrive.registry import ROUTERS
+
+
+def test_normalized_entropy_bounds_and_value():
+    uniform = torch.full((1, 5), 0.2)
+    certain = torch.tensor([[1.0, 0, 0, 0, 0]])
+    p = torch.tensor([[0.5, 0.5, 0.0, 0.0, 0.0]])
+    assert normalized_entropy(uniform).item() == pytest.approx(1.0)
+    assert normalized_entropy(certain).item() == pytest.approx(0.0, abs=1e-9)
+    assert normalized_entropy(p).item() == pytest.approx(math.log(2) / math.log(5))
+
+
+def _dual(tau: float) -> DualAwareRouter:
+    router = ROUTERS.build({"name": "dual_aware", "tau": tau, "hidden": []}, input_dim=5)
+    with torch.no_grad():  # logits = feature: the router's scores are whatever we feed in
+        router.classifier[0].weight.copy_(torch.eye(5))
+        router.classifier[0].bias.zero_()
+    return router.eval()
+
+
+def test_dual_aware_falls_back_to_global_at_and_above_tau():
+    confident = torch.tensor([[8.0, 0, 0, 0, 0]])  # low uncertainty, scene 0 -> expert 1 ("merging")
+    flat = torch.zeros(1, 5)  # U = 1
+    router = _dual(0.5)
+    assert router.expert_names[0] == "global" and router.expert_names[1] == "merging"
+    assert router(confident).assignment.tolist() == [1]
+    assert router(flat).assignment.tolist() == [0]
+    # tau = 0: U >= 0 always -> global; tau = 1.01: never global
+    assert _dual(0.0)(torch.cat([confident, flat])).assignment.tolist() == [0, 0]
+    assert _dual(1.01)(torch.cat([confident, flat])).assignment.tolist() == [1, 1]
+    # exactly at the threshold: U >= tau takes the Global Expert
+    u = float(normalized_entropy(torch.softmax(confident, -1)))
+    assert _dual(u)(confident).assignment.tolist() == [0]
+
+
+def test_label_routing_in_training_and_scenario_loss():
+    router = _dual(0.5).train()
+    feature = torch.zeros(3, 5)
+    labels = torch.tensor([4, 0, 2])
+    decision = router(feature, labels)
+    assert decision.assignment.tolist() == [5, 1, 3]  # label i -> expert i + 1 (after global)
+    loss = router.losses(decision, labels)["scenario"]
+    assert loss.item() == pytest.approx(math.log(5), rel=1e-6)  # uniform logits
+    router_by_argmax = ROUTERS.build({"name": "scenario_aware", "train_routing": "router"}, input_dim=5).train()
+    assert router_by_argmax(feature, labels).assignment.shape == (3,)
+    with pytest.raises(ValueError, match="needs 'scenario'"):
+        _dual(0.5).train()(feature)
+
+
+def test_topk_gate_scaling_and_switch_balance_loss():
+    router = ROUTERS.build({"name": "topk", "num_experts": 2, "hidden": []}, input_dim=2)
+    with torch.no_grad():
+        router.gate[0].weight.copy_(torch.eye(2))
+        router.gate[0].bias.zero_()
+    feature = torch.tensor([[2.0, 0.0], [2.0, 0.0], [0.0, 1.0]])
+    decision = router(feature)
+    probs = torch.softmax(feature, -1)
+    assert decision.assignment.tolist() == [0, 0, 1]
+    assert torch.allclose(decision.gate, probs.max(-1).values)
+    f = torch.tensor([2 / 3, 1 / 3])
+    expected = 2 * (f * probs.mean(0)).sum()
+    assert router.losses(decision, None)["balance"].item() == pytest.approx(expected.item(), rel=1e-6)
+
+
+def test_topk_with_k2_runs_two_slots_with_renormalised_gates():
+    router = ROUTERS.build({"name": "topk", "num_experts": 4, "k": 2}, input_dim=8)
+    decision = router(torch.randn(5, 8))
+    slots = decision.slots()
+    assert len(slots) == 2
+    assert torch.allclose(slots[0][1] + slots[1][1], torch.ones(5))
+    with pytest.raises(ValueError, match="k=5"):
+        ROUTERS.build({"name": "topk", "num_experts": 4, "k": 5}, input_dim=8)
