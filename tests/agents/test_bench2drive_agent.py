@@ -386,3 +386,43 @@ def test_agent_config_errors(tmp_path: Path) -> None:
         load_agent_config(tmp_path / "absent.yaml")
     assert split_agent_config_path(f"{path}+Route_1") == (str(path), "Route_1")
     assert split_agent_config_path(str(path)) == (str(path), None)
+
+
+def test_end_to_end_with_a_real_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The real inference API: a tiny GEMINUS-style (dual-aware router) checkpoint through the agent config."""
+    import torch
+
+    from moedrive.testing import tiny_model
+    from moedrive.training.module import MoEDriveModule
+
+    monkeypatch.delenv("SAVE_PATH", raising=False)
+    torch.manual_seed(0)
+    module = MoEDriveModule(model=tiny_model({"name": "dual_aware", "tau": 0.5}))
+    checkpoint = {
+        "hyper_parameters": dict(module.hparams),
+        "state_dict": module.state_dict(),
+        "datamodule_hyper_parameters": {"dataset": {"image_size": [32, 64], "crop": [0, 900, 200, 1400]}},
+    }
+    torch.save(checkpoint, tmp_path / "tiny.ckpt")
+    cfg = tmp_path / "agent.yaml"
+    cfg.write_text("checkpoint: tiny.ckpt\ndevice: cpu\ntau: 0.0\nlog_dir: logs\n")
+    agent = agent_module.MoEDriveAgent()
+    agent.set_global_plan(*_plan([(0.0, -5.0 * k) for k in range(6)], [RoadOption.LANEFOLLOW] * 6))
+    agent.setup(f"{cfg}+RouteScenario_1_rep0")
+    assert agent.planner.image_size == (32, 64)
+    assert agent.planner.camera_crop == (0, 900, 200, 1400)
+    controls = [agent.run_step(_input(0.0, -0.5 * i, 0.0, 2.0), 0.05 * (i + 1)) for i in range(3)]
+    agent.destroy()
+    rows = [
+        json.loads(line)
+        for line in (tmp_path / "logs" / "RouteScenario_1_rep0.jsonl").read_text().splitlines()
+    ]
+    assert len(rows) == 3
+    assert {r["expert"] for r in rows} == {
+        "global"
+    }  # tau = 0: every frame is uncertain enough for the global expert
+    assert all(0.0 <= r["uncertainty"] <= 1.0 for r in rows)
+    for control in controls:
+        assert (
+            0.0 <= control.throttle <= 0.75 and -1.0 <= control.steer <= 1.0 and control.brake in (0.0, 1.0)
+        )
