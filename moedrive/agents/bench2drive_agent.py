@@ -40,7 +40,6 @@ from moedrive.agents.geo import clean_compass, gps_to_xy, solve_geo_reference, w
 from moedrive.agents.leaderboard_compat import AutonomousAgent, Track, make_control
 from moedrive.agents.route_planner import RoutePlanner, command_value
 from moedrive.control import PIDController
-from moedrive.data.bench2drive.camera import prepare_camera
 
 CAMERA_ID = "rgb_front"
 IMU_ID = "imu"
@@ -194,6 +193,9 @@ class MoEDriveAgent(AutonomousAgent):
         rgb = bgra_to_rgb(_sensor(input_data, CAMERA_ID))
         if self.config.jpeg_quality is not None:
             rgb = jpeg_roundtrip(rgb, self.config.jpeg_quality)
+        # the training crop/resize; imported here because it imports torch
+        from moedrive.data.bench2drive.camera import prepare_camera
+
         image = prepare_camera(rgb, self.planner.image_size, self.planner.camera_crop)
 
         gps = np.asarray(_sensor(input_data, GPS_ID), dtype=np.float64).reshape(-1)

@@ -139,6 +139,7 @@ def test_module_imports_without_carla() -> None:
         "import moedrive.agents.bench2drive_agent as m\n"
         "assert 'carla' not in sys.modules, 'carla imported'\n"
         "assert 'leaderboard' not in sys.modules\n"
+        "assert 'torch' not in sys.modules  # the checkpoint and camera code load in setup / at the first step\n"
         "assert m.get_entry_point() == 'MoEDriveAgent'\n"
         "from moedrive.agents.leaderboard_compat import StandInAutonomousAgent\n"
         "assert issubclass(m.MoEDriveAgent, StandInAutonomousAgent)\n"
