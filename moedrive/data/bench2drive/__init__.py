@@ -1,0 +1,32 @@
+"""Bench2Drive clips as published: index (scan once, safe format), dataset, shared camera preprocessing.
+
+Modules by role: ``clips`` (names, split, fingerprint), ``samples`` (GEMINUS' sample rules and ego transform),
+``scan`` (per-clip checks), ``index`` (build/load/rebuild), ``summary`` (counts), ``cache`` (resized frames),
+``camera`` (the preprocessing shared with closed-loop agents), ``dataset``, ``throughput`` (loader benchmarks),
+``generator`` (tiny synthetic clips and defects for tests).
+"""
+
+from moedrive.data.bench2drive.camera import load_camera_jpeg, prepare_camera, to_chw_tensor
+from moedrive.data.bench2drive.clips import official_val_clips
+from moedrive.data.bench2drive.dataset import Bench2DriveConfig, Bench2DriveDataset, build_bench2drive_dataset
+from moedrive.data.bench2drive.errors import ClipError, ConfigError, EmptySplitError
+from moedrive.data.bench2drive.index import StoredIndex, build_index, ensure_index, load_index
+from moedrive.data.bench2drive.scan import ScanOptions
+
+__all__ = [
+    "Bench2DriveConfig",
+    "Bench2DriveDataset",
+    "ClipError",
+    "ConfigError",
+    "EmptySplitError",
+    "ScanOptions",
+    "StoredIndex",
+    "build_bench2drive_dataset",
+    "build_index",
+    "ensure_index",
+    "load_camera_jpeg",
+    "load_index",
+    "official_val_clips",
+    "prepare_camera",
+    "to_chw_tensor",
+]

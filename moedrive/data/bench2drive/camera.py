@@ -1,0 +1,186 @@
+"""The one camera preprocessing used by training and by closed-loop agents, so their inputs match.
+
+:func:`prepare_camera` crops (optionally) and resizes an RGB frame to the model's ``image_size`` with PIL's
+bilinear filter and returns ``uint8 [H, W, 3]``; :func:`to_chw_tensor` turns that into the ``image`` entry of a
+sample (``uint8 [3, H, W]``, not normalised: the image encoder normalises). Training reads JPEGs through
+:func:`open_camera_jpeg` / :func:`load_camera_jpeg`: :func:`prepare_camera` plus a cheaper decode: when the target is at least half
+the source in both axes, libjpeg decodes at 1/2, 1/4 or 1/8 scale (``Image.draft``) before the same crop and
+resize. For Bench2Drive's 1600x900 frames and the default 256x900 size no reduction is possible (900 > 1600 / 2),
+so training and closed-loop inputs go through identical arithmetic.
+
+``crop`` is a pixel box ``(top, bottom, left, right)`` in source-frame coordinates (rows ``top:bottom``, columns
+``left:right``), applied before the resize. Default: no crop, the whole frame is resized. For reference,
+Bench2DriveZoo's TCP does not crop its front camera alone: it stitches ``front_left[:, :1400]``,
+``front[:, 200:1400]`` and ``front_right[:, 200:]`` and resizes that panorama to 256x900 (torch bilinear); the
+front part of that is ``crop=(0, 900, 200, 1400)`` here.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from PIL import Image
+
+from moedrive.data.bench2drive.errors import CorruptJpegError
+
+Crop = tuple[int, int, int, int]
+_JPEG_SOI = b"\xff\xd8"
+_JPEG_EOI = b"\xff\xd9"
+
+
+def check_crop(crop: Sequence[int] | None, width: int, height: int) -> Crop | None:
+    """Validate a ``(top, bottom, left, right)`` crop box against a ``width x height`` frame."""
+    if crop is None:
+        return None
+    if len(crop) != 4:
+        raise ValueError(f"crop must be (top, bottom, left, right), got {list(crop)!r}")
+    top, bottom, left, right = (int(v) for v in crop)
+    if not (0 <= top < bottom <= height and 0 <= left < right <= width):
+        raise ValueError(f"crop (top, bottom, left, right) = {crop!r} does not fit a {width}x{height} frame")
+    return top, bottom, left, right
+
+
+def _finish(
+    image: Image.Image, image_size: Sequence[int], box: tuple[int, int, int, int] | None
+) -> Image.Image:
+    if image.mode != "RGB":
+        image = image.convert("RGB")
+    if box is not None:
+        image = image.crop(box)  # PIL box: (left, upper, right, lower)
+    height, width = int(image_size[0]), int(image_size[1])
+    if image.size != (width, height):
+        image = image.resize((width, height), Image.Resampling.BILINEAR)
+    return image
+
+
+def prepare_camera(
+    image: np.ndarray | Image.Image, image_size: Sequence[int], crop: Sequence[int] | None = None
+) -> np.ndarray:
+    """Crop and resize one RGB camera frame to the model input.
+
+    Args:
+        image: ``uint8 [H, W, 3]`` RGB array or a PIL image. CARLA delivers BGRA: convert it first
+            (``bgra[..., 2::-1]``); a 4-channel array is refused rather than guessed.
+        image_size: ``(H, W)`` of the result.
+        crop: optional ``(top, bottom, left, right)`` pixel box in ``image`` coordinates.
+
+    Returns:
+        ``uint8 [H, W, 3]`` RGB (read-only when it comes from PIL).
+    """
+    if isinstance(image, np.ndarray):
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(
+                f"camera frame must be uint8 [H, W, 3] RGB, got {image.dtype} {list(image.shape)} "
+                "(convert CARLA's BGRA with image[..., 2::-1])"
+            )
+        image = Image.fromarray(np.ascontiguousarray(image))
+    box = check_crop(crop, *image.size)
+    return np.asarray(_finish(image, image_size, None if box is None else (box[2], box[0], box[3], box[1])))
+
+
+def _open_jpeg(data: bytes) -> Image.Image:
+    """Parse a JPEG header after checking its start/end markers (catches truncation even if
+    ``ImageFile.LOAD_TRUNCATED_IMAGES`` was switched on elsewhere)."""
+    if not data.startswith(_JPEG_SOI):
+        raise CorruptJpegError("not a JPEG (no start-of-image marker)")
+    if _JPEG_EOI not in data[-64:]:
+        raise CorruptJpegError("truncated JPEG (no end-of-image marker)")
+    try:
+        image = Image.open(io.BytesIO(data))
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise CorruptJpegError(f"cannot read JPEG header: {exc}") from exc
+    if image.format != "JPEG":
+        raise CorruptJpegError(f"not a JPEG ({image.format})")
+    return image
+
+
+def _decode(image: Image.Image) -> None:
+    try:
+        image.load()
+    except (OSError, ValueError, SyntaxError) as exc:  # PIL: "image file is truncated", "broken data stream"
+        raise CorruptJpegError(f"cannot decode JPEG: {exc}") from exc
+
+
+def _read(path: str | os.PathLike[str]) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
+
+
+def check_jpeg(path: str | os.PathLike[str]) -> tuple[int, int]:
+    """Decode a whole JPEG at 1/8 scale (cheap, but every entropy-coded byte is read) and return its
+    ``(width, height)``.
+
+    Raises:
+        CorruptJpegError: not a complete, decodable JPEG (the message names the path).
+    """
+    try:
+        image = _open_jpeg(_read(path))
+        size = image.size
+        image.draft("RGB", (1, 1))  # draft never goes below the requested size: this picks libjpeg's 1/8
+        _decode(image)
+    except CorruptJpegError as exc:
+        raise CorruptJpegError(f"{os.fspath(path)}: {exc}") from exc
+    return size
+
+
+def open_camera_jpeg(
+    path: str | os.PathLike[str], image_size: Sequence[int], crop: Sequence[int] | None = None
+) -> Image.Image:
+    """Read one camera JPEG, decoded at reduced scale when possible, cropped and resized (a PIL RGB image).
+
+    Raises:
+        CorruptJpegError: the file is not a complete, decodable JPEG (the message names the path).
+    """
+    try:
+        image = _open_jpeg(_read(path))
+        width, height = image.size
+        box = check_crop(crop, width, height)
+        crop_w, crop_h = (width, height) if box is None else (box[3] - box[2], box[1] - box[0])
+        # the smallest full-frame size whose crop still covers image_size; draft keeps at least this size
+        image.draft(
+            "RGB",
+            (math.ceil(width * int(image_size[1]) / crop_w), math.ceil(height * int(image_size[0]) / crop_h)),
+        )
+        _decode(image)
+    except CorruptJpegError as exc:
+        raise CorruptJpegError(f"{os.fspath(path)}: {exc}") from exc
+    pil_box = None
+    if box is not None:
+        sx, sy = image.size[0] / width, image.size[1] / height
+        top, bottom, left, right = box
+        pil_box = (round(left * sx), round(top * sy), round(right * sx), round(bottom * sy))
+    return _finish(image, image_size, pil_box)
+
+
+def load_camera_jpeg(
+    path: str | os.PathLike[str], image_size: Sequence[int], crop: Sequence[int] | None = None
+) -> np.ndarray:
+    """:func:`open_camera_jpeg` as :func:`prepare_camera`'s ``uint8 [H, W, 3]`` array."""
+    return np.asarray(open_camera_jpeg(path, image_size, crop))
+
+
+def chw_array(image: np.ndarray | Image.Image) -> np.ndarray:
+    """``uint8 [3, H, W]`` (contiguous) of an RGB image.
+
+    A PIL image is split into its bands by PIL, which costs about as much as ``np.asarray`` -- numpy's
+    interleaved-to-planar transpose of a 256x900 frame costs twice that, a visible share of the loader's time.
+    """
+    if isinstance(image, Image.Image):
+        if image.mode != "RGB":
+            image = image.convert("RGB")
+        width, height = image.size
+        out = np.empty((3, height, width), dtype=np.uint8)
+        for channel, band in enumerate(image.split()):
+            out[channel] = np.frombuffer(band.tobytes(), dtype=np.uint8).reshape(height, width)
+        return out
+    return np.ascontiguousarray(np.asarray(image).transpose(2, 0, 1))
+
+
+def to_chw_tensor(image: np.ndarray | Image.Image) -> torch.Tensor:
+    """``uint8 [H, W, 3]`` array (or PIL RGB image) -> ``uint8 [3, H, W]`` tensor, the batch contract's ``image``."""
+    return torch.from_numpy(chw_array(image))

@@ -1,0 +1,254 @@
+"""``Bench2DriveDataset``: samples of the stored index as the batch contract of :mod:`moedrive.types`.
+
+Everything numeric comes from the index arrays (no annotation is read at training time); the only per-sample I/O
+is the camera frame, read from the frame cache when one was built, else decoded from its JPEG at reduced scale.
+"""
+
+from __future__ import annotations
+
+import difflib
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from moedrive.data.bench2drive.cache import FrameCache
+from moedrive.data.bench2drive.camera import open_camera_jpeg, to_chw_tensor
+from moedrive.data.bench2drive.clips import CAMERA_DIR, resolve_val_clips, split_of
+from moedrive.data.bench2drive.errors import ConfigError, EmptySplitError
+from moedrive.data.bench2drive.index import ensure_index
+from moedrive.data.bench2drive.samples import NAN_HEADING_MODES
+from moedrive.data.bench2drive.scan import ScanOptions
+from moedrive.scenarios import SCENARIO_TABLES, SUBSETS, single_label
+from moedrive.types import (
+    COMMAND,
+    IMAGE,
+    NUM_COMMANDS,
+    SCENARIO,
+    SCENARIO_MULTI,
+    SPEED,
+    TARGET_POINT,
+    TEACHER_FEATURE,
+    TEACHER_VALUE,
+    WAYPOINTS,
+)
+
+log = logging.getLogger(__name__)
+
+SPLITS = ("train", "val", "test")
+"""``test`` is the validation clips again: the paper's open-loop evaluation."""
+
+
+@dataclass
+class Bench2DriveConfig:
+    """Options of :func:`build_bench2drive_dataset` (the ``data.dataset`` node minus ``name``)."""
+
+    root: str | None = None
+    """Folder of clip folders (required)."""
+    index_dir: str | None = None
+    """Where the index (and frame cache, summary) lives; default ``root``."""
+    camera: str = "rgb_front"
+    image_size: Sequence[int] = (256, 900)
+    """``(H, W)`` of ``image`` (TCP/GEMINUS: 256x900)."""
+    crop: Sequence[int] | None = None
+    """Optional ``(top, bottom, left, right)`` pixel box applied before the resize (see ``camera.py``)."""
+    teacher: bool = True
+    """Emit ``teacher_feature``/``teacher_value``; clips without ``expert_assessment`` are then skipped."""
+    scenario_table: str = "bench2drive"
+    """``bench2drive`` or ``embedded`` (moedrive's simulator clips)."""
+    label_rule: str = "last"
+    """Single router label of an overlapping clip (see :func:`moedrive.scenarios.single_label`)."""
+    nan_heading: str = "skip"
+    """``skip``: a NaN heading at a sample frame skips the clip; ``zero``: treat it as 0 (GEMINUS)."""
+    cache: bool = True
+    """Use the resized-frame cache when ``moedrive data index --cache`` built one for this size and crop."""
+    max_samples: int | None = None
+    """Keep at most this many samples, evenly spread over the split (quick runs)."""
+    val_clips: str | Sequence[str] | None = None
+    """Validation clips: a list file, a list of names, or ``None`` for the 50 official clips."""
+    index_workers: int | None = None
+    """Scan processes if the index must be built here (default: up to 8)."""
+
+    @classmethod
+    def from_dict(cls, cfg: Mapping[str, Any]) -> Bench2DriveConfig:
+        known = [f.name for f in fields(cls)]
+        unknown = [k for k in cfg if k not in known]
+        if unknown:
+            hints = [
+                f"{k!r} (did you mean {m[0]!r}?)"
+                if (m := difflib.get_close_matches(k, known, 1))
+                else repr(k)
+                for k in unknown
+            ]
+            raise ConfigError(
+                f"unknown bench2drive dataset option(s) {', '.join(hints)}; known: {', '.join(known)}"
+            )
+        config = cls(
+            **{
+                k: (list(v) if isinstance(v, Sequence) and not isinstance(v, str) else v)
+                for k, v in cfg.items()
+            }
+        )
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        if not self.root:
+            raise ConfigError("bench2drive dataset needs 'root': the folder of Bench2Drive clip folders")
+        if not Path(self.root).expanduser().is_dir():
+            raise ConfigError(f"bench2drive root {self.root!r} does not exist or is not a folder")
+        size = list(self.image_size)
+        if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
+            raise ConfigError(f"image_size must be [H, W] positive integers, got {self.image_size!r}")
+        if self.crop is not None and (len(self.crop) != 4 or not all(isinstance(v, int) for v in self.crop)):
+            raise ConfigError(f"crop must be [top, bottom, left, right] integers or null, got {self.crop!r}")
+        if self.scenario_table not in SCENARIO_TABLES:
+            raise ConfigError(
+                f"scenario_table {self.scenario_table!r} unknown; known: {sorted(SCENARIO_TABLES)}"
+            )
+        if self.label_rule not in ("first", "last"):
+            raise ConfigError(f"label_rule must be 'first' or 'last', got {self.label_rule!r}")
+        if self.nan_heading not in NAN_HEADING_MODES:
+            raise ConfigError(f"nan_heading must be one of {NAN_HEADING_MODES}, got {self.nan_heading!r}")
+        if self.max_samples is not None and (not isinstance(self.max_samples, int) or self.max_samples < 1):
+            raise ConfigError(f"max_samples must be a positive integer or null, got {self.max_samples!r}")
+
+    @property
+    def scan_options(self) -> ScanOptions:
+        return ScanOptions(self.camera, bool(self.teacher), self.scenario_table, self.nan_heading)
+
+
+class Bench2DriveDataset(Dataset):
+    """One split of an indexed Bench2Drive tree; ``dataset[k]`` is a sample dict per :mod:`moedrive.types`.
+
+    Args:
+        config: the options (see :class:`Bench2DriveConfig`).
+        split: ``train`` (every clip not in the validation list), ``val`` or ``test`` (the validation clips).
+    """
+
+    def __init__(self, config: Bench2DriveConfig, split: str) -> None:
+        if split not in SPLITS:
+            raise ConfigError(f"unknown split {split!r}; use one of {SPLITS}")
+        config.validate()
+        self.config, self.split = config, split
+        self.root = Path(config.root).expanduser().resolve()
+        self.image_size = (int(config.image_size[0]), int(config.image_size[1]))
+        self.crop = None if config.crop is None else tuple(int(v) for v in config.crop)
+        index = ensure_index(
+            self.root,
+            config.index_dir,
+            config.scan_options,
+            workers=config.index_workers,
+            val_clips=config.val_clips,
+        )
+        val_names, val_source = resolve_val_clips(config.val_clips)
+        wanted = "train" if split == "train" else "val"
+        in_split = np.array([split_of(c.name, val_names) == wanted for c in index.clips], dtype=bool)
+        clip_of = index.arrays["clip"]
+        rows = np.flatnonzero(in_split[clip_of]) if len(index.clips) else np.zeros(0, np.int64)
+        if rows.size == 0:
+            raise EmptySplitError(
+                f"split {split!r} of {self.root} has no samples ({int(in_split.sum())} of {len(index.clips)} indexed "
+                f"clips are in it; validation list: {val_source}); see {index.index_dir / 'index_summary.json'}"
+            )
+        if config.max_samples is not None and config.max_samples < rows.size:
+            rows = rows[(np.arange(config.max_samples) * rows.size) // config.max_samples]
+        if wanted == "val":
+            found = len(val_names & {c.name for c in index.clips})
+            log.info(
+                "%s split: %d of %d listed validation clips indexed (%s)",
+                split,
+                found,
+                len(val_names),
+                val_source,
+            )
+
+        arrays = index.arrays
+        self._rows = rows
+        self._clip = clip_of[rows]
+        self._frame = arrays["frame"][rows]
+        starts = np.array([c.start for c in index.clips], dtype=np.int64)
+        self._cache_row = rows - starts[self._clip]
+        self._speed = arrays["speed"][rows].astype(np.float32)
+        self._target = arrays["target_point"][rows].astype(np.float32)
+        self._command = np.eye(NUM_COMMANDS, dtype=np.float32)[arrays["command"][rows]]
+        self._waypoints = arrays["waypoints"][rows].astype(np.float32)
+        multi = np.zeros((len(index.clips), len(SUBSETS)), dtype=bool)
+        for k, clip in enumerate(index.clips):
+            multi[k, list(clip.subsets)] = True
+        single = np.array([single_label(c.subsets, config.label_rule) for c in index.clips], dtype=np.int64)
+        self.scenario_labels = single[self._clip]
+        """Single-label router target of every sample (e.g. for a class-balanced sampler)."""
+        self._scenario_multi = multi[self._clip]
+        self.teacher = bool(config.teacher)
+        if self.teacher:
+            self._teacher_value = arrays["teacher_value"][rows].astype(np.float32)
+        self._teacher_path = str(index.directory / "teacher_feature.npy")
+        self._teacher_feature: np.ndarray | None = None
+        self.clip_names = [c.name for c in index.clips]
+        self._image_dirs = [os.path.join(self.root, c.name, CAMERA_DIR, config.camera) for c in index.clips]
+        self._cache = FrameCache.open(index, self.image_size, self.crop) if config.cache else None
+        log.info(
+            "bench2drive %s: %d samples from %d clips (%s)",
+            split,
+            rows.size,
+            int(np.unique(self._clip).size),
+            "frame cache" if self._cache is not None else "JPEG decode",
+        )
+
+    def __len__(self) -> int:
+        return int(self._rows.size)
+
+    def image_path(self, k: int) -> str:
+        """The camera JPEG of sample ``k``."""
+        return os.path.join(self._image_dirs[self._clip[k]], f"{int(self._frame[k]):05d}.jpg")
+
+    def load_image(self, k: int) -> torch.Tensor:
+        """``uint8 [3, H, W]`` model input of sample ``k`` (frame cache, else its JPEG)."""
+        if self._cache is not None:
+            return torch.from_numpy(np.array(self._cache.frame(int(self._clip[k]), int(self._cache_row[k]))))
+        return to_chw_tensor(open_camera_jpeg(self.image_path(k), self.image_size, self.crop))
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        return self.__getitems__([k])[0]
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
+        """Several samples at once (``DataLoader`` calls this for a batch): the numeric fields are gathered with
+        one array lookup each instead of one small tensor per field and sample."""
+        ks = np.asarray(indices, dtype=np.int64).reshape(-1)
+        n = self._rows.size
+        if ks.size and (ks.min() < -n or ks.max() >= n):
+            raise IndexError(f"sample index out of range for {n} samples: {list(indices)[:8]}")
+        ks = np.where(ks < 0, ks + n, ks)
+        columns = {
+            IMAGE: [self.load_image(int(k)) for k in ks],
+            SPEED: torch.from_numpy(self._speed[ks]).unbind(0),
+            TARGET_POINT: torch.from_numpy(self._target[ks]).unbind(0),
+            COMMAND: torch.from_numpy(self._command[ks]).unbind(0),
+            WAYPOINTS: torch.from_numpy(self._waypoints[ks]).unbind(0),
+            SCENARIO: torch.from_numpy(self.scenario_labels[ks]).unbind(0),
+            SCENARIO_MULTI: torch.from_numpy(self._scenario_multi[ks]).unbind(0),
+        }
+        if self.teacher:
+            if self._teacher_feature is None:
+                self._teacher_feature = np.load(self._teacher_path, mmap_mode="r", allow_pickle=False)
+            columns[TEACHER_FEATURE] = torch.from_numpy(self._teacher_feature[self._rows[ks]]).unbind(0)
+            columns[TEACHER_VALUE] = torch.from_numpy(self._teacher_value[ks]).unbind(0)
+        return [{key: values[i] for key, values in columns.items()} for i in range(ks.size)]
+
+    def __getstate__(self) -> dict[str, Any]:  # a spawned loader worker reopens the memory map itself
+        return {**self.__dict__, "_teacher_feature": None}
+
+
+def build_bench2drive_dataset(cfg: Mapping[str, Any], split: str) -> Bench2DriveDataset:
+    """The dataset of one split from a plain config dict (keys: :class:`Bench2DriveConfig`'s fields).
+
+    Builds the index first (with a log line) when it is missing, stale or was built with other options.
+    """
+    return Bench2DriveDataset(Bench2DriveConfig.from_dict(cfg), split)

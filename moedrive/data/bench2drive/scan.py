@@ -1,0 +1,250 @@
+"""Scanning one clip folder: every check that decides whether its samples can be trusted, done once.
+
+:func:`scan_clip` reads what the samples use and nothing else -- the annotations of frames ``0 .. last sample + 20``
+(the rest of a clip never reaches a sample), the teacher npz of each sample frame, and each sample frame's camera
+JPEG, which it decodes completely at 1/8 scale (or, when a frame cache is being written, at the model size).
+Any problem raises the :class:`~moedrive.data.bench2drive.errors.ClipError` that names it.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import re
+import zipfile
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from moedrive.data.bench2drive.camera import Crop, check_jpeg, chw_array, open_camera_jpeg
+from moedrive.data.bench2drive.clips import (
+    ANNO_DIR,
+    CAMERA_DIR,
+    TEACHER_DIR,
+    anno_file,
+    clip_subsets,
+    image_file,
+    teacher_file,
+)
+from moedrive.data.bench2drive.errors import (
+    BadValueError,
+    ClipError,
+    CorruptAnnotationError,
+    CorruptImageError,
+    CorruptJpegError,
+    CorruptTeacherError,
+    MissingFrameError,
+    MissingImageError,
+    MissingKeyError,
+    MissingTeacherError,
+    TooFewFramesError,
+)
+from moedrive.data.bench2drive.samples import (
+    EGO_KEYS,
+    FUTURE_FRAMES,
+    FUTURE_KEYS,
+    MIN_LENGTH,
+    ClipTrack,
+    SampleArrays,
+    build_samples,
+    clip_length,
+    empty_samples,
+    sample_frames,
+)
+from moedrive.types import TEACHER_FEATURE_DIM
+
+_ANNO_NAME = re.compile(r"^(\d{5})\.json\.gz$")
+TEACHER_ARRAY_SIZE = TEACHER_FEATURE_DIM + 2  # feature, value, action index
+
+
+@dataclass(frozen=True)
+class ScanOptions:
+    """What a scan checks; part of the index's identity (an index built with other options is rebuilt)."""
+
+    camera: str = "rgb_front"
+    teacher: bool = True
+    scenario_table: str = "bench2drive"
+    nan_heading: str = "skip"
+
+
+@dataclass(frozen=True)
+class CacheSpec:
+    """Where and at which size a scan also writes the resized sample frames of each clip (``<clip>.npy``)."""
+
+    directory: str
+    image_size: tuple[int, int]
+    crop: Crop | None = None
+
+
+@dataclass
+class ClipScan:
+    """Everything the index keeps about one good clip."""
+
+    name: str
+    scenario_type: str
+    subsets: tuple[int, ...]
+    n_annotations: int
+    samples: SampleArrays
+    teacher_feature: np.ndarray | None  # f32 [n, 1536]
+    teacher_value: np.ndarray | None  # f32 [n, 1]
+
+
+def count_annotations(clip: str, clip_dir: Path) -> int:
+    """Number of annotation files, which must be numbered ``00000 .. N-1`` without gaps."""
+    try:
+        names = os.listdir(clip_dir / ANNO_DIR)
+    except FileNotFoundError:
+        raise MissingFrameError(clip, "clip has no anno/ folder", path=ANNO_DIR) from None
+    frames = sorted(int(m.group(1)) for n in names if (m := _ANNO_NAME.match(n)))
+    for expected, frame in enumerate(frames):
+        if frame != expected:
+            raise MissingFrameError(clip, "gap in the annotation numbering", path=anno_file(expected))
+    return len(frames)
+
+
+def read_annotation(clip: str, clip_dir: Path, frame: int) -> dict:
+    """One frame's annotation as a dict (truncated gzip, bad JSON or a non-object are named errors)."""
+    rel = anno_file(frame)
+    try:
+        with gzip.open(clip_dir / rel, "rb") as f:
+            anno = json.loads(f.read())
+    except PermissionError:
+        raise
+    except (OSError, EOFError, zlib.error) as exc:
+        raise CorruptAnnotationError(clip, f"corrupt or truncated gzip: {exc}", path=rel) from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise CorruptAnnotationError(clip, f"not valid JSON: {exc}", path=rel) from None
+    if not isinstance(anno, dict):
+        raise CorruptAnnotationError(
+            clip, f"annotation is a JSON {type(anno).__name__}, not an object", path=rel
+        )
+    return anno
+
+
+def _number(clip: str, anno: dict, frame: int, key: str) -> object:
+    try:
+        value = anno[key]
+    except KeyError:
+        raise MissingKeyError(
+            clip, "annotation lacks a key the samples need", path=anno_file(frame), key=key
+        ) from None
+    if key != "next_command" and (isinstance(value, bool) or not isinstance(value, (int, float))):
+        raise BadValueError(clip, "value is not a number", path=anno_file(frame), key=key, value=value)
+    return value
+
+
+def read_track(clip: str, clip_dir: Path, n_samples: int) -> ClipTrack:
+    """The annotation values of ``n_samples`` sample frames and their future waypoint frames."""
+    columns: dict[str, list[object]] = {key: [] for key in EGO_KEYS}
+    for frame in range(n_samples + FUTURE_FRAMES):
+        anno = read_annotation(clip, clip_dir, frame)
+        for key in EGO_KEYS if frame < n_samples else FUTURE_KEYS:
+            columns[key].append(_number(clip, anno, frame, key))
+    as_float = {k: np.asarray(v, dtype=np.float64) for k, v in columns.items() if k != "next_command"}
+    return ClipTrack(command=columns["next_command"], **as_float)
+
+
+def read_teacher(clip: str, clip_dir: Path, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Teacher feature ``[n, 1536]`` and value ``[n, 1]`` of each sample frame (npz ``i`` for frame ``i``)."""
+    if len(frames) and not (clip_dir / TEACHER_DIR).is_dir():
+        raise MissingTeacherError(
+            clip,
+            "clip has no expert_assessment/ folder (set teacher: false to train without distillation)",
+            path=TEACHER_DIR,
+        )
+    feature = np.empty((len(frames), TEACHER_FEATURE_DIM), dtype=np.float32)
+    value = np.empty((len(frames), 1), dtype=np.float32)
+    for row, frame in enumerate(frames):
+        rel = teacher_file(int(frame))
+        try:
+            with np.load(clip_dir / rel, allow_pickle=False) as npz:
+                array = npz["arr_0"]
+        except FileNotFoundError:
+            raise MissingTeacherError(clip, "sample frame has no teacher output", path=rel) from None
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            raise CorruptTeacherError(clip, f"cannot read arr_0: {exc}", path=rel) from None
+        if array.shape != (TEACHER_ARRAY_SIZE,) or array.dtype.kind not in "fiu":
+            raise CorruptTeacherError(
+                clip,
+                f"arr_0 must be {TEACHER_ARRAY_SIZE} numbers (feature, value, action)",
+                path=rel,
+                key="arr_0",
+                value=f"{array.dtype}{list(array.shape)}",
+            )
+        if not np.all(np.isfinite(array[: TEACHER_FEATURE_DIM + 1])):
+            raise CorruptTeacherError(clip, "teacher feature/value is not finite", path=rel, key="arr_0")
+        feature[row] = array[:TEACHER_FEATURE_DIM]
+        value[row, 0] = array[TEACHER_FEATURE_DIM]
+    return feature, value
+
+
+def check_images(clip: str, clip_dir: Path, camera: str, frames: np.ndarray, cache: CacheSpec | None) -> None:
+    """Decode every sample frame's JPEG; with ``cache``, write them resized to ``<cache>/<clip>.npy``."""
+    try:
+        present = set(os.listdir(clip_dir / CAMERA_DIR / camera)) if len(frames) else set()
+    except FileNotFoundError:
+        raise MissingImageError(
+            clip, f"clip has no camera/{camera}/ folder", path=f"{CAMERA_DIR}/{camera}"
+        ) from None
+    out = None
+    if cache is not None:
+        out = np.empty((len(frames), 3, *cache.image_size), dtype=np.uint8)
+    for row, frame in enumerate(frames):
+        rel = image_file(camera, int(frame))
+        if rel.rsplit("/", 1)[1] not in present:
+            raise MissingImageError(clip, "sample frame has no camera image", path=rel)
+        try:
+            if out is None:
+                check_jpeg(clip_dir / rel)
+            else:
+                out[row] = chw_array(open_camera_jpeg(clip_dir / rel, cache.image_size, cache.crop))
+        except CorruptJpegError as exc:
+            raise CorruptImageError(clip, str(exc).split(": ", 1)[-1], path=rel) from None
+        except ValueError as exc:  # a crop that does not fit this camera's frames
+            raise CorruptImageError(clip, str(exc), path=rel) from None
+    if out is not None:
+        target = Path(cache.directory) / f"{clip}.npy"
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.save(f, out, allow_pickle=False)
+        os.replace(tmp, target)
+
+
+def scan_clip(clip_dir: Path, options: ScanOptions, cache: CacheSpec | None = None) -> ClipScan:
+    """Check one clip and compute its samples.
+
+    Raises:
+        ClipError: the subclass naming the first problem found.
+    """
+    clip = clip_dir.name
+    scenario_type, subsets = clip_subsets(clip, options.scenario_table)
+    n_annotations = count_annotations(clip, clip_dir)
+    length = clip_length(n_annotations)
+    if length < MIN_LENGTH:
+        raise TooFewFramesError(
+            clip,
+            f"{n_annotations} annotations give length {length} < {MIN_LENGTH}",
+            path=ANNO_DIR,
+            value=n_annotations,
+        )
+    n_samples = len(sample_frames(length))
+    if n_samples:
+        samples = build_samples(clip, read_track(clip, clip_dir, n_samples), options.nan_heading)
+    else:  # 21 <= length < 26: kept, as GEMINUS keeps it, but it gives no sample and nothing of it is read
+        samples = empty_samples()
+    feature = value = None
+    if options.teacher:
+        feature, value = read_teacher(clip, clip_dir, samples.frames)
+    check_images(clip, clip_dir, options.camera, samples.frames, cache)
+    return ClipScan(clip, scenario_type, subsets, n_annotations, samples, feature, value)
+
+
+def scan_clip_or_error(clip_dir: str, options: ScanOptions, cache: CacheSpec | None) -> ClipScan | ClipError:
+    """:func:`scan_clip` for a worker pool: a clip problem comes back as a value, anything else raises."""
+    try:
+        return scan_clip(Path(clip_dir), options, cache)
+    except ClipError as exc:
+        return exc

@@ -1,0 +1,112 @@
+"""Each kind of bad clip is skipped, named and counted by ``moedrive data index``, and fails it with ``--strict``."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from moedrive.cli.data import main
+from moedrive.data.bench2drive.generator import break_clip
+
+GOOD = "Accident_Town01_Route1_Weather1"
+BAD = "HighwayExit_Town06_Route7_Weather3"
+
+# (defect, frame, key, reason, what the --strict message must name)
+DEFECTS = [
+    ("truncated_jpeg", 2, "theta", "corrupt_image", "camera/rgb_front/00002.jpg"),
+    ("corrupt_jpeg", 3, "theta", "corrupt_image", "camera/rgb_front/00003.jpg"),
+    ("missing_image", 1, "theta", "missing_image", "camera/rgb_front/00001.jpg"),
+    ("truncated_gzip", 3, "theta", "corrupt_annotation", "anno/00003.json.gz"),
+    ("bad_json", 22, "theta", "corrupt_annotation", "anno/00022.json.gz"),
+    ("missing_key", 2, "speed", "missing_key", "key 'speed'"),
+    ("missing_key", 23, "x", "missing_key", "anno/00023.json.gz, key 'x'"),
+    ("bad_value", 1, "y_target", "bad_value", "key 'y_target', value None"),
+    ("nan_heading", 2, "theta", "nan_heading", "anno/00002.json.gz, key 'theta', value nan"),
+    ("bad_command", 0, "theta", "bad_command", "key 'next_command', value 9"),
+    ("missing_frame", 12, "theta", "missing_frame", "anno/00012.json.gz"),
+    ("missing_teacher", 0, "theta", "missing_teacher", "expert_assessment"),
+    ("corrupt_teacher", 3, "theta", "corrupt_teacher", "expert_assessment/00003.npz"),
+]
+
+
+def _index(root, *extra: str) -> int:
+    return main(["index", str(root), "--workers", "0", "--no-progress", *extra])
+
+
+def _summary(root) -> dict:
+    return json.loads((root / "index_summary.json").read_text())
+
+
+@pytest.mark.parametrize(
+    ("defect", "frame", "key", "reason", "named"), DEFECTS, ids=[d[0] + str(d[1]) for d in DEFECTS]
+)
+def test_defect_is_a_counted_skip_and_a_strict_failure(make_clip, capsys, defect, frame, key, reason, named):
+    make_clip(GOOD)
+    break_clip(make_clip(BAD), defect, frame=frame, key=key)  # 30 annotations: samples 0..3, futures to 23
+    assert _index(make_clip.root) == 0
+    out = capsys.readouterr().out
+    summary = _summary(make_clip.root)
+    assert [(s["clip"], s["reason"]) for s in summary["skipped"]] == [(BAD, reason)]
+    assert summary["totals"]["train"]["clips"] == 1 and summary["clips"]["train"]["merging"] == 0
+    assert f"skipped 1 clips: {reason} 1" in out and BAD in out
+
+    assert _index(make_clip.root, "--strict") == 1
+    err = capsys.readouterr().err
+    assert f"clip {BAD}: {reason}" in err and named in err
+
+
+@pytest.mark.parametrize(
+    ("name", "n_frames", "reason", "named"),
+    [
+        (BAD, 21, "too_few_frames", "length 20 < 21"),
+        ("Bogus_Town01_Route1_Weather1", 30, "unknown_type", "value 'Bogus'"),
+        ("T_Junction_Town05_Route1_Weather1", 30, "unknown_type", "not named"),
+        ("not_a_clip", 30, "unknown_type", "not named"),
+    ],
+)
+def test_too_few_frames_and_unknown_types(make_clip, capsys, name, n_frames, reason, named):
+    make_clip(GOOD)
+    make_clip(name, n_frames=n_frames)
+    assert _index(make_clip.root) == 0
+    assert [(s["clip"], s["reason"]) for s in _summary(make_clip.root)["skipped"]] == [(name, reason)]
+    capsys.readouterr()
+    assert _index(make_clip.root, "--strict") == 1
+    err = capsys.readouterr().err
+    assert f"clip {name}: {reason}" in err and named in err
+
+
+def test_a_clip_too_short_for_a_sample_is_counted_but_gives_none(make_clip, capsys):
+    make_clip(GOOD)
+    make_clip(
+        BAD, n_frames=26, image_frames=[], teacher_frames=[]
+    )  # length 25: kept by GEMINUS, no sample frame
+    assert _index(make_clip.root, "--strict") == 0
+    summary = _summary(make_clip.root)
+    assert summary["empty_clips"] == [BAD] and summary["skipped"] == []
+    assert summary["clips"]["train"]["merging"] == 1 and summary["samples"]["train"]["merging"] == 0
+    assert "1 indexed clips give no sample" in capsys.readouterr().out
+
+
+def test_only_what_samples_use_is_checked(make_clip):
+    # 30 annotations: sample frames 0..3 read annotations 0..23; frames 24..29 and later images are never used
+    clip = make_clip(BAD)
+    break_clip(clip, "truncated_gzip", frame=27)
+    break_clip(clip, "truncated_jpeg", frame=10)
+    break_clip(clip, "nan_heading", frame=5)  # a heading that is not a sample frame's is never used
+    assert _index(make_clip.root, "--strict") == 0
+    assert _summary(make_clip.root)["totals"]["train"]["samples"] == 4
+
+
+def test_nan_heading_zero_keeps_the_clip_and_reports_it(make_clip, capsys):
+    break_clip(make_clip(BAD), "nan_heading", frame=1)
+    assert _index(make_clip.root, "--nan-heading", "zero", "--strict") == 0
+    summary = _summary(make_clip.root)
+    assert summary["skipped"] == [] and summary["zeroed_headings"] == [{"clip": BAD, "frames": [1]}]
+    assert "NaN heading treated as 0 at 1 sample frames in 1 clips" in capsys.readouterr().out
+
+
+def test_no_teacher_accepts_clips_without_expert_assessment(make_clip):
+    make_clip(BAD, teacher=False)
+    assert _index(make_clip.root, "--strict", "--no-teacher") == 0
+    assert _index(make_clip.root, "--strict") == 1
