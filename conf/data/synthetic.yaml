@@ -14,10 +14,10 @@ data:
     label_rule: last
     noise: 12.0
     teacher: false
-  batch_size: 64
+  batch_size: 32
   eval_batch_size: 200
   num_workers: 0
   pin_memory: null
 
 optimizer:
-  lr: 1.0e-3
+  lr: 3.0e-3

@@ -47,6 +47,8 @@ class AblationTable(Callback):
         if not runs:
             return
         table = ablation_table(runs)
-        (sweep_dir / "ablation.md").write_text(f"# Ablation ({config.command}, {len(runs)} runs)\n\n{table}\n")
+        (sweep_dir / "ablation.md").write_text(
+            f"# Ablation ({config.command}, {len(runs)} runs)\n\n{table}\n"
+        )
         (sweep_dir / "ablation.json").write_text(json.dumps(runs, indent=2) + "\n")
         print(f"\n{table}\n\n[moedrive] ablation table: {sweep_dir / 'ablation.md'}")

@@ -65,8 +65,10 @@ def register_parts_with_hydra() -> None:
     load_plugins()
     store = ConfigStore.instance()
     for group in PART_GROUPS:
+        yaml_options = {p.stem for p in (config_dir() / group).glob("*.yaml")}
         for name, node in _group_parts(group).items():
-            store.store(group=group, name=name, node=node, provider="moedrive")
+            if name not in yaml_options:  # a YAML of the same name would be "schema-matched" by Hydra
+                store.store(group=group, name=name, node=node, provider="moedrive")
 
 
 def group_options(group: str) -> list[str]:
@@ -128,13 +130,25 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
         save_top_k=1,
         auto_insert_metric_name=False,
         enable_version_counter=False,
-        every_n_train_steps=cfg.checkpoint.get("every_n_train_steps"),
     )
+    callbacks: list[Any] = [checkpoints]
+    every_n_steps = cfg.checkpoint.get("every_n_train_steps")
+    if every_n_steps:  # a resumable last.ckpt mid-epoch (the monitored metric only exists after validation)
+        callbacks.append(
+            ModelCheckpoint(
+                dirpath=run_dir / "checkpoints",
+                filename="last",
+                every_n_train_steps=int(every_n_steps),
+                save_top_k=1,
+                monitor=None,
+                enable_version_counter=False,
+            )
+        )
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     trainer = L.Trainer(
         **{k: v for k, v in trainer_cfg.items() if v is not None},
         default_root_dir=str(run_dir),
-        callbacks=[checkpoints],
+        callbacks=callbacks,
         logger=CSVLogger(str(run_dir), name="logs", version=""),
     )
     if trainer.is_global_zero:
@@ -201,7 +215,18 @@ def _save_predictions(
     }
 
 
-_FLAGS_WITH_VALUE = {"--cfg", "-c", "--package", "-p", "--info", "-i", "--config-path", "-cp", "--config-name", "-cn"}
+_FLAGS_WITH_VALUE = {
+    "--cfg",
+    "-c",
+    "--package",
+    "-p",
+    "--info",
+    "-i",
+    "--config-path",
+    "-cp",
+    "--config-name",
+    "-cn",
+}
 _FLAGS_WITH_VALUE |= {"--config-dir", "-cd", "--experimental-rerun", "--shell-completion", "-sc"}
 
 

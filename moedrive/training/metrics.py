@@ -79,6 +79,7 @@ class RoutingStats(Metric):
             "strict": ratio(self.strict_correct, self.strict_total),
             "any": ratio(self.any_correct, self.any_total),
             "has_accuracy": self.strict_total[0] > 0,
+            "num_samples": self.members[0],  # synced across processes, unlike the local state after compute()
         }
 
 

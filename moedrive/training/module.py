@@ -112,7 +112,7 @@ class MoEDriveModule(L.LightningModule):
             routing_values,
             self.expert_names,
             bool(routing_values["has_accuracy"]),
-            num_samples=int(l2.count.item()),
+            num_samples=int(routing_values["num_samples"].item()),
         )
         tau = getattr(self.policy.router, "tau", None)
         result.update(

@@ -38,12 +38,16 @@ def test_imagenet_style_file_with_other_classifier_still_loads_backbone(tmp_path
     imagenet = timm.create_model("test_resnet", num_classes=1000)
     torch.save(imagenet.state_dict(), tmp_path / "imagenet.pth")
     encoder = TimmImageEncoder(
-        TimmImageEncoderConfig(backbone="test_resnet", num_features=1000, weights_path=str(tmp_path / "imagenet.pth"))
+        TimmImageEncoderConfig(
+            backbone="test_resnet", num_features=1000, weights_path=str(tmp_path / "imagenet.pth")
+        )
     )
     assert torch.equal(encoder.backbone.fc.weight, imagenet.fc.weight)
     # a smaller feature keeps the ImageNet trunk and a fresh classifier of its own size
     smaller = TimmImageEncoder(
-        TimmImageEncoderConfig(backbone="test_resnet", num_features=16, weights_path=str(tmp_path / "imagenet.pth"))
+        TimmImageEncoderConfig(
+            backbone="test_resnet", num_features=16, weights_path=str(tmp_path / "imagenet.pth")
+        )
     )
     assert smaller.backbone.fc.weight.shape == (16, imagenet.fc.in_features)
     assert torch.equal(smaller.backbone.conv1[0].weight, imagenet.conv1[0].weight)

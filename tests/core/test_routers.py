@@ -49,7 +49,9 @@ def test_label_routing_in_training_and_scenario_loss():
     assert decision.assignment.tolist() == [5, 1, 3]  # label i -> expert i + 1 (after global)
     loss = router.losses(decision, labels)["scenario"]
     assert loss.item() == pytest.approx(math.log(5), rel=1e-6)  # uniform logits
-    router_by_argmax = ROUTERS.build({"name": "scenario_aware", "train_routing": "router"}, input_dim=5).train()
+    router_by_argmax = ROUTERS.build(
+        {"name": "scenario_aware", "train_routing": "router"}, input_dim=5
+    ).train()
     assert router_by_argmax(feature, labels).assignment.shape == (3,)
     with pytest.raises(ValueError, match="needs 'scenario'"):
         _dual(0.5).train()(feature)

@@ -1,0 +1,170 @@
+"""The user-facing command lines of the core issue, run as a user runs them (subprocesses)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from moedrive.testing import QUIET, read_metrics, run_moedrive
+
+TINY = ["data.dataset.num_samples={train:64,val:32,test:32}", "trainer.max_epochs=1", *QUIET]
+METRIC_KEYS = {"l2", "l2_avg", "router_accuracy", "expert_utilization"}
+
+
+def test_bad_router_name_fails_with_a_hint(tmp_path):
+    result = run_moedrive(
+        "fit", "experiment=geminus", "data=synthetic", "model/router=dual_awar", check=False
+    )
+    assert result.returncode != 0
+    assert "dual_aware" in result.stderr and "Did you mean 'dual_aware'?" in result.stderr
+
+
+def test_plugins_list_shows_builtins_and_the_example_plugin():
+    out = run_moedrive("plugins", "list").stdout
+    for name in ("timm", "tcp_measurement", "single", "topk", "scenario_aware", "dual_aware", "gru", "lora"):
+        assert f" {name} " in out
+    plugin_line = next(line for line in out.splitlines() if "random_routing" in line)
+    assert "plugin moedrive-example-plugin" in plugin_line and plugin_line.startswith("model/router")
+
+
+def test_ablation_multirun_writes_four_runs_with_metrics(tmp_path):
+    sweep = tmp_path / "sweep"
+    result = run_moedrive(
+        "fit", "-m", "experiment=single_expert,vanilla_moe,scenario_moe,geminus", "data=synthetic",
+        f"hydra.sweep.dir={sweep}", *TINY,
+    )  # fmt: skip
+    expected_experts = {
+        "single_expert": ["global"],
+        "vanilla_moe": [f"expert_{i}" for i in range(5)],
+        "scenario_moe": ["merging", "overtaking", "emergency_brake", "give_way", "traffic_sign"],
+        "geminus": ["global", "merging", "overtaking", "emergency_brake", "give_way", "traffic_sign"],
+    }
+    for experiment, experts in expected_experts.items():
+        run_dir = sweep / experiment
+        metrics = read_metrics(run_dir)
+        assert METRIC_KEYS <= set(metrics)
+        assert list(metrics["l2"]) == ["0.5", "1.0", "1.5", "2.0"]
+        assert metrics["l2_avg"] == pytest.approx(sum(metrics["l2"].values()) / 4)
+        assert list(metrics["expert_utilization"]) == experts
+        assert sum(metrics["expert_utilization"].values()) == pytest.approx(1.0)
+        has_router = experiment in ("scenario_moe", "geminus")
+        assert (metrics["router_accuracy"] is not None) == has_router
+        assert (run_dir / "config.yaml").is_file() and (run_dir / "checkpoints" / "last.ckpt").is_file()
+        assert (run_dir / "checkpoints" / "best.ckpt").is_file()
+    assert "| geminus |" in result.stdout and (sweep / "ablation.md").is_file()
+
+
+def test_checkpoints_load_weights_only_with_plain_hyperparameters(tmp_path):
+    run_moedrive("fit", "experiment=geminus_lora", "data=synthetic", f"hydra.run.dir={tmp_path}", *TINY)
+    checkpoint = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
+    assert checkpoint["hyper_parameters"]["model"]["experts"]["name"] == "lora"
+    assert type(checkpoint["hyper_parameters"]["model"]) is dict
+
+
+def test_example_plugin_router_trains_in_a_real_fit(tmp_path):
+    run_moedrive("fit", "experiment=vanilla_moe", "model/router=random_routing", "data=synthetic",
+                 f"hydra.run.dir={tmp_path}", *TINY)  # fmt: skip
+    utilization = read_metrics(tmp_path)["expert_utilization"]
+    assert list(utilization) == [f"random_{i}" for i in range(5)]
+    assert sum(utilization.values()) == pytest.approx(1.0) and min(utilization.values()) > 0
+
+
+def test_ddp_cpu_with_two_processes_finishes_an_epoch(tmp_path):
+    result = run_moedrive(
+        "fit", "experiment=geminus", "data=synthetic", "trainer=ddp_cpu", "trainer.devices=2",
+        f"hydra.run.dir={tmp_path}", *TINY,
+    )  # fmt: skip
+    metrics = read_metrics(tmp_path)
+    assert metrics["epoch"] == 0 and metrics["num_samples"] == 32  # validation gathered over both ranks
+    assert "GLOBAL_RANK: 1" in result.stdout + result.stderr or "Initializing distributed" in result.stderr
+    logged = (tmp_path / "logs" / "metrics.csv").read_text()
+    assert "train/loss" in logged
+
+
+def test_fit_killed_mid_epoch_resumes_to_the_same_step_count(tmp_path):
+    args = [
+        "fit", "experiment=single_expert", "data=synthetic", "data.dataset.num_samples={train:320,val:32,test:32}",
+        "data.batch_size=16", "trainer.max_epochs=2", "checkpoint.every_n_train_steps=5", *QUIET,
+    ]  # fmt: skip
+    reference = tmp_path / "reference"
+    run_moedrive(*args, f"hydra.run.dir={reference}")
+    steps = read_metrics(reference)["global_step"]
+    assert steps == 2 * 320 // 16
+
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "moedrive.cli.main", *args, f"hydra.run.dir={killed}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = killed / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 300
+    while not last.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert last.exists() and not (killed / "metrics.json").exists()
+    saved_step = torch.load(last, weights_only=True, map_location="cpu")["global_step"]
+    assert 0 < saved_step < 320 // 16  # killed within the first epoch
+
+    resumed = run_moedrive(*args, f"hydra.run.dir={killed}")
+    assert "resuming from" in resumed.stdout + resumed.stderr
+    assert read_metrics(killed)["global_step"] == steps
+
+
+def test_config_tree_ships_in_the_wheel(tmp_path):
+    import zipfile
+
+    repo = Path(__file__).resolve().parents[2]
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(repo),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    wheel = next(tmp_path.glob("moedrive-*.whl"))
+    with zipfile.ZipFile(wheel) as archive:
+        names = set(archive.namelist())
+        archive.extractall(tmp_path / "site")
+    for config in (
+        "config.yaml",
+        "experiment/geminus.yaml",
+        "model/router/dual_aware.yaml",
+        "trainer/ddp_cpu.yaml",
+    ):
+        assert f"moedrive/conf/{config}" in names
+    assert "moedrive/data/bench2drive_val_clips.txt" in names
+    # Compose the config from the unpacked wheel alone, away from the checkout.
+    probe = (
+        "import moedrive, hydra; from moedrive.cli.hydra_app import config_dir, register_parts_with_hydra;"
+        "register_parts_with_hydra();"
+        "hydra.initialize_config_module('moedrive.conf', version_base='1.3');"
+        "cfg = hydra.compose('config', overrides=['experiment=scenario_moe']);"
+        "print(moedrive.__file__, config_dir(), cfg.model.router.name)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe],
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    assert out[0].startswith(str(tmp_path / "site")) and out[1].startswith(str(tmp_path / "site"))
+    assert out[2] == "scenario_aware"
+    json.dumps(out)
