@@ -11,8 +11,6 @@ from typing import Any
 
 import torch
 
-
-
 TINY_IMAGE = {"name": "timm", "backbone": "test_resnet", "num_features": 64}
 MEASUREMENT = {"name": "tcp_measurement"}
 
@@ -51,13 +49,19 @@ SMALL_DATA = "data.dataset.num_samples={train:256,val:64,test:64}"
 QUIET = ["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=1"]
 
 
-def run_moedrive(*args: str, cwd: Path | str | None = None, timeout: float = 600, check: bool = True, **popen: Any):
+def run_moedrive(
+    *args: str, cwd: Path | str | None = None, timeout: float = 600, check: bool = True, **popen: Any
+):
     """Run the installed ``moedrive`` command in a subprocess (as a user would)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "HYDRA_FULL_ERROR": "1"}
     cmd = [sys.executable, "-m", "moedrive.cli.main", *args]
-    result = subprocess.run(cmd, cwd=cwd or os.getcwd(), env=env, capture_output=True, text=True, timeout=timeout, **popen)
+    result = subprocess.run(
+        cmd, cwd=cwd or os.getcwd(), env=env, capture_output=True, text=True, timeout=timeout, **popen
+    )
     if check and result.returncode != 0:
-        raise AssertionError(f"moedrive {' '.join(args)} failed ({result.returncode}):\n{result.stdout}\n{result.stderr}")
+        raise AssertionError(
+            f"moedrive {' '.join(args)} failed ({result.returncode}):\n{result.stdout}\n{result.stderr}"
+        )
     return result
 
 

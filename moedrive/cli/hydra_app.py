@@ -236,12 +236,12 @@ def split_hydra_flags(args: list[str]) -> tuple[list[str], list[str]]:
     i = 0
     while i < len(args):
         arg = args[i]
-        if arg.startswith("-") and "=" not in arg.split("=", 1)[0][:1]:
+        if arg.startswith("-"):
             flags.append(arg)
-            if arg in _FLAGS_WITH_VALUE and i + 1 < len(args) and not args[i + 1].startswith("-"):
-                if arg not in ("--info", "-i") or "=" not in args[i + 1]:
-                    flags.append(args[i + 1])
-                    i += 1
+            takes_value = arg in _FLAGS_WITH_VALUE and i + 1 < len(args) and not args[i + 1].startswith("-")
+            if takes_value and (arg not in ("--info", "-i") or "=" not in args[i + 1]):
+                flags.append(args[i + 1])
+                i += 1
         else:
             positional.append(arg)
         i += 1

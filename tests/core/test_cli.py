@@ -49,7 +49,7 @@ def test_ablation_multirun_writes_four_runs_with_metrics(tmp_path):
     for experiment, experts in expected_experts.items():
         run_dir = sweep / experiment
         metrics = read_metrics(run_dir)
-        assert METRIC_KEYS <= set(metrics)
+        assert set(metrics) >= METRIC_KEYS
         assert list(metrics["l2"]) == ["0.5", "1.0", "1.5", "2.0"]
         assert metrics["l2_avg"] == pytest.approx(sum(metrics["l2"].values()) / 4)
         assert list(metrics["expert_utilization"]) == experts
