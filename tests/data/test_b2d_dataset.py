@@ -44,8 +44,11 @@ def test_sample_follows_the_batch_contract(make_clip):
         "teacher_value": (torch.float32, (1,)),
     }
     assert {k: (v.dtype, tuple(v.shape)) for k, v in sample.items()} == expected
-    batch = next(iter(DataLoader(_dataset(make_clip.root), batch_size=4)))
+    dataset = _dataset(make_clip.root)
+    batch = next(iter(DataLoader(dataset, batch_size=4, sampler=[3, 0, 2, 1])))  # batched __getitems__
     assert batch["image"].shape == (4, 3, 16, 32) and batch["scenario_multi"].shape == (4, 5)
+    for key, value in batch.items():
+        assert torch.equal(value, torch.stack([dataset[k][key] for k in (3, 0, 2, 1)])), key
 
 
 def test_waypoints_and_target_match_the_closed_form_arc(make_clip):

@@ -164,8 +164,8 @@ def load_camera_jpeg(
     return np.asarray(open_camera_jpeg(path, image_size, crop))
 
 
-def chw_array(image: np.ndarray | Image.Image) -> np.ndarray:
-    """``uint8 [3, H, W]`` (contiguous) of an RGB image.
+def chw_array(image: np.ndarray | Image.Image, out: np.ndarray | None = None) -> np.ndarray:
+    """``uint8 [3, H, W]`` (contiguous) of an RGB image, written into ``out`` when given.
 
     A PIL image is split into its bands by PIL, which costs about as much as ``np.asarray`` -- numpy's
     interleaved-to-planar transpose of a 256x900 frame costs twice that, a visible share of the loader's time.
@@ -174,11 +174,16 @@ def chw_array(image: np.ndarray | Image.Image) -> np.ndarray:
         if image.mode != "RGB":
             image = image.convert("RGB")
         width, height = image.size
-        out = np.empty((3, height, width), dtype=np.uint8)
+        if out is None:
+            out = np.empty((3, height, width), dtype=np.uint8)
         for channel, band in enumerate(image.split()):
             out[channel] = np.frombuffer(band.tobytes(), dtype=np.uint8).reshape(height, width)
         return out
-    return np.ascontiguousarray(np.asarray(image).transpose(2, 0, 1))
+    planar = np.asarray(image).transpose(2, 0, 1)
+    if out is None:
+        return np.ascontiguousarray(planar)
+    out[...] = planar
+    return out
 
 
 def to_chw_tensor(image: np.ndarray | Image.Image) -> torch.Tensor:

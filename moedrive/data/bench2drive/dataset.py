@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import Dataset
 
 from moedrive.data.bench2drive.cache import FrameCache
-from moedrive.data.bench2drive.camera import open_camera_jpeg, to_chw_tensor
+from moedrive.data.bench2drive.camera import chw_array, open_camera_jpeg
 from moedrive.data.bench2drive.clips import CAMERA_DIR, resolve_val_clips, split_of
 from moedrive.data.bench2drive.errors import ConfigError, EmptySplitError
 from moedrive.data.bench2drive.index import ensure_index
@@ -209,11 +209,14 @@ class Bench2DriveDataset(Dataset):
         """The camera JPEG of sample ``k``."""
         return os.path.join(self._image_dirs[self._clip[k]], f"{int(self._frame[k]):05d}.jpg")
 
-    def load_image(self, k: int) -> torch.Tensor:
-        """``uint8 [3, H, W]`` model input of sample ``k`` (frame cache, else its JPEG)."""
+    def load_image(self, k: int, out: np.ndarray | None = None) -> np.ndarray:
+        """``uint8 [3, H, W]`` model input of sample ``k`` (frame cache, else its JPEG), into ``out`` if given."""
+        if out is None:
+            out = np.empty((3, *self.image_size), dtype=np.uint8)
         if self._cache is not None:
-            return torch.from_numpy(np.array(self._cache.frame(int(self._clip[k]), int(self._cache_row[k]))))
-        return to_chw_tensor(open_camera_jpeg(self.image_path(k), self.image_size, self.crop))
+            out[...] = self._cache.frame(int(self._clip[k]), int(self._cache_row[k]))
+            return out
+        return chw_array(open_camera_jpeg(self.image_path(k), self.image_size, self.crop), out)
 
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         return self.__getitems__([k])[0]
@@ -226,8 +229,13 @@ class Bench2DriveDataset(Dataset):
         if ks.size and (ks.min() < -n or ks.max() >= n):
             raise IndexError(f"sample index out of range for {n} samples: {list(indices)[:8]}")
         ks = np.where(ks < 0, ks + n, ks)
+        # One buffer for the whole batch: per-sample buffers would be returned to the OS after every batch and
+        # page-faulted in again for the next (about 170 faults per 256x900 frame, a tenth of its decode time).
+        images = np.empty((ks.size, 3, *self.image_size), dtype=np.uint8)
+        for row, k in enumerate(ks):
+            self.load_image(int(k), images[row])
         columns = {
-            IMAGE: [self.load_image(int(k)) for k in ks],
+            IMAGE: torch.from_numpy(images).unbind(0),
             SPEED: torch.from_numpy(self._speed[ks]).unbind(0),
             TARGET_POINT: torch.from_numpy(self._target[ks]).unbind(0),
             COMMAND: torch.from_numpy(self._command[ks]).unbind(0),
