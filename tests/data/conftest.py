@@ -3,7 +3,11 @@ official Bench2Drive-base split."""
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -43,14 +47,26 @@ def official_like_clip_names() -> list[str]:
 
 
 @pytest.fixture(scope="session")
-def official_tree(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """1000 minimal valid clips (27 annotations = exactly one sample, at frame 0), hard-linked from one."""
-    root = tmp_path_factory.mktemp("official")
+def official_tree(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """1000 minimal valid clips (27 annotations = exactly one sample, at frame 0), hard-linked from one.
+
+    Written to a tmpfs when there is one and removed afterwards: on a disk-backed tmp, deleting 30k hard links
+    (which pytest does for old temp folders) costs far more than writing them.
+    """
+    shm = Path("/dev/shm")
+    in_memory = shm.is_dir() and os.access(shm, os.W_OK)
+    root = (
+        Path(tempfile.mkdtemp(prefix="moedrive-official-", dir=shm))
+        if in_memory
+        else tmp_path_factory.mktemp("official")
+    )
     names = official_like_clip_names()
     write_dataset(
         root, names, link=True, n_frames=27, image_size=(8, 8), image_frames=[0], teacher_frames=[0]
     )
-    return root
+    yield root
+    if in_memory:
+        shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.fixture

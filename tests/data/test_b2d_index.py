@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 import subprocess
 import sys
 
@@ -20,6 +21,7 @@ from moedrive.data.bench2drive import (
     load_index,
 )
 from moedrive.data.bench2drive.camera import load_camera_jpeg
+from moedrive.data.bench2drive.errors import IndexFormatError
 from moedrive.data.bench2drive.generator import write_clip
 
 SMALL_SIZE = [16, 32]
@@ -82,6 +84,21 @@ def test_stale_or_other_options_index_is_rebuilt(make_clip, caplog):
     assert "teacher_feature" not in index.arrays
     (root / "bench2drive_index" / "speed.npy").write_bytes(b"garbage")  # a damaged index is rebuilt too
     assert len(ensure_index(root, options=ScanOptions(teacher=False), workers=0).clips) == 3
+
+
+def test_a_rebuild_by_another_dataset_does_not_corrupt_one_in_use(make_clip):
+    make_clip("Accident_Town01_Route1_Weather1", seed=3)
+    make_clip(
+        "Accident_Town01_Route2_Weather1", seed=4, teacher=False
+    )  # only indexed without teacher targets
+    with_teacher = build_bench2drive_dataset(_cfg(make_clip.root), "train")
+    expected = with_teacher[2]["teacher_feature"].clone()
+    spawned = pickle.loads(pickle.dumps(with_teacher))  # what a spawn-started loader worker receives
+    without = build_bench2drive_dataset(_cfg(make_clip.root, teacher=False), "train")  # rebuilds the index
+    assert len(with_teacher) == 4 and len(without) == 8
+    assert torch.equal(with_teacher[2]["teacher_feature"], expected)
+    with pytest.raises(IndexFormatError, match="rebuilt"):
+        spawned[2]
 
 
 def test_index_out_of_tree_and_parallel_scan_match(make_clip, tmp_path):

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from moedrive.data.bench2drive.clips import CACHE_DIRNAME
+from moedrive.data.bench2drive.errors import IndexFormatError
 
 if TYPE_CHECKING:
     from moedrive.data.bench2drive.index import StoredIndex
@@ -67,6 +68,7 @@ class FrameCache:
         self.directory = directory
         self.clip_names = clip_names
         self.shape = shape
+        self._meta_stamp = os.stat(directory / "meta.json").st_mtime_ns
         self._maps: dict[int, np.ndarray] = {}
 
     @classmethod
@@ -106,11 +108,15 @@ class FrameCache:
         """``uint8 [3, H, W]`` of the clip's ``row``-th sample (a view into the memory map)."""
         frames = self._maps.get(clip)
         if frames is None:
+            if os.stat(self.directory / "meta.json").st_mtime_ns != self._meta_stamp:
+                raise IndexFormatError(
+                    f"frame cache {self.directory} was rewritten while in use: recreate the dataset"
+                )
             frames = np.load(
                 self.directory / f"{self.clip_names[clip]}.npy", mmap_mode="r", allow_pickle=False
             )
             if frames.shape[1:] != (3, *self.shape):
-                raise ValueError(
+                raise IndexFormatError(
                     f"{self.directory}: {self.clip_names[clip]}.npy has frames {frames.shape[1:]}"
                 )
             self._maps[clip] = frames

@@ -21,8 +21,8 @@ from torch.utils.data import Dataset
 from moedrive.data.bench2drive.cache import FrameCache
 from moedrive.data.bench2drive.camera import chw_array, open_camera_jpeg
 from moedrive.data.bench2drive.clips import CAMERA_DIR, resolve_val_clips, split_of
-from moedrive.data.bench2drive.errors import ConfigError, EmptySplitError
-from moedrive.data.bench2drive.index import ensure_index
+from moedrive.data.bench2drive.errors import ConfigError, EmptySplitError, IndexFormatError
+from moedrive.data.bench2drive.index import ensure_index, load_index
 from moedrive.data.bench2drive.samples import NAN_HEADING_MODES
 from moedrive.data.bench2drive.scan import ScanOptions
 from moedrive.scenarios import SCENARIO_TABLES, SUBSETS, single_label
@@ -189,8 +189,9 @@ class Bench2DriveDataset(Dataset):
         self.teacher = bool(config.teacher)
         if self.teacher:
             self._teacher_value = arrays["teacher_value"][rows].astype(np.float32)
-        self._teacher_path = str(index.directory / "teacher_feature.npy")
-        self._teacher_feature: np.ndarray | None = None
+        # opened now: a later rebuild of the index (other options, same folder) replaces the file, not this map
+        self._teacher_feature: np.ndarray | None = arrays["teacher_feature"] if self.teacher else None
+        self._index_dir, self._build_id = index.index_dir, index.build_id
         self.clip_names = [c.name for c in index.clips]
         self._image_dirs = [os.path.join(self.root, c.name, CAMERA_DIR, config.camera) for c in index.clips]
         self._cache = FrameCache.open(index, self.image_size, self.crop) if config.cache else None
@@ -245,10 +246,19 @@ class Bench2DriveDataset(Dataset):
         }
         if self.teacher:
             if self._teacher_feature is None:
-                self._teacher_feature = np.load(self._teacher_path, mmap_mode="r", allow_pickle=False)
+                self._teacher_feature = self._reopen_teacher_features()
             columns[TEACHER_FEATURE] = torch.from_numpy(self._teacher_feature[self._rows[ks]]).unbind(0)
             columns[TEACHER_VALUE] = torch.from_numpy(self._teacher_value[ks]).unbind(0)
         return [{key: values[i] for key, values in columns.items()} for i in range(ks.size)]
+
+    def _reopen_teacher_features(self) -> np.ndarray:
+        index = load_index(self._index_dir)
+        if index.build_id != self._build_id:
+            raise IndexFormatError(
+                f"the index in {self._index_dir} was rebuilt (build {index.build_id}, this dataset: {self._build_id}) "
+                "after this dataset was created: recreate the dataset"
+            )
+        return index.arrays["teacher_feature"]
 
     def __getstate__(self) -> dict[str, Any]:  # a spawned loader worker reopens the memory map itself
         return {**self.__dict__, "_teacher_feature": None}
