@@ -1,0 +1,148 @@
+"""Closed-loop policies for the embedded simulator.
+
+A policy is any object with ``reset()`` and ``act(obs) -> waypoints`` or ``-> (waypoints, info)``, where the
+waypoints are ``[K, 2]`` (forward, right) metres at 0.5 s spacing and ``info`` may name the expert that drove
+(``{"expert": name}``; logged per step). ``obs`` is a :class:`DrivingObservation`. A policy that does not look
+at the camera sets ``needs_image = False`` so the loop skips rendering.
+
+* :class:`PlannerPolicy` drives a trained model through ``moedrive.inference.Planner``;
+* :class:`ExpertPolicy` is the privileged rule expert (reads ``obs.world``);
+* :class:`ZeroPolicy` predicts zero waypoints: the PID brakes, nothing moves (a floor for the scores).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from moedrive.types import NUM_WAYPOINTS
+
+
+@dataclass
+class DrivingObservation:
+    image: np.ndarray | None  # [H, W, 3] uint8 camera frame (None when the policy does not need it)
+    speed: float  # m/s
+    target_point: np.ndarray  # [2] (forward, right) m, ~25 m ahead on the route
+    command: int  # CARLA RoadOption
+    step: int = 0
+    world: Any = None  # privileged: the SimEnv (only the expert may read it)
+
+
+class Policy(Protocol):
+    def reset(self) -> None: ...
+
+    def act(self, obs: DrivingObservation) -> np.ndarray | tuple[np.ndarray, dict]: ...
+
+
+class ZeroPolicy:
+    """Always predicts ``K`` zero waypoints (desired speed 0 -> the PID brakes)."""
+
+    name = "zero"
+    needs_image = False
+
+    def __init__(self, num_waypoints: int = NUM_WAYPOINTS) -> None:
+        self.num_waypoints = num_waypoints
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: DrivingObservation) -> tuple[np.ndarray, dict]:
+        return np.zeros((self.num_waypoints, 2), dtype=np.float32), {"expert": self.name}
+
+
+class ExpertPolicy:
+    """The privileged rule-based expert (:class:`moedrive.sim.expert.RuleExpert`) as a policy."""
+
+    needs_image = False
+
+    def __init__(self, config=None) -> None:
+        from moedrive.sim.expert import RuleExpert
+
+        self.expert = RuleExpert(config)
+        self.name = self.expert.name
+
+    def reset(self) -> None:
+        self.expert._env = None
+
+    def act(self, obs: DrivingObservation) -> tuple[np.ndarray, dict]:
+        if obs.world is None:
+            raise ValueError("ExpertPolicy is privileged: it needs obs.world (the simulator env)")
+        plan = self.expert.plan(obs.world)
+        return plan.waypoints, {
+            "expert": self.name,
+            "reason": plan.reason,
+            "desired_speed": plan.desired_speed,
+        }
+
+
+def prepare_image(image: np.ndarray, image_size: tuple[int, int], crop: tuple | None) -> np.ndarray:
+    """The camera frame as the planner was trained on it: the shared Bench2Drive camera preparation when it is
+    available, else a plain PIL resize to ``image_size`` (H, W)."""
+    try:
+        from moedrive.data.bench2drive.camera import prepare_camera
+    except ImportError:
+        from PIL import Image
+
+        height, width = image_size
+        if image.shape[:2] == (height, width):
+            return image
+        return np.asarray(Image.fromarray(image).resize((width, height), Image.BILINEAR))
+    return prepare_camera(image, image_size, crop)
+
+
+class PlannerPolicy:
+    """A trained planner (``moedrive.inference.Planner``) driving closed loop.
+
+    ``info`` carries the routed expert's name and index and the router's uncertainty, which the evaluation
+    logs per step (expert usage in closed loop).
+    """
+
+    needs_image = True
+
+    def __init__(self, planner, all_experts: bool = False) -> None:
+        self.planner = planner
+        self.all_experts = all_experts
+        self.name = "planner"
+
+    @classmethod
+    def from_checkpoint(cls, path: str, device: str = "cpu", overrides: dict | None = None) -> PlannerPolicy:
+        from moedrive.inference import Planner
+
+        return cls(Planner.from_checkpoint(path, device=device, overrides=overrides))
+
+    def reset(self) -> None:
+        reset = getattr(self.planner, "reset", None)
+        if callable(reset):
+            reset()
+
+    def act(self, obs: DrivingObservation) -> tuple[np.ndarray, dict]:
+        if obs.image is None:
+            raise ValueError("PlannerPolicy needs the camera image")
+        image = prepare_image(
+            obs.image, tuple(self.planner.image_size), getattr(self.planner, "camera_crop", None)
+        )
+        plan = self.planner.plan(
+            image,
+            float(obs.speed),
+            np.asarray(obs.target_point, dtype=np.float32),
+            int(obs.command),
+            all_experts=self.all_experts,
+        )
+        info = {"expert": plan.expert, "expert_index": int(plan.expert_index)}
+        if plan.uncertainty is not None:
+            info["uncertainty"] = float(plan.uncertainty)
+        if self.all_experts and plan.all_waypoints is not None:
+            info["all_waypoints"] = {k: np.asarray(v).tolist() for k, v in plan.all_waypoints.items()}
+        return np.asarray(plan.waypoints, dtype=np.float32), info
+
+
+def split_output(output) -> tuple[np.ndarray, dict]:
+    """A policy's ``act`` result as (waypoints [K, 2] float32, info dict)."""
+    if isinstance(output, tuple):
+        waypoints, info = output
+    else:
+        waypoints, info = output, {}
+    waypoints = np.asarray(waypoints, dtype=np.float32).reshape(-1, 2)
+    return waypoints, dict(info or {})
