@@ -167,8 +167,9 @@ def load_camera_jpeg(
 def chw_array(image: np.ndarray | Image.Image, out: np.ndarray | None = None) -> np.ndarray:
     """``uint8 [3, H, W]`` (contiguous) of an RGB image, written into ``out`` when given.
 
-    A PIL image is split into its bands by PIL, which costs about as much as ``np.asarray`` -- numpy's
-    interleaved-to-planar transpose of a 256x900 frame costs twice that, a visible share of the loader's time.
+    A PIL image's bands are packed one at a time by PIL's raw encoder, which costs little more than
+    ``np.asarray`` -- numpy's interleaved-to-planar transpose of a 256x900 frame costs about three times that,
+    a visible share of the loader's time.
     """
     if isinstance(image, Image.Image):
         if image.mode != "RGB":
@@ -176,8 +177,8 @@ def chw_array(image: np.ndarray | Image.Image, out: np.ndarray | None = None) ->
         width, height = image.size
         if out is None:
             out = np.empty((3, height, width), dtype=np.uint8)
-        for channel, band in enumerate(image.split()):
-            out[channel] = np.frombuffer(band.tobytes(), dtype=np.uint8).reshape(height, width)
+        for channel, band in enumerate("RGB"):
+            out[channel] = np.frombuffer(image.tobytes("raw", band), dtype=np.uint8).reshape(height, width)
         return out
     planar = np.asarray(image).transpose(2, 0, 1)
     if out is None:
