@@ -2,9 +2,9 @@
 
     moedrive data index ROOT [--out DIR] [--strict] [--camera rgb_front] [--cache] [--workers N] ...
 
-Prints clips and samples per subset and split, and writes ``index_summary.json`` beside the index. Bad clips are
-skipped and listed with their reason; ``--strict`` stops at the first one instead (exit status 1, the message names
-the clip, file, key and value). Also runnable as ``python -m moedrive.cli.data index ROOT``.
+Prints clips and samples per subset and split, and writes ``index_summary.json`` beside the index. Bad clips
+are skipped and listed with their reason; ``--strict`` stops at the first one instead (exit status 1, the
+message names the clip, file, key and value). Also runnable as ``python -m moedrive.cli.data index ROOT``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Each kind of bad clip is skipped, named and counted by ``moedrive data index``, and fails it with ``--strict``."""
+"""Each kind of bad clip is skipped, named and counted by ``moedrive data index``; ``--strict`` fails."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Bench2DriveDataset on generated clips: the batch contract, closed-form waypoints, teacher offset, labels, splits."""
+"""Bench2DriveDataset on generated clips: batch contract, closed-form waypoints, teacher offset, labels."""
 
 from __future__ import annotations
 

@@ -2,8 +2,8 @@
 
 Modules by role: ``clips`` (names, split, fingerprint), ``samples`` (GEMINUS' sample rules and ego transform),
 ``scan`` (per-clip checks), ``index`` (build/load/rebuild), ``summary`` (counts), ``cache`` (resized frames),
-``camera`` (the preprocessing shared with closed-loop agents), ``dataset``, ``throughput`` (loader benchmarks),
-``generator`` (tiny synthetic clips and defects for tests).
+``camera`` (the preprocessing shared with closed-loop agents), ``dataset``, ``throughput`` (loader
+benchmarks), ``generator`` (tiny synthetic clips and defects for tests).
 """
 
 from moedrive.data.bench2drive.camera import load_camera_jpeg, prepare_camera, to_chw_tensor

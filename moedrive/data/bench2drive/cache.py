@@ -1,9 +1,10 @@
 """The resized-frame cache: every sample frame already cropped and resized, so training skips JPEG decoding.
 
-``moedrive data index ROOT --cache`` writes, during its scan, one ``uint8 [n_samples, 3, H, W]`` ``.npy`` per clip
-(rows in the index's sample order) into ``bench2drive_cache/<camera>_<H>x<W>[_crop-T-B-L-R]/`` plus a ``meta.json``
-that ties the variant to the index's ``build_id``. The dataset memory-maps a clip's file on first use; a cache
-whose ``build_id``, size, crop or per-clip row counts do not match is ignored (with a warning), never half-used.
+``moedrive data index ROOT --cache`` writes, during its scan, one ``uint8 [n_samples, 3, H, W]`` ``.npy`` per
+clip (rows in the index's sample order) into ``bench2drive_cache/<camera>_<H>x<W>[_crop-T-B-L-R]/`` plus a
+``meta.json`` that ties the variant to the index's ``build_id``. The dataset memory-maps a clip's file on
+first use; a cache whose ``build_id``, size, crop or per-clip row counts do not match is ignored (with a
+warning), never half-used.
 
 Frames are stored planar (the batch layout), so a cached sample is one contiguous copy. Size: 256x900 RGB is
 691 kB a sample, 0.7 GB per thousand samples.

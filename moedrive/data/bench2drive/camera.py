@@ -1,16 +1,16 @@
 """The one camera preprocessing used by training and by closed-loop agents, so their inputs match.
 
 :func:`prepare_camera` crops (optionally) and resizes an RGB frame to the model's ``image_size`` with PIL's
-bilinear filter and returns ``uint8 [H, W, 3]``; :func:`to_chw_tensor` turns that into the ``image`` entry of a
-sample (``uint8 [3, H, W]``, not normalised: the image encoder normalises). Training reads JPEGs through
-:func:`open_camera_jpeg` / :func:`load_camera_jpeg`: :func:`prepare_camera` plus a cheaper decode: when the target is at least half
-the source in both axes, libjpeg decodes at 1/2, 1/4 or 1/8 scale (``Image.draft``) before the same crop and
-resize. For Bench2Drive's 1600x900 frames and the default 256x900 size no reduction is possible (900 > 1600 / 2),
-so training and closed-loop inputs go through identical arithmetic.
+bilinear filter and returns ``uint8 [H, W, 3]``; :func:`to_chw_tensor` turns that into the ``image`` entry of
+a sample (``uint8 [3, H, W]``, not normalised: the image encoder normalises). Training reads JPEGs through
+:func:`open_camera_jpeg` / :func:`load_camera_jpeg`, which add a cheaper decode to the same crop and resize:
+when the target is at most half the (cropped) source in both axes, libjpeg decodes at 1/2, 1/4 or 1/8 scale
+(``Image.draft``). For Bench2Drive's 1600x900 frames and the default 256x900 size no reduction is possible
+(900 > 1600 / 2), so training and closed-loop inputs go through identical arithmetic.
 
-``crop`` is a pixel box ``(top, bottom, left, right)`` in source-frame coordinates (rows ``top:bottom``, columns
-``left:right``), applied before the resize. Default: no crop, the whole frame is resized. For reference,
-Bench2DriveZoo's TCP does not crop its front camera alone: it stitches ``front_left[:, :1400]``,
+``crop`` is a pixel box ``(top, bottom, left, right)`` in source-frame coordinates (rows ``top:bottom``,
+columns ``left:right``), applied before the resize. Default: no crop, the whole frame is resized. For
+reference, Bench2DriveZoo's TCP does not crop its front camera alone: it stitches ``front_left[:, :1400]``,
 ``front[:, 200:1400]`` and ``front_right[:, 200:]`` and resizes that panorama to 256x900 (torch bilinear); the
 front part of that is ``crop=(0, 900, 200, 1400)`` here.
 """
@@ -188,5 +188,5 @@ def chw_array(image: np.ndarray | Image.Image, out: np.ndarray | None = None) ->
 
 
 def to_chw_tensor(image: np.ndarray | Image.Image) -> torch.Tensor:
-    """``uint8 [H, W, 3]`` array (or PIL RGB image) -> ``uint8 [3, H, W]`` tensor, the batch contract's ``image``."""
+    """``uint8 [H, W, 3]`` array (or PIL RGB image) -> ``uint8 [3, H, W]`` tensor (the sample's ``image``)."""
     return torch.from_numpy(chw_array(image))

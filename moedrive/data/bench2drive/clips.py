@@ -1,9 +1,10 @@
 """Clip folders on disk: their names, the train/val split, and a cheap fingerprint of the tree.
 
-A clip folder is named ``<ScenarioType>_Town<XX>_Route<id>_Weather<id>`` (e.g. ``Accident_Town03_Route101_Weather23``).
-The split is by name: the validation split is a list of clip names (by default the 50 official Bench2Drive-base
-validation clips shipped as ``moedrive/data/bench2drive_val_clips.txt``, the Bench2DriveZoo TCP list); the training
-split is every other clip.
+A clip folder is named ``<ScenarioType>_Town<XX>_Route<id>_Weather<id>`` (e.g.
+``Accident_Town03_Route101_Weather23``). The split is by name: the validation split is a list of clip names
+(by default the 50 official Bench2Drive-base validation clips shipped as
+``moedrive/data/bench2drive_val_clips.txt``, the Bench2DriveZoo TCP list); the training split is every other
+clip.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ from moedrive.data.bench2drive.errors import ConfigError, UnknownScenarioTypeErr
 from moedrive.scenarios import UnknownScenarioError, scenario_type_of_clip, subsets_of
 
 CLIP_NAME = re.compile(
-    r"^(?P<type>[A-Za-z][A-Za-z0-9]*)_Town(?P<town>[0-9]+[A-Za-z]*)_Route(?P<route>[0-9]+)_Weather(?P<weather>[0-9]+)$"
+    r"^(?P<type>[A-Za-z][A-Za-z0-9]*)_Town(?P<town>[0-9]+[A-Za-z]*)"
+    r"_Route(?P<route>[0-9]+)_Weather(?P<weather>[0-9]+)$"
 )
 """A well-formed clip folder name."""
 
@@ -87,8 +89,8 @@ def resolve_val_clips(val_clips: str | os.PathLike[str] | Iterable[str] | None) 
     """The validation clip names and a description of where they came from.
 
     Args:
-        val_clips: ``None`` for the official list; a path to a text file with one clip name a line (``#`` starts
-            a comment); or an explicit list of names.
+        val_clips: ``None`` for the official list; a path to a text file with one clip name a line (``#``
+            starts a comment); or an explicit list of names.
     """
     if val_clips is None:
         return frozenset(official_val_clips()), "official"
@@ -113,7 +115,7 @@ def split_of(name: str, val_names: frozenset[str]) -> str:
 
 
 def list_clip_dirs(root: Path) -> list[str]:
-    """Names of the candidate clip folders in ``root`` (sorted; hidden folders and the index's own skipped)."""
+    """Names of the candidate clip folders in ``root``, sorted (hidden and the index's own left out)."""
     names = []
     with os.scandir(root) as entries:
         for entry in entries:
@@ -134,8 +136,8 @@ def _mtime(path: Path) -> int:
 def tree_fingerprint(root: Path, clip_names: list[str], camera: str) -> str:
     """A hash of the clip folders and the modification times of the folders the index reads.
 
-    Adding, removing or renaming a clip or a frame file changes it; editing a file in place does not (a directory's
-    mtime changes only when its entries do), which is why ``moedrive data index`` always rescans.
+    Adding, removing or renaming a clip or a frame file changes it; editing a file in place does not (a
+    directory's mtime changes only when its entries do), which is why ``moedrive data index`` always rescans.
     """
     stamp = []
     for name in clip_names:

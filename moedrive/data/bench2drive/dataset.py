@@ -1,7 +1,8 @@
 """``Bench2DriveDataset``: samples of the stored index as the batch contract of :mod:`moedrive.types`.
 
-Everything numeric comes from the index arrays (no annotation is read at training time); the only per-sample I/O
-is the camera frame, read from the frame cache when one was built, else decoded from its JPEG at reduced scale.
+Everything numeric comes from the index arrays (no annotation is read at training time); the only per-sample
+I/O is the camera frame, read from the frame cache when one was built, else decoded from its JPEG at reduced
+scale.
 """
 
 from __future__ import annotations
@@ -154,8 +155,9 @@ class Bench2DriveDataset(Dataset):
         rows = np.flatnonzero(in_split[clip_of]) if len(index.clips) else np.zeros(0, np.int64)
         if rows.size == 0:
             raise EmptySplitError(
-                f"split {split!r} of {self.root} has no samples ({int(in_split.sum())} of {len(index.clips)} indexed "
-                f"clips are in it; validation list: {val_source}); see {index.index_dir / 'index_summary.json'}"
+                f"split {split!r} of {self.root} has no samples ({int(in_split.sum())} of "
+                f"{len(index.clips)} indexed clips are in it; validation list: {val_source}); "
+                f"see {index.index_dir / 'index_summary.json'}"
             )
         if config.max_samples is not None and config.max_samples < rows.size:
             rows = rows[(np.arange(config.max_samples) * rows.size) // config.max_samples]
@@ -189,7 +191,7 @@ class Bench2DriveDataset(Dataset):
         self.teacher = bool(config.teacher)
         if self.teacher:
             self._teacher_value = arrays["teacher_value"][rows].astype(np.float32)
-        # opened now: a later rebuild of the index (other options, same folder) replaces the file, not this map
+        # opened now: a later rebuild of the index (other options, same folder) replaces the file, not the map
         self._teacher_feature: np.ndarray | None = arrays["teacher_feature"] if self.teacher else None
         self._index_dir, self._build_id = index.index_dir, index.build_id
         self.clip_names = [c.name for c in index.clips]
@@ -211,7 +213,7 @@ class Bench2DriveDataset(Dataset):
         return os.path.join(self._image_dirs[self._clip[k]], f"{int(self._frame[k]):05d}.jpg")
 
     def load_image(self, k: int, out: np.ndarray | None = None) -> np.ndarray:
-        """``uint8 [3, H, W]`` model input of sample ``k`` (frame cache, else its JPEG), into ``out`` if given."""
+        """``uint8 [3, H, W]`` model input of sample ``k`` (frame cache, else JPEG), written into ``out``."""
         if out is None:
             out = np.empty((3, *self.image_size), dtype=np.uint8)
         if self._cache is not None:
@@ -223,8 +225,8 @@ class Bench2DriveDataset(Dataset):
         return self.__getitems__([k])[0]
 
     def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
-        """Several samples at once (``DataLoader`` calls this for a batch): the numeric fields are gathered with
-        one array lookup each instead of one small tensor per field and sample."""
+        """Several samples at once (``DataLoader`` calls this for a batch): the numeric fields are gathered
+        with one array lookup each instead of one small tensor per field and sample."""
         ks = np.asarray(indices, dtype=np.int64).reshape(-1)
         n = self._rows.size
         if ks.size and (ks.min() < -n or ks.max() >= n):
@@ -255,7 +257,8 @@ class Bench2DriveDataset(Dataset):
         index = load_index(self._index_dir)
         if index.build_id != self._build_id:
             raise IndexFormatError(
-                f"the index in {self._index_dir} was rebuilt (build {index.build_id}, this dataset: {self._build_id}) "
+                f"the index in {self._index_dir} was rebuilt (build {index.build_id}, "
+                f"this dataset: {self._build_id}) "
                 "after this dataset was created: recreate the dataset"
             )
         return index.arrays["teacher_feature"]

@@ -1,8 +1,8 @@
 """The named failures of the Bench2Drive data path.
 
 Every problem with a clip is a :class:`ClipError` subclass whose ``reason`` is the short code written to
-``index_summary.json`` (``skipped[*].reason``) and whose message names the clip, the file, the key and the value.
-The index skips and counts such clips; with ``strict`` it raises the first one instead.
+``index_summary.json`` (``skipped[*].reason``) and whose message names the clip, the file, the key and the
+value. The index skips and counts such clips; with ``strict`` it raises the first one instead.
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ class ClipError(Bench2DriveError):
 
 
 class UnknownScenarioTypeError(ClipError):
-    """The folder is not named ``<ScenarioType>_Town<XX>_Route<id>_Weather<id>`` or its type is in no subset."""
+    """The folder is not named ``<Type>_Town<XX>_Route<id>_Weather<id>``, or its type is in no subset."""
 
     reason = "unknown_type"
 

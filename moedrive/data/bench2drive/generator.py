@@ -1,12 +1,12 @@
 """Tiny Bench2Drive-format clips for tests and benchmarks, and hooks that break them in each known way.
 
-A generated clip is a vehicle driving a circular arc (constant speed and yaw rate), so its future waypoints have a
-closed form to check against: after ``dt`` seconds at speed ``v`` and yaw rate ``w`` (compass heading, positive =
-clockwise = turning right) the ego frame offset is ``forward = v/w sin(w dt)``, ``right = v/w (1 - cos(w dt))``.
-Files follow the published layout: ``anno/NNNNN.json.gz`` (real key names), ``camera/<camera>/NNNNN.jpg`` (JPEG,
-quality 20 like Bench2Drive) and ``expert_assessment/NNNNN.npz`` written the way the Bench2Drive collector does it:
-the expert output of step ``f`` goes to npz ``f-1``, so npz ``i`` holds :func:`expert_output` of step ``i+1``.
-Nothing large is ever committed: tests write into ``tmp_path``.
+A generated clip is a vehicle driving a circular arc (constant speed and yaw rate), so its future waypoints
+have a closed form to check against: after ``dt`` seconds at speed ``v`` and yaw rate ``w`` (compass heading,
+positive = clockwise = turning right) the ego frame offset is ``forward = v/w sin(w dt)``, ``right = v/w (1 -
+cos(w dt))``. Files follow the published layout: ``anno/NNNNN.json.gz`` (real key names),
+``camera/<camera>/NNNNN.jpg`` (JPEG, quality 20 like Bench2Drive) and ``expert_assessment/NNNNN.npz`` written
+the way the Bench2Drive collector does it: the expert output of step ``f`` goes to npz ``f-1``, so npz ``i``
+holds :func:`expert_output` of step ``i+1``. Nothing large is ever committed: tests write into ``tmp_path``.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ class Motion:
         )
 
     def pose(self, t: float) -> tuple[float, float, float]:
-        """World ``(x, y, theta)`` at time ``t``; the heading vector of compass ``theta`` is ``(sin, -cos)``."""
+        """World ``(x, y, theta)`` at time ``t`` (compass ``theta`` points along ``(sin, -cos)``)."""
         theta = self.theta0 + self.yaw_rate * t
         if abs(self.yaw_rate) < 1e-9:
             dx, dy = self.speed * t * math.sin(self.theta0), -self.speed * t * math.cos(self.theta0)
@@ -99,7 +99,10 @@ class Motion:
 
 
 def expert_output(seed: int, step: int) -> np.ndarray:
-    """The generated expert's ``arr_0`` at a step: feature (1536, >= 0), value ``0.01 * step``, action ``step % 39``."""
+    """The generated expert's ``arr_0`` at a step: feature (1536 in [0, 1)), value, action index.
+
+    The value is ``0.01 * step`` and the action ``step % 39``: a test can tell which step a target is from.
+    """
     feature = np.random.default_rng([seed, step]).random(TEACHER_FEATURE_DIM, dtype=np.float32)
     return np.concatenate([feature, np.array([0.01 * step, step % 39], dtype=np.float32)])
 
@@ -161,7 +164,7 @@ def write_clip(
     """Write one clip folder ``root/name`` with ``n_frames`` annotations.
 
     Args:
-        image_frames: frames that get a JPEG (default: all). The samples only read frames ``0 .. n_frames - 27``.
+        image_frames: frames that get a JPEG (default: all). Samples read frames ``0 .. n_frames - 27`` only.
         teacher_frames: frames whose npz is written (default: all, ``0 .. n_frames - 2``).
         motion: the drive (default: :meth:`Motion.from_seed`).
     """
@@ -196,8 +199,9 @@ def write_dataset(
     """Write several clips (``seed + k`` for the k-th, unless ``link``).
 
     Args:
-        link: write the first clip only and hard-link (or copy) its files into the others -- a cheap way to make
-            a thousand identical clips. :func:`break_clip` replaces files, so breaking one never breaks the rest.
+        link: write the first clip only and hard-link (or copy) its files into the others -- a cheap way to
+            make a thousand identical clips. :func:`break_clip` replaces files, so breaking one never breaks
+            the rest.
         clip_kwargs: passed to :func:`write_clip`.
     """
     if not link:
@@ -242,7 +246,7 @@ def break_clip(
     camera: str = "rgb_front",
     key: str = "theta",
 ) -> Path:
-    """Damage one file of a generated clip in the way ``defect`` names (see :data:`DEFECTS`); returns the file."""
+    """Damage one file of a clip in the way ``defect`` names (see :data:`DEFECTS`); returns that file."""
     clip = Path(clip_dir)
     image, anno, npz = clip / image_file(camera, frame), clip / anno_file(frame), clip / teacher_file(frame)
     if defect == "truncated_jpeg":

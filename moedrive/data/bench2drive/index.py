@@ -2,9 +2,9 @@
 
 Layout in ``index_dir`` (by default the data root)::
 
-    bench2drive_index/meta.json        options, fingerprint, clips (name, type, subsets, sample rows), skipped clips
-    bench2drive_index/<array>.npy      one row per sample: clip, frame, speed, target_point, command, waypoints,
-                                       teacher_feature, teacher_value (plain .npy, loaded with allow_pickle=False)
+    bench2drive_index/meta.json    options, fingerprint, clips (name, type, subsets, rows), skipped clips
+    bench2drive_index/<array>.npy  one row per sample: clip, frame, speed, target_point, command,
+                                   waypoints, teacher_feature, teacher_value (plain .npy, no pickle)
     bench2drive_cache/<variant>/       optional resized frames (see :mod:`moedrive.data.bench2drive.cache`)
     index_summary.json                 clip and sample counts per subset and split, skipped clips with reasons
 
@@ -211,7 +211,7 @@ def _scan_all(
 
 
 def _write_index(directory: Path, meta: dict[str, Any], scans: list[ClipScan], teacher: bool) -> None:
-    """Write arrays then meta.json into a fresh folder and swap it in, so a reader never sees half an index."""
+    """Write arrays, then meta.json, into a fresh folder and swap it in: no reader sees half an index."""
     tmp = directory.with_name(f"{directory.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -379,7 +379,7 @@ def ensure_index(
     workers: int | None = None,
     val_clips: Any = None,
 ) -> StoredIndex:
-    """The index for ``root`` and ``options``: loaded when current, else (re)built with a log line saying why."""
+    """The index for ``root`` and ``options``: loaded when current, else (re)built, logging why."""
     root_path, index_path = _check_root(root), Path(index_dir if index_dir is not None else root)
     options = options or ScanOptions()
     with _build_lock(index_path):

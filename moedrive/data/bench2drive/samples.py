@@ -1,26 +1,28 @@
 """From one clip's per-frame annotations to training samples, exactly as GEMINUS' preprocessing does.
 
-* ``length`` = number of annotation files - 1 (the last frame is dropped: it has no teacher output, see below).
-* A clip with ``length < 21`` is skipped (``too_few_frames``); sample frames are ``i in [0, length - 25)``. So a
-  clip with ``21 <= length < 26`` is kept, as GEMINUS keeps it, but gives no sample; the index counts it as a clip
-  and lists it under ``empty_clips`` in the summary.
-* Waypoints: the ego positions at frames ``i+5, i+10, i+15, i+20`` (0.5 ... 2.0 s at 10 Hz), and the route target
-  point ``(x_target, y_target)``, in frame ``i``'s ego frame: ``phi = theta - pi/2``,
-  ``R = [[cos phi, sin phi], [-sin phi, cos phi]]``, ``local = R (p - p_ego)`` = (forward, right) in metres.
-  ``theta`` is the compass heading (0 = north = world -y).
-* Command: CARLA RoadOption ``next_command`` (VOID -1, LEFT 1 ... CHANGELANERIGHT 6); -1 becomes 4 (LANEFOLLOW),
-  then minus one gives the one-hot index 0..5. Anything else is an :class:`InvalidCommandError`.
-* NaN heading: GEMINUS/TCP replace a NaN ``theta`` by 0, which silently expresses that sample's waypoints in the
-  world axes. moedrive's default ``nan_heading="skip"`` reports the clip instead (``nan_heading``);
+* ``length`` = number of annotation files - 1 (the last frame is dropped: it has no teacher output, see
+  below).
+* A clip with ``length < 21`` is skipped (``too_few_frames``); sample frames are ``i in [0, length - 25)``. So
+  a clip with ``21 <= length < 26`` is kept, as GEMINUS keeps it, but gives no sample; the index counts it as
+  a clip and lists it under ``empty_clips`` in the summary.
+* Waypoints: the ego positions at frames ``i+5, i+10, i+15, i+20`` (0.5 ... 2.0 s at 10 Hz), and the route
+  target point ``(x_target, y_target)``, in frame ``i``'s ego frame: ``phi = theta - pi/2``, ``R = [[cos phi,
+  sin phi], [-sin phi, cos phi]]``, ``local = R (p - p_ego)`` = (forward, right) in metres. ``theta`` is the
+  compass heading (0 = north = world -y).
+* Command: CARLA RoadOption ``next_command`` (VOID -1, LEFT 1 ... CHANGELANERIGHT 6); -1 becomes 4
+  (LANEFOLLOW), then minus one gives the one-hot index 0..5. Anything else is an :class:`InvalidCommandError`.
+* NaN heading: GEMINUS/TCP replace a NaN ``theta`` by 0, which silently expresses that sample's waypoints in
+  the world axes. moedrive's default ``nan_heading="skip"`` reports the clip instead (``nan_heading``);
   ``nan_heading="zero"`` reproduces GEMINUS and lists the zeroed frames in the summary.
 
 Teacher offset (decided from the collector): at step ``f`` Bench2Drive's data agent writes ``anno/f`` and the
-expert output it computed at that step to ``expert_assessment/(f-1).npz``. So npz ``i`` holds the expert's step
-``i+1`` output, and npz files exist for frames ``0 .. length-1`` only (hence ``length``). GEMINUS and Bench2DriveZoo's
-TCP preprocessing pair sample frame ``i`` with npz ``i``, and moedrive matches them: the teacher target of sample
-frame ``i`` is ``expert_assessment/{i:05d}.npz`` (the expert's output 0.1 s after the camera frame). The other
-reading, npz ``i-1`` (the expert's step-``i`` output), is rejected: it leaves frame 0 without a target although the
-sample range starts at 0, and it would not be the targets GEMINUS' results were trained with.
+expert output it computed at that step to ``expert_assessment/(f-1).npz``. So npz ``i`` holds the expert's
+step ``i+1`` output, and npz files exist for frames ``0 .. length-1`` only (hence ``length``). GEMINUS and
+Bench2DriveZoo's TCP preprocessing pair sample frame ``i`` with npz ``i``, and moedrive matches them: the
+teacher target of sample frame ``i`` is ``expert_assessment/{i:05d}.npz`` (the expert's output 0.1 s after the
+camera frame). The other reading, npz ``i-1`` (the expert's step-``i`` output), is rejected: it leaves frame 0
+without a target although the sample range starts at 0, and it would not be the targets GEMINUS' results were
+trained with.
 """
 
 from __future__ import annotations
@@ -173,7 +175,8 @@ def build_samples(clip: str, track: ClipTrack, nan_heading: str = "skip") -> Sam
     if nan_frames and nan_heading == "skip":
         raise NanHeadingError(
             clip,
-            f"heading is NaN at {len(nan_frames)} sample frame(s) (nan_heading='zero' treats it as 0 like GEMINUS)",
+            f"heading is NaN at {len(nan_frames)} sample frame(s) "
+            "(nan_heading='zero' treats it as 0 like GEMINUS)",
             path=anno_file(nan_frames[0]),
             key="theta",
             value=float("nan"),

@@ -1,9 +1,9 @@
 """Scanning one clip folder: every check that decides whether its samples can be trusted, done once.
 
-:func:`scan_clip` reads what the samples use and nothing else -- the annotations of frames ``0 .. last sample + 20``
-(the rest of a clip never reaches a sample), the teacher npz of each sample frame, and each sample frame's camera
-JPEG, which it decodes completely at 1/8 scale (or, when a frame cache is being written, at the model size).
-Any problem raises the :class:`~moedrive.data.bench2drive.errors.ClipError` that names it.
+:func:`scan_clip` reads what the samples use and nothing else -- the annotations of frames
+``0 .. last sample frame + 20`` (the rest of a clip never reaches a sample), the teacher npz of each sample
+frame, and each sample frame's camera JPEG, which it decodes completely at 1/8 scale (or, when a frame cache
+is being written, at the model size). Any problem raises the :class:`~moedrive.data.bench2drive.errors.ClipError` that names it.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """Clip and sample counts per GEMINUS subset and split (``index_summary.json``) and their printed table.
 
-A clip that belongs to two subsets (a TrafficSign type that is also Merging or EmergencyBrake) counts in both, so
-the per-subset counts add up to more than the number of clips: on the official split 1213 train entries over 950
-clips and 64 validation entries over 50 clips. Every indexed clip is counted, including one too short to give a
-sample (``21 <= length < 26``, listed under ``empty_clips``); skipped clips are listed with their reason.
+A clip that belongs to two subsets (a TrafficSign type that is also Merging or EmergencyBrake) counts in both,
+so the per-subset counts add up to more than the number of clips: on the official split 1213 train entries
+over 950 clips and 64 validation entries over 50 clips. Every indexed clip is counted, including one too short
+to give a sample (``21 <= length < 26``, listed under ``empty_clips``); skipped clips are listed with their
+reason.
 """
 
 from __future__ import annotations

@@ -1,10 +1,11 @@
 """Data-path speed: the real loader against the bare cost of decoding and resizing the same JPEGs.
 
-:func:`measure_loader_throughput` times a ``DataLoader`` over :class:`Bench2DriveDataset` (default collate, the
-same as training); :func:`measure_decode_bound` times only :func:`load_camera_jpeg` on the same files with the
-same number of worker processes. Their ratio says how much the dataset adds on top of decoding (index lookups,
-tensor building, collation, inter-process transfer). Both measure a warm steady state: worker processes are
-started and have done one warm-up batch before the clock starts, and nothing is prefetched into the timed part.
+:func:`measure_loader_throughput` times a ``DataLoader`` over :class:`Bench2DriveDataset` (default collate,
+the same as training); :func:`measure_decode_bound` times only :func:`load_camera_jpeg` on the same files with
+the same number of worker processes. Their ratio says how much the dataset adds on top of decoding (index
+lookups, tensor building, collation, inter-process transfer). Both measure a warm steady state: worker
+processes are started and have done one warm-up batch before the clock starts, and nothing is prefetched into
+the timed part.
 """
 
 from __future__ import annotations
@@ -38,11 +39,10 @@ def measure_loader_throughput(
     """Samples per second delivered by the training loader (``DataLoader`` + default collate).
 
     Args:
-        root: Bench2Drive root (indexed on first use).
-        split: ``train``, ``val`` or ``test``.
-        workers: loader worker processes (0: load in this process).
-        batch_size, n_batches: the timed epoch is ``n_batches`` batches (samples repeat if the split is small).
-        cfg: further dataset options (e.g. ``{"image_size": [128, 450], "cache": False}``).
+        root: Bench2Drive root (indexed on first use). split: ``train``, ``val`` or ``test``. workers: loader
+        worker processes (0: load in this process). batch_size, n_batches: the timed epoch is ``n_batches``
+        batches (samples repeat if the split is small). cfg: further dataset options (e.g. ``{"image_size":
+        [128, 450], "cache": False}``).
     """
     dataset = _dataset(root, split, cfg)
     indices = [k % len(dataset) for k in range(n_batches * batch_size)]
@@ -87,7 +87,8 @@ def measure_decode_bound(
     """Samples per second of decoding + resizing the loader's JPEGs alone, in ``workers`` processes.
 
     The files are those :func:`measure_loader_throughput` reads first (same split order, same size and crop);
-    each process decodes chunks of ``chunk`` files and returns only a count -- no dataset, tensors or transfer.
+    each process decodes chunks of ``chunk`` files and returns only a count -- no dataset, tensors or
+    transfer.
     """
     dataset = _dataset(root, split, {**(cfg or {}), "cache": False})
     paths = [dataset.image_path(k % len(dataset)) for k in range(n_images)]
