@@ -111,7 +111,12 @@ class DrivingPolicy(nn.Module):
         dense = {}
         if self.training:
             for expert in self.router.dense_experts:
-                index = torch.full_like(decision.assignment, expert)
+                # An int index is the bank's constant-expert fast path (that expert's weights, no gather/sort).
+                index = (
+                    expert
+                    if isinstance(self.experts, ExpertBank)
+                    else torch.full_like(decision.assignment, expert)
+                )
                 dense[expert] = self.experts(feature, target_point, index)
         speed = self.speed_head(image_feature).squeeze(-1) if self.training else None
         return PolicyOutput(
