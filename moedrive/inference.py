@@ -8,12 +8,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from moedrive.types import NUM_COMMANDS
+
+if TYPE_CHECKING:
+    from moedrive.models.acceleration import RuntimeOptions
 
 
 @dataclass
@@ -88,8 +91,15 @@ class Planner:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | Path, device: str = "cpu", overrides: dict[str, Any] | None = None
+        cls,
+        path: str | Path,
+        device: str = "cpu",
+        overrides: dict[str, Any] | None = None,
+        runtime: RuntimeOptions | dict[str, Any] | None = None,
     ) -> Planner:
+        """Load a checkpoint for planning; ``runtime`` applies channels-last / bf16 / compile to the image
+        encoder (see :mod:`moedrive.models.acceleration`; default: eager fp32)."""
+        from moedrive.models.acceleration import apply_runtime
         from moedrive.training.module import MoEDriveModule
 
         checkpoint = load_checkpoint(path)
@@ -103,7 +113,10 @@ class Planner:
         image_size = dataset.get("image_size")
         if image_size is None:
             raise ValueError(f"checkpoint {str(path)!r} records no data.dataset.image_size")
-        return cls(module, tuple(image_size), dataset.get("crop"), device)
+        planner = cls(module, tuple(image_size), dataset.get("crop"), device)
+        if runtime is not None:
+            apply_runtime(planner.policy, runtime)
+        return planner
 
     @torch.inference_mode()
     def plan(
