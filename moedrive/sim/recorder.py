@@ -208,7 +208,7 @@ def record_dataset(
             if not batch:
                 break
             tasks = [(spec, out_dir, config) for spec in batch]
-            results = pool.map(_record_task, tasks) if pool is not None else [_record_task(t) for t in tasks]
+            results = pool.imap(_record_task, tasks) if pool is not None else map(_record_task, tasks)
             for spec, result in zip(batch, results, strict=True):
                 result["route_id"], result["seed"], result["sim_type"] = (
                     spec.route_id,

@@ -31,7 +31,10 @@ class _FrameCollector:
             (config.width * self.scale, config.height * self.scale), Image.NEAREST
         )
         draw = ImageDraw.Draw(image)
-        to_px = lambda points: config.ego_to_pixel(points) * self.scale  # noqa: E731
+
+        def to_px(points):
+            return config.ego_to_pixel(points) * self.scale
+
         for name, waypoints in (state.info.get("all_waypoints") or {}).items():
             if name != state.info.get("expert"):
                 for u, v in to_px(np.asarray(waypoints)):

@@ -1,0 +1,176 @@
+"""``moedrive sim record`` and ``moedrive drive``: the embedded simulator from the command line.
+
+moedrive sim record --out DIR [--routes-per-type N] [--seed S] [--val-routes-per-type V] [--workers W]
+    record N successful expert clips per scenario type (Bench2Drive format) and the val_clips.txt split
+moedrive drive (ckpt_path=PATH | --ckpt PATH | --policy expert|zero) [--tau T] [--routes-per-type N]
+               [--seed S] [--out results.json] [--gif-dir DIR]
+    closed-loop evaluation over the suite's evaluation routes; writes Bench2Drive leaderboard results
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+EVAL_FIRST_INDEX = 500
+"""Evaluation routes use suite indices from here on, so they never coincide with recorded training routes
+(which start at 0)."""
+
+
+def _types(value: str | None) -> tuple[str, ...] | None:
+    if not value:
+        return None
+    from moedrive.sim.scenarios import SCENARIO_TYPES
+
+    names = tuple(v.strip() for v in value.split(",") if v.strip())
+    unknown = [n for n in names if n not in SCENARIO_TYPES]
+    if unknown:
+        raise SystemExit(f"unknown scenario type(s) {', '.join(unknown)}; known: {', '.join(SCENARIO_TYPES)}")
+    return names
+
+
+def _camera_args(parser: argparse.ArgumentParser) -> None:
+    from moedrive.sim.camera import CameraConfig
+
+    default = CameraConfig()
+    parser.add_argument("--camera-height", type=int, default=default.height)
+    parser.add_argument("--camera-width", type=int, default=default.width)
+    parser.add_argument("--meters-per-pixel", type=float, default=default.meters_per_pixel)
+
+
+def _camera(args: argparse.Namespace):
+    from moedrive.sim.camera import CameraConfig
+
+    return CameraConfig(
+        height=args.camera_height, width=args.camera_width, meters_per_pixel=args.meters_per_pixel
+    )
+
+
+def record_main(argv: list[str] | None = None) -> int:
+    """``moedrive sim record``: expert clips in the Bench2Drive format."""
+    parser = argparse.ArgumentParser(prog="moedrive sim record", description=record_main.__doc__)
+    parser.add_argument("--out", required=True, help="folder to write clip folders into")
+    parser.add_argument("--routes-per-type", type=int, default=6)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--val-routes-per-type", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=1, help="parallel recording processes")
+    parser.add_argument("--types", default=None, help="comma-separated scenario types (default: all ten)")
+    parser.add_argument("--no-progress", action="store_true")
+    _camera_args(parser)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+
+    from moedrive.sim.recorder import RecorderConfig, record_dataset
+
+    summary = record_dataset(
+        args.out,
+        args.routes_per_type,
+        seed=args.seed,
+        val_routes_per_type=args.val_routes_per_type,
+        config=RecorderConfig(camera=_camera(args)),
+        types=_types(args.types),
+        workers=args.workers,
+        progress=not args.no_progress,
+    )
+    print(json.dumps({k: v for k, v in summary.items() if k != "per_type"}, indent=2))
+    return 0 if summary["clips"] > 0 else 1
+
+
+def _split_hydra_style(argv: list[str]) -> tuple[list[str], dict[str, str]]:
+    """``ckpt_path=...`` / ``tau=...`` style arguments (as the Hydra verbs take them) next to ``--flags``."""
+    flags, assignments = [], {}
+    for arg in argv:
+        if not arg.startswith("-") and "=" in arg:
+            key, value = arg.split("=", 1)
+            assignments[key.strip()] = value
+        else:
+            flags.append(arg)
+    return flags, assignments
+
+
+def drive_main(argv: list[str] | None = None) -> int:
+    """``moedrive drive``: closed-loop evaluation of a checkpoint (or the expert / zero reference policies)."""
+    raw = list(sys.argv[1:] if argv is None else argv)
+    flags, assignments = _split_hydra_style(raw)
+    parser = argparse.ArgumentParser(prog="moedrive drive", description=drive_main.__doc__)
+    parser.add_argument(
+        "--ckpt", default=assignments.get("ckpt_path"), help="checkpoint to drive (or ckpt_path=...)"
+    )
+    parser.add_argument("--policy", choices=("planner", "expert", "zero"), default=None)
+    parser.add_argument(
+        "--tau", type=float, default=float(assignments["tau"]) if "tau" in assignments else None
+    )
+    parser.add_argument("--routes-per-type", type=int, default=int(assignments.get("routes_per_type", 2)))
+    parser.add_argument("--seed", type=int, default=int(assignments.get("seed", 0)))
+    parser.add_argument(
+        "--first-index", type=int, default=EVAL_FIRST_INDEX, help="first route index per type"
+    )
+    parser.add_argument("--types", default=None, help="comma-separated scenario types (default: all ten)")
+    parser.add_argument("--out", default=assignments.get("out", "results.json"))
+    parser.add_argument("--gif-dir", default=None, help="also write one GIF per scenario type here")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--no-progress", action="store_true")
+    _camera_args(parser)
+    args = parser.parse_args(flags)
+    unknown = sorted(set(assignments) - {"ckpt_path", "tau", "routes_per_type", "seed", "out"})
+    if unknown:
+        parser.error(
+            f"unknown assignment(s) {', '.join(unknown)}; use ckpt_path=, tau=, routes_per_type=, seed=, out="
+        )
+    policy_kind = args.policy or ("planner" if args.ckpt else None)
+    if policy_kind is None:
+        parser.error("give a checkpoint (ckpt_path=PATH or --ckpt PATH) or --policy expert|zero")
+    if policy_kind == "planner" and not args.ckpt:
+        parser.error("--policy planner needs a checkpoint")
+
+    from moedrive.sim.closed_loop import EpisodeConfig, evaluate_suite
+    from moedrive.sim.policies import ExpertPolicy, PlannerPolicy, ZeroPolicy
+    from moedrive.sim.scenarios import suite
+
+    overrides = {"tau": args.tau} if args.tau is not None else None
+
+    def factory():
+        if policy_kind == "expert":
+            return ExpertPolicy()
+        if policy_kind == "zero":
+            return ZeroPolicy()
+        return PlannerPolicy.from_checkpoint(args.ckpt, device=args.device, overrides=overrides)
+
+    routes = suite(
+        args.routes_per_type, base_seed=args.seed, types=_types(args.types), first_index=args.first_index
+    )
+    config = EpisodeConfig(camera=_camera(args))
+    label = f"drive {policy_kind}" + (f" {Path(args.ckpt).name}" if args.ckpt else "")
+    data = evaluate_suite(
+        factory, routes, args.out, config=config, progress=not args.no_progress, label=label
+    )
+    if args.gif_dir:
+        from moedrive.sim.render import render_route_gif
+
+        policy = factory()
+        seen: set[str] = set()
+        for spec in routes:
+            if spec.sim_type not in seen:
+                seen.add(spec.sim_type)
+                render_route_gif(spec, policy, Path(args.gif_dir) / f"{spec.name}.gif", config=config)
+    summary = data["_checkpoint"]["global_record"]
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "policy": policy_kind,
+                "routes": len(routes),
+                "driving_score": summary["driving_score"],
+                "success_rate": summary["success_rate"],
+                "ability_success": summary["ability_success"],
+                "multi_ability_mean": summary["multi_ability_mean"],
+            },
+            indent=2,
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(drive_main())
