@@ -1,0 +1,22 @@
+# @package _global_
+# Clips recorded by the embedded simulator's expert (`moedrive sim record --out DIR`), in the Bench2Drive format.
+defaults:
+  - override /model/image_encoder: small
+
+data:
+  dataset:
+    name: bench2drive
+    root: outputs/demo/data
+    camera: rgb_front
+    image_size: [64, 128]        # the simulator camera's default size
+    teacher: false               # the rule-based expert has no feature/value to distil
+    scenario_table: embedded     # sim scenario type -> GEMINUS subset (moedrive/scenarios.py)
+    label_rule: last
+    val_clips: ${data.dataset.root}/val_clips.txt
+  batch_size: 32
+  eval_batch_size: 128
+  num_workers: 1
+  pin_memory: null
+
+optimizer:
+  lr: 1.0e-3
