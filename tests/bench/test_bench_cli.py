@@ -1,0 +1,72 @@
+"""``moedrive bench``: the smoke run writes every target ratio, and the table/target machinery is right."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+from moedrive.bench.cli import TARGETS, evaluate_targets, format_table
+from moedrive.bench.suites import Row
+from moedrive.bench.timing import Timings, interleaved
+from moedrive.testing import run_moedrive
+
+TARGET_KEYS = {
+    "geminus_vs_single_latency_b1",
+    "geminus_vs_single_latency_b1_small",
+    "head_vs_gru_latency_b1",
+    "geminus_vs_single_train_throughput",
+    "loader_vs_decode_bound",
+    "tau_sweep_vs_one_pass",
+}
+
+
+def test_bench_quick_writes_every_target_ratio(tmp_path):
+    out = tmp_path / "bench.json"
+    start = time.perf_counter()
+    result = run_moedrive("bench", "--quick", "--clock", "cpu", "--out", str(out), timeout=60)
+    elapsed = time.perf_counter() - start
+    assert elapsed < 60
+    report = json.loads(out.read_text())
+    assert set(TARGETS) == TARGET_KEYS
+    for key in TARGET_KEYS:
+        value = report[key]
+        assert isinstance(value, float) and math.isfinite(value) and value > 0, (key, value)
+        assert report["targets"][key]["ratio"] == value
+        assert isinstance(report["targets"][key]["pass"], bool)
+    assert report["failures"] == {}
+    assert {"cpu", "usable_cores", "torch", "torch_threads", "clock"} <= set(report["machine"])
+    suites = {row["suite"] for row in report["table"]}
+    assert {"inference", "head", "train", "loader", "tau_sweep"} <= suites
+    assert all(row["ratio"] > 0 for row in report["table"])
+    assert "PASS" in result.stdout or "MISS" in result.stdout
+    assert "Machine:" in result.stdout
+
+
+def test_interleaved_rounds_and_ratio_of_medians():
+    calls: list[str] = []
+    timings = interleaved(
+        {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, rounds=4, warmup=1
+    )
+    assert calls == ["a", "b", "b", "a", "a", "b", "b", "a", "a", "b"]  # the order rotates every round
+    assert all(len(v) == 4 for v in timings.seconds.values())
+    fixed = Timings({"case": [2.0, 4.0, 30.0], "base": [1.0, 2.0, 10.0]})
+    assert fixed.ratio("case", "base") == 2.0  # per-round ratios 2, 2, 3 -> median 2
+    assert fixed.median("case") == 4.0
+
+
+def test_targets_pass_and_miss_by_their_direction():
+    def row(suite, setup, batch, case, ratio):
+        return Row(suite, setup, batch, case, "base", 1.0, 1.0, "ms", ratio)
+
+    rows = [
+        row("inference", "paper 256x900", 1, "geminus", 1.04),
+        row("inference", "embedded 64x128", 1, "geminus", 1.2),
+        row("train", "embedded", 96, "geminus", 0.9),
+    ]
+    targets = evaluate_targets(rows)
+    assert targets["geminus_vs_single_latency_b1"]["pass"] is True
+    assert targets["geminus_vs_single_latency_b1_small"]["pass"] is False
+    assert targets["geminus_vs_single_train_throughput"]["pass"] is True
+    assert targets["loader_vs_decode_bound"]["ratio"] is None
+    assert "geminus vs base" in format_table(rows)
