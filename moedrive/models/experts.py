@@ -79,7 +79,7 @@ class WeightViews:
             return self._cache[key][e]
         key = (id(param), e)
         if key not in self._cache:
-            self._cache[key] = (param[e],)
+            self._cache[key] = (param.select(0, e),)
         return self._cache[key][0]
 
 
@@ -369,10 +369,11 @@ class ExpertBank(nn.Module):
             if not 0 <= index < self.num_experts:
                 raise IndexError(f"expert {index} out of range for a bank of {self.num_experts}")
             return self._decode_expert(feature, target_point, index, WeightViews())
-        index = index.to(torch.long)
+        if index.dtype != torch.long:
+            index = index.to(torch.long)
         dispatch = self.resolve_dispatch(index)
         if dispatch == "single":
-            return self._decode_expert(feature, target_point, int(index[0]), WeightViews())
+            return self._decode_expert(feature, target_point, int(index.item()), WeightViews())
         if dispatch == "constant":
             return self._decode_expert(feature, target_point, 0, WeightViews())
         if dispatch == "grouped":
