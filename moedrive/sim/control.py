@@ -6,11 +6,15 @@ acceleration (m/s^2) and front-wheel angle (rad):
 
 * ``acceleration = 4 * throttle - 8 * brake`` (full brake = -8 m/s^2, about what a CARLA car brakes with;
   throttle 0.75 = +3 m/s^2; coasting keeps the speed: the kinematic model has no drag);
-* ``steering = 1.0 * steer`` rad, clipped to the action's steering range (-0.6, 0.6) rad. highway-env's heading
+* ``steering = 3.0 * steer`` rad, clipped to the action's steering range (-0.6, 0.6) rad. highway-env's heading
   grows from +x towards +y and its y axis points to the vehicle's right when heading east (the plane is
-  left-handed like CARLA's), so a positive angle turns right, the sign the PID means. The gain is larger than the
-  range on purpose: highway-env's bicycle model (pivot at half the 5 m length) turns about half as sharply per
-  radian as a CARLA car, and TCP's PID was tuned on CARLA.
+  left-handed like CARLA's), so a positive angle turns right, the sign the PID means (pinned by a test).
+  Why 3: the bicycle model pivots at half the 5 m car length, so a radian of wheel angle curves it about half
+  as much as a CARLA car, and TCP's PID (tuned on CARLA, whose steer 1.0 is ~70 degrees) only ever asks for
+  the smaller of the aim-point and target-point angles. Measured with the expert over 5 routes per type
+  (50 routes): gain 1 -> 44/50 successes (cars swing wide into the oncoming lane after intersection turns,
+  up to 2.3 m off the path), gain 2 -> 49/50, gain 3 -> 50/50 with the path error within ~1.5 m at
+  junctions and no oscillation on straight roads.
 
 Both ranges are then normalised to [-1, 1], which is what ``ContinuousAction`` consumes.
 """

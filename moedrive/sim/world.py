@@ -256,11 +256,16 @@ class SimRoad(Road):
     highway-env's connected-lane search (v1) treats every lane leaving a lane's end *node* as its continuation.
     The intersection env reuses outer node names for both directions, so an NPC leaving the junction "saw" the
     queue on the opposite approach as its leader (and reversed away from it). Here a continuation must start
-    where the lane ends, and a vehicle with a route only looks along its route.
+    where the lane ends, a vehicle with a route only looks along its route, and vehicles crossing a lane are
+    not leaders in it (see :attr:`CROSSING_ANGLE`).
     """
 
     CONTINUITY = 1.5  # m between a lane's end and a follower lane's start
     SEARCH_RADIUS = 80.0  # m: vehicles farther away cannot be an IDM leader or follower that matters
+    CROSSING_ANGLE = math.radians(60.0)
+    """A moving vehicle heading more than this across a lane is crossing it, not driving in it: traffic with
+    the right of way does not slow down for a car that pulls out across its path (it does for one that stands
+    in it, or drives along it)."""
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
         lane_index = lane_index or vehicle.lane_index
@@ -298,6 +303,12 @@ class SimRoad(Road):
                 s_other, lat_other = search_lane.local_coordinates(other.position)
                 if not search_lane.on_lane(other.position, s_other, lat_other, margin=1):
                     continue
+                if getattr(other, "speed", 0.0) > 1.0:
+                    across = abs(
+                        math.remainder(other.heading - search_lane.heading_at(s_other), 2.0 * math.pi)
+                    )
+                    if across > self.CROSSING_ANGLE:
+                        break
                 s_other += offset
                 if s <= s_other and (s_front is None or s_other <= s_front):
                     s_front, v_front = s_other, other
@@ -310,11 +321,16 @@ class SimRoad(Road):
 class NPCVehicle(IDMVehicle):
     """highway-env's IDM/MOBIL vehicle, with lane changes off by default, that stops for red/yellow lights.
 
-    ``stop_before`` holds lights by approach lane; when the vehicle is on such a lane and the light is red (or
+    ``lights`` holds lights by approach lane; when the vehicle is on such a lane and the light is red (or
     yellow with room to stop), the stop line acts as a standing obstacle for IDM.
+
+    Its braking for other road users is limited to ``MAX_BRAKING`` (stock IDM brakes up to 6 m/s^2): traffic
+    with the right of way does not save an ego that pulls out in front of it, so a policy that does not give
+    way, or merges into too small a gap, collides instead of being forgiven.
     """
 
     COMFORT_ACC_MIN = -4.0
+    MAX_BRAKING = 3.5  # m/s^2
     MIN_SPEED = 0.0  # NPCs never reverse
 
     def __init__(self, road, position, heading: float = 0.0, speed: float = 0.0, **kwargs) -> None:
@@ -349,6 +365,7 @@ class NPCVehicle(IDMVehicle):
         super().act(action)
         if self.crashed:
             return
+        self.action["acceleration"] = max(float(self.action["acceleration"]), -self.MAX_BRAKING)
         light = self.lights.get(self.lane_index)
         if light is None or light.state == GREEN:
             return

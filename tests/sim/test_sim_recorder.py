@@ -22,7 +22,7 @@ def read_anno(path) -> dict:
 def test_clip_layout_and_annotation_keys(recorded_clips):
     root, summary = recorded_clips
     assert summary["clips"] == 2 and not summary["expert_failures"]
-    clip = root / "SimCutIn_Town01_Route1000_Weather0"
+    clip = root / "SimCutIn_Town01_Route10000_Weather0"
     annos = sorted((clip / "anno").glob("*.json.gz"))
     frames = sorted((clip / "camera" / "rgb_front").glob("*.jpg"))
     assert len(annos) == len(frames) >= MIN_FRAMES
@@ -45,7 +45,7 @@ def test_clip_layout_and_annotation_keys(recorded_clips):
 
 
 def test_same_seed_gives_identical_files(tmp_path):
-    spec = RouteSpec("SimLeaderHardBrake", seed=4, route_id=4004)
+    spec = RouteSpec("SimLeaderHardBrake", seed=4004, route_id=40004)
     for name in ("a", "b"):
         assert record_route(spec, tmp_path / name)["kept"]
     clip_a, clip_b = tmp_path / "a" / spec.clip_name, tmp_path / "b" / spec.clip_name
@@ -70,9 +70,9 @@ def test_failed_expert_routes_are_not_written(tmp_path, monkeypatch):
             return np.zeros((4, 2))
 
     monkeypatch.setattr(recorder, "ExpertPolicy", Standing)
-    result = record_route(RouteSpec("SimCutIn", seed=0, route_id=1000), tmp_path)
+    result = record_route(RouteSpec("SimCutIn", seed=0, route_id=10000), tmp_path)
     assert not result["kept"] and "expert failed" in result["reason"]
-    assert not (tmp_path / "SimCutIn_Town01_Route1000_Weather0").exists()
+    assert not (tmp_path / "SimCutIn_Town01_Route10000_Weather0").exists()
 
 
 def test_the_bench2drive_reader_trains_on_the_clips(recorded_clips):
@@ -80,7 +80,7 @@ def test_the_bench2drive_reader_trains_on_the_clips(recorded_clips):
 
     root, _ = recorded_clips
     val = root / "val_clips.txt"
-    val.write_text("SimSpeedLimit_Town01_Route9000_Weather0\n")
+    val.write_text("SimSpeedLimit_Town01_Route90000_Weather0\n")
     config = {
         "root": str(root),
         "image_size": [64, 128],
@@ -91,7 +91,7 @@ def test_the_bench2drive_reader_trains_on_the_clips(recorded_clips):
     }
     train = build_bench2drive_dataset(config, "train")
     sample = train[0]
-    n_frames = len(list((root / "SimCutIn_Town01_Route1000_Weather0" / "anno").glob("*.json.gz")))
+    n_frames = len(list((root / "SimCutIn_Town01_Route10000_Weather0" / "anno").glob("*.json.gz")))
     assert len(train) == n_frames - 1 - 25
     assert tuple(sample["image"].shape) == (3, 64, 128) and tuple(sample["waypoints"].shape) == (4, 2)
     waypoints = sample["waypoints"].numpy()

@@ -89,4 +89,4 @@ def test_record_cli(tmp_path, capsys):
     )
     summary = json.loads(capsys.readouterr().out)
     assert summary["clips"] == 1
-    assert (tmp_path / "SimSpeedLimit_Town01_Route9000_Weather0" / "anno" / "00000.json.gz").is_file()
+    assert (tmp_path / "SimSpeedLimit_Town01_Route90000_Weather0" / "anno" / "00000.json.gz").is_file()

@@ -24,10 +24,13 @@ def test_suite_ids_are_stable_unique_and_disjoint_by_first_index():
     assert a == b and len(a) == 30
     assert len({r.route_id for r in a}) == 30 and len({r.clip_name for r in a}) == 30
     assert a[0].clip_name == "SimOnRampMerge_Town01_Route0_Weather0"
-    assert a[4].clip_name == "SimCutIn_Town01_Route1001_Weather0"
+    assert a[4].clip_name == "SimCutIn_Town01_Route10001_Weather0"
     evaluation = suite(3, first_index=500)
     assert not {r.route_id for r in a} & {r.route_id for r in evaluation}
-    assert {r.seed for r in suite(1, base_seed=7)} == {r.route_id + 7 for r in suite(1)}
+    assert {r.seed for r in suite(1, base_seed=7)} == {r.seed + 7 for r in suite(1)}
+    assert len({r.route_id for r in suite(3, first_index=1000) + a}) == 60
+    with pytest.raises(ValueError):
+        suite(2, first_index=9999)
 
 
 @pytest.mark.parametrize("sim_type", SCENARIO_TYPES)

@@ -42,8 +42,10 @@ SCENARIO_CLASSES: dict[str, type[SimEnv]] = {
 assert set(SCENARIO_CLASSES) == set(EMBEDDED_SCENARIO_TYPE_SUBSETS), "sim types and the subset table disagree"
 SCENARIO_TYPES: tuple[str, ...] = tuple(EMBEDDED_SCENARIO_TYPE_SUBSETS)
 
+ROUTE_ID_STRIDE = 10000
+"""Route ids of one type are ``ROUTE_ID_STRIDE * type_index + k``: unique across the suite for ``k`` < 10000."""
 SEED_STRIDE = 1000
-"""Route seeds of one type are ``base_seed + SEED_STRIDE * type_index + k``; distinct types never share one."""
+"""Route seeds of one type are ``base_seed + SEED_STRIDE * type_index + k``."""
 
 
 @dataclass(frozen=True)
@@ -70,21 +72,31 @@ class RouteSpec:
 
 
 def suite(
-    n_routes_per_type: int, base_seed: int = 0, types: tuple[str, ...] | None = None, first_index: int = 0
+    n_routes_per_type: int,
+    base_seed: int = 0,
+    types: tuple[str, ...] | None = None,
+    first_index: int = 0,
 ) -> list[RouteSpec]:
-    """``n_routes_per_type`` routes of every scenario type (or of ``types``).
+    """``n_routes_per_type`` routes of every scenario type (or of ``types``), indices ``first_index ...``.
 
-    The route id encodes the type and index (``type_index * SEED_STRIDE + first_index + k``) and the seed is
-    ``base_seed`` plus the same number, so ids are stable across calls and unique across the suite; a different
-    ``first_index`` (e.g. training routes vs. evaluation routes) gives disjoint routes.
+    Route ids (``type_index * 10000 + k``) are stable across calls and unique across the suite; seeds are
+    ``base_seed + type_index * 1000 + k``. A different ``first_index`` (training routes from 0, evaluation routes
+    from 500 or 1000) gives routes that share no seed with the first ones of their type.
     """
+    if first_index < 0 or first_index + n_routes_per_type > ROUTE_ID_STRIDE:
+        raise ValueError(
+            f"route indices must lie in [0, {ROUTE_ID_STRIDE}), got {first_index}..{first_index + n_routes_per_type - 1}"
+        )
     routes = []
     for type_index, sim_type in enumerate(SCENARIO_TYPES):
         if types is not None and sim_type not in types:
             continue
         for k in range(first_index, first_index + n_routes_per_type):
-            route_id = type_index * SEED_STRIDE + k
-            routes.append(RouteSpec(sim_type, base_seed + route_id, route_id))
+            routes.append(
+                RouteSpec(
+                    sim_type, base_seed + SEED_STRIDE * type_index + k, ROUTE_ID_STRIDE * type_index + k
+                )
+            )
     return routes
 
 

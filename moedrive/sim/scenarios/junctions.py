@@ -31,7 +31,7 @@ from moedrive.sim.world import (
 
 SPAWN_LONGITUDINAL = 40.0
 """Flow vehicles appear this far along the 100 m intersection approaches (about 60 m before the junction, out of
-the camera's view) and leave 40 m past it: fewer vehicles alive means faster steps."""
+the camera's view) and leave 60 m past it: fewer vehicles alive means faster steps."""
 
 # Ego turn choices from the south approach (corner 0): connector lane end node, exit node, RoadOption.
 INTERSECTION_TURNS = {
@@ -153,7 +153,7 @@ class SimUnsignalizedIntersection(_IntersectionScenario):
                 self, lane_index, destination, self.time_limit_s, (6.0, 14.0), (7.5, 9.5), (-9.0, 4.0)
             )
         self.hooks.append(VehicleSpawner(place_or_schedule(self, schedule)))
-        self.hooks.append(ExitCleaner({"o0", "o1", "o2", "o3"}, margin=60.0))
+        self.hooks.append(ExitCleaner({"o0", "o1", "o2", "o3"}, margin=40.0))
         self.road.objects.append(YieldLine(self.road, ("o0", "ir0", 0)))
         self.ego_route(turn, "yield")
         self.params = {"turn": turn}
@@ -191,7 +191,7 @@ class SimTrafficLight(_IntersectionScenario):
                 self, lane_index, destination, self.time_limit_s, (3.0, 7.0), (7.5, 9.5), (-9.0, 2.0)
             )
         self.hooks.append(VehicleSpawner(place_or_schedule(self, schedule, lights), lights=lights))
-        self.hooks.append(ExitCleaner({"o0", "o1", "o2", "o3"}, margin=60.0))
+        self.hooks.append(ExitCleaner({"o0", "o1", "o2", "o3"}, margin=40.0))
         self.ego_route(turn, "light", light=lights[("o0", "ir0", 0)])
         self.params = {"turn": turn, "clock_offset": clock.offset}
 
@@ -251,7 +251,7 @@ class SimRoundabout(SimEnv):
 
         # Circulating traffic on the outer lane: some already in the ring, more arriving from the north-west.
         destinations = ("exr", "nxr", "wxr", "sxr")
-        for _ in range(self.integers(1, 4)):
+        for _ in range(self.integers(2, 5)):
             edge = self.RING[self.integers(1, len(self.RING))]
             lane_index = (edge, self.RING[(self.RING.index(edge) + 1) % len(self.RING)], 1)
             lane = net.get_lane(lane_index)
@@ -273,7 +273,7 @@ class SimRoundabout(SimEnv):
                     t, ("ne", "wx", 1), self.uniform(6.5, 8.0), destinations[self.integers(0, 3)]
                 )
             )
-            t += self.uniform(2.5, 6.0)
+            t += self.uniform(1.8, 4.0)
         self.hooks.append(VehicleSpawner(schedule))
         self.hooks.append(ExitCleaner({"exr", "nxr", "wxr", "sxr"}, margin=80.0))
         self.road.objects.append(YieldLine(self.road, ("ses", "se", 0)))
