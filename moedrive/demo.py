@@ -57,7 +57,12 @@ def _closed_loop_task(task: dict[str, Any]) -> dict[str, Any]:
         factory = lambda: PlannerPolicy.from_checkpoint(ckpt, overrides=overrides)  # noqa: E731
     data = evaluate_suite(factory, routes, out_json=task["out_json"], progress=False)
     scores = score_results(data, len(routes), abilities="embedded")
-    return {"label": task["label"], "tau": task.get("tau"), "scores": scores, "records": data["_checkpoint"]["records"]}
+    return {
+        "label": task["label"],
+        "tau": task.get("tau"),
+        "scores": scores,
+        "records": data["_checkpoint"]["records"],
+    }
 
 
 def _run_closed_loop(tasks: list[dict[str, Any]], workers: int) -> dict[str, dict[str, Any]]:
@@ -67,24 +72,29 @@ def _run_closed_loop(tasks: list[dict[str, Any]], workers: int) -> dict[str, dic
 
     results = {}
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        for result in tqdm(pool.imap_unordered(_closed_loop_task, tasks), total=len(tasks), desc="closed loop", unit="run"):
+        for result in tqdm(
+            pool.imap_unordered(_closed_loop_task, tasks), total=len(tasks), desc="closed loop", unit="run"
+        ):
             results[result["label"]] = result
     return results
 
 
 def _qualitative(ckpt: Path, routes: list, out_dir: Path) -> list:
     """One frame per ability with every expert's trajectory drawn (GEMINUS, tau = 0.5)."""
+    from tqdm import tqdm
+
     from moedrive.evaluation.report import draw_trajectories
     from moedrive.scenarios import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSET_TITLES, SUBSETS
     from moedrive.sim.camera import CameraConfig
-    from moedrive.sim.closed_loop import run_route
+    from moedrive.sim.closed_loop import EpisodeConfig, run_route
     from moedrive.sim.policies import PlannerPolicy
 
     policy = PlannerPolicy.from_checkpoint(str(ckpt))
     policy.all_experts = True
     camera = CameraConfig()
     panels, done = [], set()
-    for spec in routes:
+    short = EpisodeConfig(time_limit_s=6.0)  # a frame from the first seconds of each route is enough
+    for spec in tqdm(routes, desc="qualitative frames", unit="route"):
         subset = SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[spec.sim_type][0]]
         if subset in done:
             continue
@@ -94,7 +104,7 @@ def _qualitative(ckpt: Path, routes: list, out_dir: Path) -> list:
             if state.observation.image is not None and "all_waypoints" in state.info:
                 frames.append((state.observation.image.copy(), state.info))
 
-        run_route(spec, policy, on_step=collect)
+        run_route(spec, policy, config=short, on_step=collect)
         if not frames:
             continue
         image, info = frames[len(frames) // 2]
@@ -110,19 +120,35 @@ def _qualitative(ckpt: Path, routes: list, out_dir: Path) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="moedrive demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="moedrive demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", default="outputs/demo", help="output folder (default: outputs/demo)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--routes-per-type", type=int, default=8, help="recorded expert clips per scenario type")
+    parser.add_argument(
+        "--routes-per-type", type=int, default=8, help="recorded expert clips per scenario type"
+    )
     parser.add_argument("--val-routes-per-type", type=int, default=1)
-    parser.add_argument("--eval-routes-per-type", type=int, default=2, help="held-out closed-loop routes per type")
+    parser.add_argument(
+        "--eval-routes-per-type", type=int, default=2, help="held-out closed-loop routes per type"
+    )
     parser.add_argument("--epochs", type=int, default=6)
-    parser.add_argument("--taus", default="0.0,0.3,0.7,1.01", help="extra GEMINUS thresholds driven closed loop")
-    parser.add_argument("--workers", type=int, default=2, help="parallel processes for recording and closed loop")
+    parser.add_argument(
+        "--taus", default="0.0,0.3,0.7,1.01", help="extra GEMINUS thresholds driven closed loop"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=2, help="parallel processes for recording and closed loop"
+    )
     args = parser.parse_args(argv)
 
-    from moedrive.evaluation.report import closed_loop_utilization, plot_ds_vs_tau, plot_utilization_per_ability
-    from moedrive.evaluation.report import qualitative_grid, write_report
+    from moedrive.evaluation.report import (
+        closed_loop_utilization,
+        plot_ds_vs_tau,
+        plot_utilization_per_ability,
+        qualitative_grid,
+        write_report,
+    )
+    from moedrive.sim.closed_loop import EpisodeConfig
     from moedrive.sim.recorder import record_dataset
     from moedrive.sim.render import render_route_gif
     from moedrive.sim.scenarios import suite
@@ -140,7 +166,20 @@ def main(argv: list[str] | None = None) -> int:
         data_dir, args.routes_per_type, seed=args.seed, val_routes_per_type=args.val_routes_per_type,
         workers=args.workers,
     )  # fmt: skip
-    _moedrive("data", "index", str(data_dir), "--val-clips", str(data_dir / "val_clips.txt"), "--scenario-table", "embedded", "--no-teacher", "--cache", "--image-size", "64", "128")
+    _moedrive(
+        "data",
+        "index",
+        str(data_dir),
+        "--val-clips",
+        str(data_dir / "val_clips.txt"),
+        "--scenario-table",
+        "embedded",
+        "--no-teacher",
+        "--cache",
+        "--image-size",
+        "64",
+        "128",
+    )
     timings["record + index"] = time.perf_counter() - t
 
     # 2. train the four ablations in one multirun ------------------------------------------------------------
@@ -166,7 +205,10 @@ def main(argv: list[str] | None = None) -> int:
     route_dicts = [{"sim_type": r.sim_type, "seed": r.seed, "route_id": r.route_id} for r in routes]
     taus = [float(x) for x in args.taus.split(",") if x.strip()]
     tasks = [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
-    tasks += [{"label": v, "kind": "planner", "ckpt": str(runs_dir / v / "checkpoints" / "last.ckpt")} for v in VARIANTS]
+    tasks += [
+        {"label": v, "kind": "planner", "ckpt": str(runs_dir / v / "checkpoints" / "last.ckpt")}
+        for v in VARIANTS
+    ]
     tasks += [
         {"label": f"geminus_tau{tau}", "kind": "planner", "tau": tau, "ckpt": str(runs_dir / "geminus" / "checkpoints" / "last.ckpt")}
         for tau in taus
@@ -204,15 +246,22 @@ def main(argv: list[str] | None = None) -> int:
     from moedrive.sim.policies import PlannerPolicy
 
     gif_route = next(r for r in routes if r.sim_type == "SimStaticObstacle")
-    render_route_gif(gif_route, PlannerPolicy.from_checkpoint(str(geminus_ckpt)), out / "route.gif")
+    print("rendering route.gif ...", flush=True)
+    render_route_gif(
+        gif_route, PlannerPolicy.from_checkpoint(str(geminus_ckpt)), out / "route.gif",
+        config=EpisodeConfig(time_limit_s=15.0),
+    )  # fmt: skip
     timings["figures"] = time.perf_counter() - t
 
     report = {
         "closed_loop": closed_loop,
         "open_loop": {
-            v: {"l2_avg": m["l2_avg"], "router_accuracy": m["router_accuracy"], "l2": m["l2"]} for v, m in open_loop.items()
+            v: {"l2_avg": m["l2_avg"], "router_accuracy": m["router_accuracy"], "l2": m["l2"]}
+            for v, m in open_loop.items()
         },
-        "tau_sweep_closed_loop": [{"tau": a, "driving_score": b, "success_rate": c} for a, b, c in sorted(tau_points)],
+        "tau_sweep_closed_loop": [
+            {"tau": a, "driving_score": b, "success_rate": c} for a, b, c in sorted(tau_points)
+        ],
         "closed_loop_utilization": utilization,
         "meta": {
             "seed": args.seed,

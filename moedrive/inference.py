@@ -135,7 +135,7 @@ class Planner:
                 f"(prepare it with moedrive.data.bench2drive.camera.prepare_camera); got {image.shape} {image.dtype}"
             )
         batch = {
-            "image": torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].to(self.device),
+            "image": torch.from_numpy(np.array(image, copy=True)).permute(2, 0, 1)[None].to(self.device),
             "speed": torch.tensor([float(speed)], device=self.device),
             "target_point": torch.as_tensor(
                 np.asarray(target_point, dtype=np.float32).reshape(1, 2), device=self.device

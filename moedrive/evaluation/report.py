@@ -92,11 +92,13 @@ def plot_ds_vs_tau(points: Sequence[tuple[float, float, float]], path: Path) -> 
     plt.close(fig)
 
 
-def plot_utilization_per_ability(utilization: Mapping[str, Mapping[str, float]], experts: list[str], path: Path) -> None:
+def plot_utilization_per_ability(
+    utilization: Mapping[str, Mapping[str, float]], experts: list[str], path: Path
+) -> None:
     """Stacked bars: share of closed-loop steps each expert drove, per ability (Table V, closed loop)."""
     plt = _pyplot()
     groups = ["overall", *SUBSETS]
-    fig, ax = plt.subplots(figsize=(7, 3.4), dpi=120)
+    fig, ax = plt.subplots(figsize=(8, 3.4), dpi=120)
     bottom = np.zeros(len(groups))
     for i, expert in enumerate(experts):
         values = np.array([utilization.get(g, {}).get(expert, 0.0) * 100 for g in groups])
@@ -106,7 +108,7 @@ def plot_utilization_per_ability(utilization: Mapping[str, Mapping[str, float]],
     ax.set_xticks(range(len(groups)), ["Overall"] + [SUBSET_TITLES[s] for s in SUBSETS], rotation=15)
     ax.set_ylabel("% of policy steps")
     ax.set_title("GEMINUS expert utilisation per ability (closed loop)")
-    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.22))
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -156,7 +158,9 @@ def qualitative_grid(panels: Sequence[Any], experts: list[str], path: Path) -> N
         return
     width, height = panels[0].size
     legend_h = 18
-    grid = Image.new("RGB", (width * 2 + 6, (height + 6) * ((len(panels) + 1) // 2) + legend_h), (255, 255, 255))
+    grid = Image.new(
+        "RGB", (width * 2 + 6, (height + 6) * ((len(panels) + 1) // 2) + legend_h), (255, 255, 255)
+    )
     for i, panel in enumerate(panels):
         grid.paste(panel, ((i % 2) * (width + 6), (i // 2) * (height + 6) + legend_h))
     draw = ImageDraw.Draw(grid)
@@ -196,7 +200,10 @@ def table_iii(closed_loop: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 def open_loop_table(open_loop: Mapping[str, Mapping[str, Any]]) -> str:
-    lines = ["| Method | Avg. L2 (m) | L2 0.5 s | L2 1.0 s | L2 1.5 s | L2 2.0 s | Router accuracy (%) |", "|---|" + "---:|" * 6]
+    lines = [
+        "| Method | Avg. L2 (m) | L2 0.5 s | L2 1.0 s | L2 1.5 s | L2 2.0 s | Router accuracy (%) |",
+        "|---|" + "---:|" * 6,
+    ]
     for variant, m in open_loop.items():
         acc = m.get("router_accuracy")
         l2 = m.get("l2", {})

@@ -13,14 +13,18 @@ DATA = ["data=synthetic", "data.dataset.num_samples={train:640,val:200,test:400}
 @pytest.fixture(scope="module")
 def geminus_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("geminus")
-    run_moedrive("fit", "experiment=geminus", *DATA, "trainer.max_epochs=6", f"hydra.run.dir={run_dir}", *QUIET)
+    run_moedrive(
+        "fit", "experiment=geminus", *DATA, "trainer.max_epochs=6", f"hydra.run.dir={run_dir}", *QUIET
+    )
     return run_dir
 
 
 def _test(run_dir, tmp_path, *overrides):
     out = tmp_path / "test"
     ckpt = run_dir / "checkpoints" / "last.ckpt"
-    run_moedrive("test", "experiment=geminus", *DATA, f"ckpt_path={ckpt}", f"hydra.run.dir={out}", *QUIET, *overrides)
+    run_moedrive(
+        "test", "experiment=geminus", *DATA, f"ckpt_path={ckpt}", f"hydra.run.dir={out}", *QUIET, *overrides
+    )
     metrics = read_metrics(out)
     assert metrics["stage"] == "test" and metrics["num_samples"] == 400
     return metrics
