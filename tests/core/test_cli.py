@@ -168,3 +168,13 @@ def test_config_tree_ships_in_the_wheel(tmp_path):
     assert out[0].startswith(str(tmp_path / "site")) and out[1].startswith(str(tmp_path / "site"))
     assert out[2] == "scenario_aware"
     json.dumps(out)
+
+
+def test_same_seed_gives_the_same_open_loop_figures(tmp_path):
+    args = ["fit", "experiment=geminus", "data=synthetic", "trainer.deterministic=true", "seed=3", *TINY]
+    first, second = tmp_path / "a", tmp_path / "b"
+    run_moedrive(*args, f"hydra.run.dir={first}")
+    run_moedrive(*args, f"hydra.run.dir={second}")
+    a, b = read_metrics(first), read_metrics(second)
+    assert a["l2"] == b["l2"] and a["router_accuracy"] == b["router_accuracy"]
+    assert a["expert_utilization"] == b["expert_utilization"]
