@@ -166,9 +166,33 @@ def format_targets(targets: dict[str, dict[str, Any]], quick: bool) -> str:
     return "\n".join(lines)
 
 
+def format_markdown(rows: list[Row], targets: dict[str, dict[str, Any]], machine: dict[str, Any]) -> str:
+    """The table and the targets as Markdown (what docs/performance.md shows)."""
+    lines = [
+        f"Machine: {machine_line(machine)}; clock: {machine.get('clock', 'wall')}.",
+        "",
+        "| suite | setup | batch | case vs baseline | value | baseline | unit | ratio | spread | note |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        spread = "-" if r.spread is None else f"{100 * r.spread:.0f}%"
+        batch = "-" if r.batch is None else str(r.batch)
+        lines.append(
+            f"| {r.suite} | {r.setup} | {batch} | {r.case} vs {r.baseline} | {_fmt(r.value)} | "
+            f"{_fmt(r.baseline_value)} | {r.unit} | {r.ratio:.3f} | {spread} | {r.note} |"
+        )
+    lines += ["", "| target | ratio | bound | verdict |", "|---|---|---|---|"]
+    for key, t in targets.items():
+        verdict = "n/a" if t["pass"] is None else ("PASS" if t["pass"] else "MISS")
+        ratio = "-" if t["ratio"] is None else f"{t['ratio']:.3f}"
+        lines.append(f"| `{key}` | {ratio} | {t['target']} | {verdict} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="moedrive bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, help="write the table, machine and target ratios as JSON")
+    parser.add_argument("--markdown", type=Path, help="also write the table and targets as Markdown")
     parser.add_argument("--quick", action="store_true", help="toy sizes, single rounds (a smoke test)")
     parser.add_argument("--full", action="store_true", help="paper config at batch 96 end to end (very slow)")
     parser.add_argument(
@@ -261,6 +285,10 @@ def main(argv: list[str] | None = None) -> int:
     total = time.perf_counter() - start
     print(f"\nTotal {total:.0f} s.")
 
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(format_markdown(rows, targets, machine))
+        log(f"wrote {args.markdown}")
     if args.out:
         report: dict[str, Any] = {
             "machine": machine,

@@ -6,7 +6,8 @@ import json
 import math
 import time
 
-from moedrive.bench.cli import TARGETS, evaluate_targets, format_table
+from moedrive.bench.cli import TARGETS, evaluate_targets, format_markdown, format_table
+from moedrive.bench.machine import describe_machine
 from moedrive.bench.suites import Row
 from moedrive.bench.timing import Timings, interleaved
 from moedrive.testing import run_moedrive
@@ -70,3 +71,5 @@ def test_targets_pass_and_miss_by_their_direction():
     assert targets["geminus_vs_single_train_throughput"]["pass"] is True
     assert targets["loader_vs_decode_bound"]["ratio"] is None
     assert "geminus vs base" in format_table(rows)
+    markdown = format_markdown(rows, targets, describe_machine())
+    assert "| `geminus_vs_single_latency_b1` | 1.040 | <= 1.05 | PASS |" in markdown
