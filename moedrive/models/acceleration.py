@@ -87,9 +87,7 @@ def compile_available() -> tuple[bool, str]:
     return False, "torch.compile on CPU needs a C++ compiler (c++/g++/clang++) on PATH; none was found"
 
 
-def apply_runtime(
-    policy: nn.Module, options: RuntimeOptions | Mapping[str, Any] | None
-) -> nn.Module:
+def apply_runtime(policy: nn.Module, options: RuntimeOptions | Mapping[str, Any] | None) -> nn.Module:
     """Apply ``options`` to ``policy`` (a :class:`~moedrive.models.policy.DrivingPolicy`) in place; returns it.
 
     Works for inference and for training (autocast covers the backward of what ran under it). Apply once, after

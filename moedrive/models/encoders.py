@@ -112,7 +112,9 @@ class TimmImageEncoder(ImageEncoder):
         classifier = self.backbone.get_classifier() if hasattr(self.backbone, "get_classifier") else None
         head_names = {name for name, module in self.backbone.named_modules() if module is classifier and name}
         resized = {
-            k for k, v in state.items() if k in own and own[k].shape != v.shape and k.rsplit(".", 1)[0] in head_names
+            k
+            for k, v in state.items()
+            if k in own and own[k].shape != v.shape and k.rsplit(".", 1)[0] in head_names
         }
         state = {k: v for k, v in state.items() if k not in resized}
         missing, unexpected = self.backbone.load_state_dict(state, strict=False)
