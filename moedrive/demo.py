@@ -184,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # 2. train the four ablations in one multirun ------------------------------------------------------------
     common = [
-        "data=embedded", f"data.dataset.root={data_dir}", f"seed={args.seed}", "trainer.deterministic=true",
+        "data=embedded", f"data.dataset.root={data_dir}", f"data.dataset.max_samples={args.max_samples}",
+        f"seed={args.seed}", "trainer.deterministic=true",
         "trainer.enable_progress_bar=true",
     ]  # fmt: skip
     t = time.perf_counter()
@@ -266,8 +267,9 @@ def main(argv: list[str] | None = None) -> int:
         "meta": {
             "seed": args.seed,
             "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-            "train_clips": summary.get("train_clips", summary.get("clips_train")),
-            "val_clips": summary.get("val_clips", summary.get("clips_val")),
+            "train_clips": summary["train_clips"],
+            "val_clips": summary["val_clips"],
+            "expert_failures_while_recording": len(summary["expert_failures"]),
             "epochs": args.epochs,
             "eval_routes": len(routes),
             "eval_routes_per_type": args.eval_routes_per_type,
