@@ -87,59 +87,110 @@ Segments = tuple[tuple[int, int, int], ...]
 """``(expert, start, stop)`` row ranges of a batch sorted by expert; expert -1 marks rows whose output is zero."""
 
 
+def _autocast_dtype(device_type: str) -> torch.dtype | None:
+    """The autocast dtype active for ``device_type``, or None (``torch.is_autocast_enabled(device)`` is 2.4+)."""
+    try:
+        if torch.is_autocast_enabled(device_type):
+            return torch.get_autocast_dtype(device_type)
+    except TypeError:  # pragma: no cover - torch < 2.4
+        if device_type == "cpu" and torch.is_autocast_cpu_enabled():
+            return torch.get_autocast_cpu_dtype()
+        if device_type == "cuda" and torch.is_autocast_enabled():
+            return torch.get_autocast_gpu_dtype()
+    return None
+
+
 class _SegmentLinear(torch.autograd.Function):
     """``y[s:t] = x[s:t] @ W[e]^T + b[e]`` for each segment: one matmul per expert, one autograd node per layer.
 
     Splitting the stacked weight into per-expert views under autograd costs a full-size copy per layer in the
     backward (``unbind``'s backward stacks the pieces); here each expert's weight gradient is written straight
     into its slice of one ``[E, out, in]`` gradient, and the elementwise GRU maths around it runs once on the
-    whole sorted batch instead of once per expert.
+    whole sorted batch instead of once per expert. Under autocast the matmuls run in the autocast dtype, as
+    ``F.linear`` would (only the used experts' weights are cast), and gradients come back in the inputs' dtypes.
     """
 
     @staticmethod
     def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None, segments: Segments) -> Tensor:
-        out = x.new_empty(x.shape[0], weight.shape[1])
-        for e, start, stop in segments:
-            rows = out[start:stop]
-            if e < 0:
-                rows.zero_()
-            elif bias is not None:
-                torch.addmm(bias[e], x[start:stop], weight[e].t(), out=rows)
-            else:
-                torch.mm(x[start:stop], weight[e].t(), out=rows)
+        autocast = _autocast_dtype(x.device.type)
+        dtype = autocast or torch.promote_types(x.dtype, weight.dtype)
+        ctx.x_dtype, ctx.native = x.dtype, dtype == weight.dtype == x.dtype and autocast is None
         ctx.segments = segments
         ctx.absent = sorted(set(range(weight.shape[0])) - {e for e, _, _ in segments})
         ctx.has_bias = bias is not None
+        if ctx.native:  # the common case: no casts, no autocast context
+            out = _segment_forward(x, weight, bias, segments)
+        else:
+            x = x.to(dtype)
+            with torch.autocast(x.device.type, enabled=False):
+                out = _segment_forward(x, weight, bias, segments, dtype)
         ctx.save_for_backward(x, weight)
         return out
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
-        x, weight = ctx.saved_tensors
-        grad = grad.contiguous()
-        grad_x = grad_w = grad_b = None
-        if ctx.needs_input_grad[0]:
-            grad_x = torch.empty_like(x)
-            for e, start, stop in ctx.segments:
-                if e < 0:
-                    grad_x[start:stop].zero_()
-                else:
-                    torch.mm(grad[start:stop], weight[e], out=grad_x[start:stop])
-        if ctx.needs_input_grad[1]:
-            grad_w = torch.empty_like(weight)
-            for e, start, stop in ctx.segments:
-                if e >= 0:
-                    torch.mm(grad[start:stop].t(), x[start:stop], out=grad_w[e])
-            for e in ctx.absent:  # experts without rows get zero, as with any routed expert
-                grad_w[e].zero_()
-        if ctx.has_bias and ctx.needs_input_grad[2]:
-            grad_b = weight.new_empty(weight.shape[0], weight.shape[1])
-            for e, start, stop in ctx.segments:
-                if e >= 0:
-                    torch.sum(grad[start:stop], dim=0, out=grad_b[e])
-            for e in ctx.absent:
-                grad_b[e].zero_()
-        return grad_x, grad_w, grad_b, None
+        if ctx.native:
+            return _segment_backward(ctx, grad.contiguous(), None)
+        with torch.autocast(grad.device.type, enabled=False):
+            return _segment_backward(ctx, grad, ctx.saved_tensors[0].dtype)
+
+
+def _segment_forward(
+    x: Tensor, weight: Tensor, bias: Tensor | None, segments: Segments, dtype: torch.dtype | None = None
+) -> Tensor:
+    out = x.new_empty(x.shape[0], weight.shape[1])
+    for e, start, stop in segments:
+        rows = out[start:stop]
+        if e < 0:
+            rows.zero_()
+            continue
+        w = weight[e] if dtype is None else weight[e].to(dtype)
+        if bias is not None:
+            torch.addmm(bias[e] if dtype is None else bias[e].to(dtype), x[start:stop], w.t(), out=rows)
+        else:
+            torch.mm(x[start:stop], w.t(), out=rows)
+    return out
+
+
+def _segment_backward(ctx: Any, grad: Tensor, dtype: torch.dtype | None) -> tuple[Tensor | None, ...]:
+    """Gradients of :class:`_SegmentLinear`; ``dtype`` is the (autocast) compute dtype, None when native."""
+    x, weight = ctx.saved_tensors
+    if dtype is not None:
+        grad = grad.to(dtype).contiguous()
+    grad_x = grad_w = grad_b = None
+    if ctx.needs_input_grad[0]:
+        grad_x = torch.empty_like(x)
+        for e, start, stop in ctx.segments:
+            if e < 0:
+                grad_x[start:stop].zero_()
+            else:
+                w = weight[e] if dtype is None else weight[e].to(dtype)
+                torch.mm(grad[start:stop], w, out=grad_x[start:stop])
+        if grad_x.dtype != ctx.x_dtype:
+            grad_x = grad_x.to(ctx.x_dtype)
+    if ctx.needs_input_grad[1]:
+        grad_w = torch.empty_like(weight)
+        for e, start, stop in ctx.segments:
+            if e < 0:
+                continue
+            if dtype is None:
+                torch.mm(grad[start:stop].t(), x[start:stop], out=grad_w[e])
+            else:
+                grad_w[e].copy_(grad[start:stop].t() @ x[start:stop])
+        for e in ctx.absent:  # experts without rows get zero, as with any routed expert
+            grad_w[e].zero_()
+    if ctx.has_bias and ctx.needs_input_grad[2]:
+        grad_b = weight.new_empty(weight.shape[0], weight.shape[1])
+        for e, start, stop in ctx.segments:
+            if e < 0:
+                continue
+            if dtype is None:
+                torch.sum(grad[start:stop], dim=0, out=grad_b[e])
+            else:
+                grad_b[e].copy_(grad[start:stop].sum(dim=0))
+        for e in ctx.absent:
+            grad_b[e].zero_()
+    return grad_x, grad_w, grad_b, None
 
 
 def segment_linear(x: Tensor, weight: Tensor, bias: Tensor | None, segments: Segments) -> Tensor:

@@ -138,6 +138,34 @@ def test_constant_expert_gradients_equal_the_routed_path():
         torch.testing.assert_close(by_int[name], want, atol=1e-5, rtol=1e-4, msg=name)
 
 
+@pytest.mark.parametrize("mode", MODES)
+def test_every_dispatch_mode_trains_under_bf16_autocast(mode):
+    """Mixed precision (Lightning's ``bf16-mixed``) runs every scheme; gradients stay close to fp32's."""
+    base = _bank("gru", dispatch=mode).train()
+    feature, target = _inputs(11)
+    index = INDICES["every expert"]
+    reference = _gradients(base, feature, target, index)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        bank = _with_dispatch(base, mode)
+        bank.zero_grad(set_to_none=True)
+        f = feature.clone().requires_grad_()
+        out = bank(f, target, index)
+        loss = (
+            out.waypoints.float().square().sum()
+            + out.value.float().sum()
+            + out.feature.float().square().mean()
+        )
+    loss.backward()
+    assert f.grad.dtype == torch.float32 and bank.gru_hh.weight.grad.dtype == torch.float32
+    # bf16 rounding flips some ReLU masks: compare the whole gradient's direction, not elementwise
+    got = torch.cat([p.grad.flatten() for _, p in bank.named_parameters()] + [f.grad.flatten()])
+    want = torch.cat(
+        [reference[n].flatten() for n, _ in bank.named_parameters()] + [reference["<feature>"].flatten()]
+    )
+    assert torch.isfinite(got).all()
+    assert float(torch.nn.functional.cosine_similarity(got, want, dim=0)) > 0.99
+
+
 # -- unchosen experts do no work ---------------------------------------------------------------------------------
 class ExpertTouches(TorchDispatchMode):
     """Records which experts' slices of the bank's stacked parameters each computing op reads.
