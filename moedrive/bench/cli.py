@@ -5,7 +5,8 @@ interleaved with it round by round (see :mod:`moedrive.bench.timing`), so the nu
 or loaded machine. The table, the machine description and the target ratios are printed; ``--out`` also writes
 them as JSON, the target ratios under their own top-level keys (:data:`TARGETS`).
 
-The default mode takes about five minutes on two CPU cores; ``--quick`` (seconds, for a smoke test) runs every
+The default mode takes about four minutes on two (loaded) CPU cores, and each suite has a time budget
+(:data:`SUITE_BUDGET_S`) that keeps it under ten; ``--quick`` (seconds, for a smoke test) runs every
 suite at toy sizes: its ratios are only indicative. ``--full`` measures the paper config at batch 96 end to end
 (about 90 s per ResNet-34 forward on two cores) instead of composing it from the shared backbone's time.
 """
@@ -292,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         report: dict[str, Any] = {
             "machine": machine,
-            "settings": {k: v for k, v in vars(settings).items() if k != "extra"},
+            "settings": {k: v for k, v in vars(settings).items() if k != "deadline"},
             "suites": suite_info,
             "failures": failures,
             "seconds": round(total, 1),

@@ -17,7 +17,7 @@ import math
 import tempfile
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
@@ -98,7 +98,6 @@ class Settings:
     deadline: float | None = None
     """``time.perf_counter()`` after which the running suite does only the minimum rounds (set per suite)."""
     """``wall`` or ``cpu`` (thread CPU time; only meaningful with one torch thread). The loader is always wall."""
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def quick_settings(cls, seed: int = 0) -> Settings:
