@@ -70,6 +70,8 @@ class Settings:
     full: bool = False
     """Measure the paper config at batch 96 end to end (about 90 s per forward on 2 CPU cores) instead of composing it."""
     seed: int = 0
+    ablations: tuple[str, ...] = ABLATIONS
+    """Experiments compared (the baseline, SingleExpert, must be among them)."""
     big_batch: int = 96
     paper_image_size: tuple[int, int] = PAPER.image_size
     """The paper config's input size (``--quick`` shrinks it: its ratios are not the benchmark's)."""
@@ -104,6 +106,7 @@ class Settings:
         return cls(
             quick=True,
             seed=seed,
+            ablations=("single_expert", "geminus"),
             big_batch=32,
             paper_image_size=(64, 224),
             paper_b1_rounds=1,
@@ -226,7 +229,7 @@ def inference_suite(settings: Settings, log: Log) -> list[Row]:
     paper = dataclasses.replace(PAPER, image_size=tuple(settings.paper_image_size))
     for setup in (EMBEDDED, paper):
         log(f"inference: building the five ablations, {setup.label}")
-        policies = build_policies(setup, seed=settings.seed)
+        policies = build_policies(setup, settings.ablations, seed=settings.seed)
         batch = synthetic_batch(big, setup.image_size, seed=settings.seed, teacher=False)
         image_feature = None
         with torch.inference_mode():
@@ -368,7 +371,7 @@ def _paper_big_batch_composed(
 def head_suite(settings: Settings, log: Log) -> list[Row]:
     """(b) router + chosen expert (policy.forward with the encoders cut out) vs one nn.GRUCell TCP decoder."""
     big = settings.big_batch
-    policies = build_policies(EMBEDDED, seed=settings.seed)
+    policies = build_policies(EMBEDDED, settings.ablations, seed=settings.seed)
     batch = synthetic_batch(big, EMBEDDED.image_size, seed=settings.seed, teacher=False)
     with torch.inference_mode():
         feature = policies[BASELINE].encode(batch)[0]
@@ -416,7 +419,7 @@ def train_suite(settings: Settings, log: Log) -> list[Row]:
     size = settings.train_batch
     batch = synthetic_batch(size, EMBEDDED.image_size, seed=settings.seed, teacher=True)
     modules, optimizers = {}, {}
-    for name, cfg in model_configs(ABLATIONS, EMBEDDED.encoder).items():
+    for name, cfg in model_configs(settings.ablations, EMBEDDED.encoder).items():
         torch.manual_seed(settings.seed)
         module = MoEDriveModule(model=cfg)
         with torch.no_grad():
