@@ -175,7 +175,7 @@ def record_dataset(
     ``val_routes_per_type`` kept clips of each type form the validation split, listed one clip name per line
     in ``out_dir/val_clips.txt`` (the reader's ``val_clips`` file; ``train_clips.txt`` lists the rest). A
     ``summary.json`` reports counts, frames, failures and timing. ``workers > 1`` records routes in parallel
-    processes.
+    (spawned) processes: call it from a ``__main__``-guarded script.
     """
     config = config or RecorderConfig()
     out_dir = Path(out_dir)
@@ -191,9 +191,12 @@ def record_dataset(
     failures: list[dict] = []
     pool = None
     if workers > 1:
+        # A process pool that fails loudly (BrokenProcessPool) if a worker dies, e.g. when an unguarded script
+        # calls this (spawned workers re-import ``__main__``: keep the call under ``if __name__ == "__main__"``).
         import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
 
-        pool = multiprocessing.get_context("spawn").Pool(workers)
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
     try:
         next_index = dict.fromkeys(types, 0)
         while True:
@@ -208,7 +211,7 @@ def record_dataset(
             if not batch:
                 break
             tasks = [(spec, out_dir, config) for spec in batch]
-            results = pool.imap(_record_task, tasks) if pool is not None else map(_record_task, tasks)
+            results = pool.map(_record_task, tasks) if pool is not None else map(_record_task, tasks)
             for spec, result in zip(batch, results, strict=True):
                 result["route_id"], result["seed"], result["sim_type"] = (
                     spec.route_id,
@@ -223,8 +226,7 @@ def record_dataset(
                     failures.append(result)
     finally:
         if pool is not None:
-            pool.close()
-            pool.join()
+            pool.shutdown(cancel_futures=True)
         if bar is not None:
             bar.close()
     val, train = [], []
