@@ -30,6 +30,11 @@ optimizer:            # paper: Adam 1e-4, weight decay 1e-7, lr halved after epo
   lr_milestones: [30]
   lr_gamma: 0.5
 
+runtime:              # image-encoder speed-ups, each tested to match eager fp32 (docs/performance.md)
+  channels_last: false
+  bf16: false
+  compile: false
+
 checkpoint:
   monitor: val/l2_avg
   mode: min

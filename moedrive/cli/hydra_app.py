@@ -119,7 +119,9 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
-    module = MoEDriveModule(model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer)
+    module = MoEDriveModule(
+        model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer, runtime=cfg.get("runtime")
+    )
     datamodule = DrivingDataModule(**OmegaConf.to_container(cfg.data, resolve=True))
     checkpoints = ModelCheckpoint(
         dirpath=run_dir / "checkpoints",
