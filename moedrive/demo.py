@@ -126,15 +126,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="outputs/demo", help="output folder (default: outputs/demo)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--routes-per-type", type=int, default=8, help="recorded expert clips per scenario type"
+        "--routes-per-type", type=int, default=6, help="recorded expert clips per scenario type"
     )
     parser.add_argument("--val-routes-per-type", type=int, default=1)
     parser.add_argument(
         "--eval-routes-per-type", type=int, default=2, help="held-out closed-loop routes per type"
     )
-    parser.add_argument("--epochs", type=int, default=6)
+    parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument(
-        "--taus", default="0.0,0.3,0.7,1.01", help="extra GEMINUS thresholds driven closed loop"
+        "--max-samples",
+        type=int,
+        default=4000,
+        help="samples per split, evenly spread (10 Hz frames are redundant)",
+    )
+    parser.add_argument(
+        "--taus", default="0.0,0.25,0.75,1.01", help="extra GEMINUS thresholds driven closed loop"
     )
     parser.add_argument(
         "--workers", type=int, default=2, help="parallel processes for recording and closed loop"
