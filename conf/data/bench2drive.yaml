@@ -9,6 +9,7 @@ data:
     teacher: true
     scenario_table: bench2drive
     label_rule: last
+    max_samples: null
   batch_size: 96
   eval_batch_size: 96
   num_workers: -1

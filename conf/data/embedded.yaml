@@ -13,6 +13,7 @@ data:
     scenario_table: embedded     # sim scenario type -> GEMINUS subset (moedrive/scenarios.py)
     label_rule: last
     val_clips: ${data.dataset.root}/val_clips.txt
+    max_samples: null           # cap per split, evenly spread (the demo uses 4000)
   batch_size: 32
   eval_batch_size: 128
   num_workers: 1
