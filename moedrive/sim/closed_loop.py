@@ -310,7 +310,7 @@ def _record(
         "infractions": infractions,
         "scores": {
             "score_route": round(completion, 4),
-            "score_penalty": round(scoring.penalty_factor(infractions), 6),
+            "score_penalty": round(scoring.route_penalty(infractions), 6),
             "score_composed": round(composed, 4),
         },
         "meta": {
