@@ -90,27 +90,31 @@ def test_ddp_cpu_with_two_processes_finishes_an_epoch(tmp_path):
 
 def test_fit_killed_mid_epoch_resumes_to_the_same_step_count(tmp_path):
     args = [
-        "fit", "experiment=single_expert", "data=synthetic", "data.dataset.num_samples={train:320,val:32,test:32}",
+        "fit", "experiment=single_expert", "data=synthetic", "data.dataset.num_samples={train:960,val:32,test:32}",
         "data.batch_size=16", "trainer.max_epochs=2", "checkpoint.every_n_train_steps=5", *QUIET,
     ]  # fmt: skip
     reference = tmp_path / "reference"
     run_moedrive(*args, f"hydra.run.dir={reference}")
     steps = read_metrics(reference)["global_step"]
-    assert steps == 2 * 320 // 16
+    assert steps == 2 * 960 // 16
 
     killed = tmp_path / "killed"
     cmd = [sys.executable, "-m", "moedrive.cli.main", *args, f"hydra.run.dir={killed}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last = killed / "checkpoints" / "last.ckpt"
     deadline = time.time() + 300
-    while not last.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    time.sleep(0.5)
+    size = -1
+    while time.time() < deadline and proc.poll() is None:  # kill right after the first complete last.ckpt
+        current = last.stat().st_size if last.exists() else -1
+        if current > 0 and current == size:
+            break
+        size = current
+        time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert last.exists() and not (killed / "metrics.json").exists()
     saved_step = torch.load(last, weights_only=True, map_location="cpu")["global_step"]
-    assert 0 < saved_step < 320 // 16  # killed within the first epoch
+    assert 0 < saved_step < 960 // 16  # killed within the first epoch
 
     resumed = run_moedrive(*args, f"hydra.run.dir={killed}")
     assert "resuming from" in resumed.stdout + resumed.stderr
