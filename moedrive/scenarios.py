@@ -28,6 +28,16 @@ SUBSET_TITLES: dict[str, str] = {
 
 MERGING, OVERTAKING, EMERGENCY_BRAKE, GIVE_WAY, TRAFFIC_SIGN = range(5)
 
+EXPERT_COLOURS: dict[str, tuple[int, int, int]] = {
+    # RGB of each expert in the paper's Fig. 6; also the synthetic data's scenario cues and every plot's colours.
+    "global": (0, 0, 0),
+    "merging": (255, 220, 50),
+    "overtaking": (200, 100, 255),
+    "emergency_brake": (240, 80, 80),
+    "give_way": (0, 150, 255),
+    "traffic_sign": (100, 200, 0),
+}
+
 _MERGING_TYPES = (
     "CrossingBicycleFlow*", "EnterActorFlow*", "HighwayCutIn", "HighwayExit", "InterurbanActorFlow",
     "InterurbanAdvancedActorFlow", "LaneChange", "MergerIntoSlowTraffic", "MergerIntoSlowTrafficV2",

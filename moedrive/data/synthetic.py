@@ -22,6 +22,7 @@ from torch.utils.data import Dataset
 
 from moedrive.scenarios import (
     EMERGENCY_BRAKE,
+    EXPERT_COLOURS,
     GIVE_WAY,
     MERGING,
     OVERTAKING,
@@ -31,13 +32,9 @@ from moedrive.scenarios import (
 )
 from moedrive.types import NUM_COMMANDS, NUM_WAYPOINTS, WAYPOINT_DT
 
-CUE_COLOURS = {  # RGB, the paper's expert colours
-    MERGING: (255, 220, 50),
-    OVERTAKING: (200, 100, 255),
-    EMERGENCY_BRAKE: (240, 80, 80),
-    GIVE_WAY: (0, 150, 255),
-    TRAFFIC_SIGN: (100, 200, 0),
-}
+CUE_COLOURS = {
+    subset: EXPERT_COLOURS[name] for subset, name in enumerate(SUBSETS)
+}  # the paper's expert colours
 # Cue boxes as fractions of the image (top, bottom, left, right); the ego drives to the right from the left edge.
 CUE_BOXES = {
     MERGING: (0.05, 0.25, 0.30, 0.70),

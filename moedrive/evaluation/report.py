@@ -15,17 +15,8 @@ from typing import Any
 import numpy as np
 
 from moedrive.evaluation.tables import router_accuracy_table, utilization_table
-from moedrive.scenarios import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSET_TITLES, SUBSETS
+from moedrive.scenarios import EMBEDDED_SCENARIO_TYPE_SUBSETS, EXPERT_COLOURS, SUBSET_TITLES, SUBSETS
 
-# The paper's Fig. 6 colours (RGB 0-255) per expert name; other experts cycle through a neutral palette.
-EXPERT_COLOURS: dict[str, tuple[int, int, int]] = {
-    "global": (0, 0, 0),
-    "merging": (255, 220, 50),
-    "overtaking": (200, 100, 255),
-    "emergency_brake": (240, 80, 80),
-    "give_way": (0, 150, 255),
-    "traffic_sign": (100, 200, 0),
-}
 _FALLBACK = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114, 178), (213, 94, 0)]
 
 VARIANT_TITLES = {

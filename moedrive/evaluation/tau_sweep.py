@@ -38,6 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from moedrive.models.routers import normalized_entropy
+from moedrive.scenarios import EXPERT_COLOURS as SCENE_EXPERT_COLOURS
 from moedrive.scenarios import SUBSET_TITLES
 from moedrive.training.metrics import RoutingStats, WaypointL2, metrics_dict
 from moedrive.types import SCENARIO, SCENARIO_MULTI, TARGET_POINT, WAYPOINTS, Batch, to_device
@@ -48,12 +49,8 @@ DEFAULT_TAUS: tuple[float, ...] = tuple(round(0.1 * i, 1) for i in range(11))
 EXPERT_SETS = ("candidates", "all")
 
 GLOBAL_COLOUR = "#7f7f7f"
-EXPERT_COLOURS = {  # the paper's Fig. 6 expert colours (as the synthetic data's cues)
-    "merging": "#ffdc32",
-    "overtaking": "#c864ff",
-    "emergency_brake": "#f05050",
-    "give_way": "#0096ff",
-    "traffic_sign": "#64c800",
+EXPERT_COLOURS = {  # hex of the paper's Fig. 6 scene-expert colours (moedrive.scenarios.EXPERT_COLOURS)
+    name: "#{:02x}{:02x}{:02x}".format(*rgb) for name, rgb in SCENE_EXPERT_COLOURS.items() if name != "global"
 }
 
 
