@@ -242,13 +242,17 @@ class DualAwareRouter(_ScenarioClassifier):
         if self.training:
             scene = self._train_scene(probs, scenario) + self.scene_offset
         else:
-            scene = self.assign_for_tau(probs, self.tau)
+            scene = self.assign_for_tau(probs, self.tau, uncertainty)
         return RoutingDecision(assignment=scene, logits=logits, probs=probs, uncertainty=uncertainty)
 
     @staticmethod
-    def assign_for_tau(probs: Tensor, tau: float) -> Tensor:
-        """The inference assignment for a threshold, from stored probabilities (the tau sweep's one pass)."""
-        uncertainty = normalized_entropy(probs)
+    def assign_for_tau(probs: Tensor, tau: float, uncertainty: Tensor | None = None) -> Tensor:
+        """The inference assignment for a threshold, from stored probabilities (the tau sweep's one pass).
+
+        ``uncertainty`` (U of ``probs``) is reused when the caller already has it.
+        """
+        if uncertainty is None:
+            uncertainty = normalized_entropy(probs)
         return torch.where(
             uncertainty >= tau, torch.zeros_like(uncertainty, dtype=torch.long), probs.argmax(-1) + 1
         )
