@@ -1,9 +1,11 @@
-"""``moedrive b2d-score RESULTS.json [...] [--json OUT] [--routes-total 220] [--abilities bench2drive|embedded]``
+"""``moedrive b2d-score RESULTS.json [...] [--json OUT] [--routes-total N|auto] [--abilities bench2drive|embedded]``
 
 Driving Score, Success Rate, the five ability success rates and their mean from Bench2Drive leaderboard results
 files (see :mod:`moedrive.evaluation.b2d_score` for the exact semantics and their sources). Several files, or a
-directory of them (the per-process files of a multi-GPU evaluation), are scored as one evaluation. Also runnable as
-``python -m moedrive.cli.b2d_score``.
+directory of them (the per-process files of a multi-GPU evaluation), are scored as one evaluation. The number of
+routes divided by is the files' own ``_checkpoint.progress`` total (Bench2Drive's 220 for a file without one),
+unless ``--routes-total`` says otherwise; it is printed beside the scores and written as ``routes_total`` (with
+``routes_total_origin``) to ``--json``. Also runnable as ``python -m moedrive.cli.b2d_score``.
 """
 
 from __future__ import annotations
@@ -17,24 +19,28 @@ from moedrive.evaluation.b2d_score import (
     ABILITY_TABLES,
     BENCH2DRIVE_ROUTES_TOTAL,
     DUPLICATE_POLICIES,
+    ROUTES_TOTAL_FROM_FILE,
     ResultsFormatError,
     format_report,
     load_results,
     merge_results,
     results_files,
+    routes_total_of,
     score_results,
     warnings_for,
 )
 
 
-def _routes_total(text: str) -> int | None:
+def _routes_total(text: str) -> int | str | None:
     if text.lower() in ("auto", "none"):
         return None
+    if text.lower() == ROUTES_TOTAL_FROM_FILE:
+        return ROUTES_TOTAL_FROM_FILE
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"--routes-total must be a positive integer or 'auto', got {text!r}"
+            f"--routes-total must be a positive integer, 'auto' or 'file', got {text!r}"
         ) from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"--routes-total must be positive, got {value}")
@@ -53,9 +59,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--routes-total",
         type=_routes_total,
-        default=BENCH2DRIVE_ROUTES_TOTAL,
+        default=ROUTES_TOTAL_FROM_FILE,
         metavar="N",
-        help="routes in the benchmark; missing ones count as zero (default 220; 'auto' = the routes scored)",
+        help="routes in the benchmark; missing ones count as zero. Default 'file': the results' "
+        "_checkpoint.progress total (summed over files), or Bench2Drive's 220 when they have none; "
+        "'auto' = the routes scored",
     )
     p.add_argument(
         "--abilities",
@@ -80,15 +88,27 @@ def main(argv: list[str] | None = None) -> int:
         parts = [(str(f), load_results(f)) for f in files]
         data = merge_results(parts)
         source = parts[0][0] if len(parts) == 1 else f"{len(parts)} files"
+        total, origin = routes_total_of(parts, args.routes_total)
         result = score_results(
-            data, args.routes_total, args.abilities, duplicates=args.duplicates, source=source
+            data,
+            total,
+            args.abilities,
+            duplicates=args.duplicates,
+            source=source,
+            routes_total_origin=origin,
         )
     except (ResultsFormatError, ValueError) as exc:
         print(f"moedrive b2d-score: error: {exc}", file=sys.stderr)
         return 2
     result["sources"] = [str(f) for f in files]
     print(format_report(result, source))
-    for warning in warnings_for(result):
+    warnings = warnings_for(result)
+    if len(files) > 1 and origin == "_checkpoint.progress" and total != BENCH2DRIVE_ROUTES_TOTAL:
+        warnings.append(
+            f"the {len(files)} files' _checkpoint.progress totals sum to {total} routes, not Bench2Drive's "
+            f"{BENCH2DRIVE_ROUTES_TOTAL}; if a part's file is missing, pass --routes-total {BENCH2DRIVE_ROUTES_TOTAL}"
+        )
+    for warning in warnings:
         print(f"moedrive b2d-score: warning: {warning}", file=sys.stderr)
     if args.json:
         out = Path(args.json)

@@ -20,11 +20,16 @@ The semantics reproduced here, and where they come from (Thinklab-SJTU/Bench2Dri
   from a record can differ from the leaderboard's by up to ~0.005 points (it used the unrounded value).
   :func:`compose_route_score` implements this so a simulator can write leaderboard-format records
   (:func:`make_route_record`) with the same semantics.
-* **Driving Score** (``tools/merge_route_json.py``): the sum of ``score_composed`` over the records divided by 220;
-  routes missing from the file count as zero. The leaderboard's own ``global_record.scores_mean.score_composed``
-  is the same mean over the routes of its route file (``progress[1]``).
+* **Driving Score** (``tools/merge_route_json.py``): the sum of ``score_composed`` over the records divided by the
+  number of routes of the benchmark (220 for Bench2Drive); routes missing from the file count as zero. The
+  leaderboard's own ``global_record.scores_mean.score_composed`` is the same mean over the routes of its route file,
+  whose number it stores as ``_checkpoint.progress = [done, total]``.
 * **Success** (``merge_route_json.py`` and ``tools/ability_benchmark.py``): status exactly ``Completed`` or
-  ``Perfect`` and every infraction list empty except ``min_speed_infractions``. Success Rate = successes / 220.
+  ``Perfect`` and every infraction list empty except ``min_speed_infractions``. Success Rate = successes / total.
+* **The total** (:func:`routes_total_of`): an explicit ``routes_total`` wins; otherwise the file's
+  ``_checkpoint.progress[1]`` (the route file it was driven from: 220 for a Bench2Drive run, 100 for
+  ``moedrive drive --routes-per-type 10``; several files: the sum of theirs); otherwise, for a file that carries no
+  progress (``merge_route_json.py``'s ``merged.json``), Bench2Drive's 220. More records than the total is an error.
 * **Abilities** (``tools/ability_benchmark.py``): a route's type (its scenario name without the ``_<n>`` suffix)
   belongs to one or more of five ability lists (:data:`BENCH2DRIVE_ABILITY_TYPES`, copied from that script; they
   differ from the training subsets: ``SequentialLaneChange``, ``T_Junction``, ``VanillaNonSignalizedTurn`` and
@@ -367,6 +372,76 @@ def _leaderboard_reported(data: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
+ROUTES_TOTAL_FROM_FILE = "file"
+"""``routes_total`` value: take the total from the results' ``_checkpoint.progress`` (see :func:`routes_total_of`)."""
+
+
+def progress_total(data: Mapping[str, Any], source: str = "results") -> int | None:
+    """The route total a results dict states itself (``_checkpoint.progress[1]``), ``None`` when it has none.
+
+    The leaderboard writes ``progress = [routes done, routes in the route file]`` (an empty list before the first
+    route). Raises :class:`ResultsFormatError` for a malformed progress (not two integers, total not positive, or
+    more done than the total).
+    """
+    checkpoint = data.get("_checkpoint") if isinstance(data, Mapping) else None
+    progress = checkpoint.get("progress") if isinstance(checkpoint, Mapping) else None
+    if progress is None or progress == []:
+        return None
+    ok = (
+        isinstance(progress, list)
+        and len(progress) == 2
+        and all(_number(v) and float(v).is_integer() for v in progress)
+        and 0 <= progress[0] <= progress[1]
+        and progress[1] > 0
+    )
+    if not ok:
+        raise ResultsFormatError(
+            f"{source}: '_checkpoint.progress' must be [done, total] with 0 <= done <= total and total > 0, "
+            f"got {progress!r}"
+        )
+    return int(progress[1])
+
+
+def routes_total_of(
+    parts: Sequence[tuple[str, Mapping[str, Any]]], routes_total: int | str | None = ROUTES_TOTAL_FROM_FILE
+) -> tuple[int | None, str]:
+    """The number of routes to divide by, and where it came from (printed beside the scores).
+
+    Args:
+        parts: ``(source, results dict)`` of every file of one evaluation.
+        routes_total: an integer (given by the user: wins), ``None`` (the number of routes scored, resolved by
+            :func:`score_results`) or :data:`ROUTES_TOTAL_FROM_FILE`: the sum of the files'
+            ``_checkpoint.progress[1]``, or Bench2Drive's 220 when no file has a progress.
+
+    Returns:
+        ``(total or None, origin)`` with origin ``"given"``, ``"routes scored"``, ``"_checkpoint.progress"`` or
+        ``"Bench2Drive default (no _checkpoint.progress in the file)"``.
+
+    Raises:
+        ResultsFormatError: a malformed progress, or only some of several files carrying one (the total is then
+            unknown: pass it).
+    """
+    if routes_total is None:
+        return None, "routes scored"
+    if routes_total != ROUTES_TOTAL_FROM_FILE:
+        if isinstance(routes_total, bool) or not isinstance(routes_total, int):
+            raise ValueError(
+                f"routes_total must be an integer, None or {ROUTES_TOTAL_FROM_FILE!r}, got {routes_total!r}"
+            )
+        return routes_total, "given"
+    totals = {source: progress_total(data, source) for source, data in parts}
+    known = {s: t for s, t in totals.items() if t is not None}
+    if not known:
+        return BENCH2DRIVE_ROUTES_TOTAL, "Bench2Drive default (no _checkpoint.progress in the file)"
+    if len(known) < len(totals):
+        lacking = next(s for s, t in totals.items() if t is None)
+        raise ResultsFormatError(
+            f"{lacking}: no '_checkpoint.progress' while {len(known)} other file(s) have one, so the number of "
+            "routes is unknown; pass --routes-total N"
+        )
+    return sum(known.values()), "_checkpoint.progress"
+
+
 def _dedupe(records: list[dict[str, Any]], policy: str) -> tuple[list[dict[str, Any]], dict[str, int]]:
     counts: dict[str, int] = {}
     for rec in records:
@@ -384,27 +459,31 @@ def _dedupe(records: list[dict[str, Any]], policy: str) -> tuple[list[dict[str, 
 
 def score_results(
     data: Mapping[str, Any],
-    routes_total: int | None = BENCH2DRIVE_ROUTES_TOTAL,
+    routes_total: int | str | None = ROUTES_TOTAL_FROM_FILE,
     abilities: str = "bench2drive",
     *,
     duplicates: str = "last",
     source: str = "results",
+    routes_total_origin: str | None = None,
 ) -> dict[str, Any]:
     """Driving Score, Success Rate and the five ability success rates of one results dict.
 
     Args:
         data: a parsed leaderboard results file (``{"_checkpoint": {"records": [...]}, ...}``).
-        routes_total: the number of routes of the benchmark (220 for Bench2Drive); routes missing from ``data``
-            count as zero. ``None``: the number of routes scored.
+        routes_total: the number of routes of the benchmark; routes missing from ``data`` count as zero.
+            ``"file"`` (default, :data:`ROUTES_TOTAL_FROM_FILE`): ``data``'s ``_checkpoint.progress[1]``, or
+            Bench2Drive's 220 when it has none (:func:`routes_total_of`). ``None``: the number of routes scored.
         abilities: ``"bench2drive"`` (Bench2Drive's closed-loop ability lists) or ``"embedded"`` (moedrive's
             simulator scenario types, :data:`moedrive.scenarios.EMBEDDED_SCENARIO_TYPE_SUBSETS`).
         duplicates: what to do with several records of one route id: ``"last"`` (default, the leaderboard's
             resume semantics), ``"first"`` (``ability_benchmark.py``) or ``"all"`` (``merge_route_json.py``).
         source: a name for error messages (the file path).
+        routes_total_origin: where an integer ``routes_total`` came from (reported; default ``"given"``), e.g.
+            when the caller resolved it from several files with :func:`routes_total_of`.
 
     Returns:
         ``{"driving_score", "success_rate", "abilities": {ability: pct or None}, "multi_ability_mean",
-        "routes_scored", "routes_total"}`` (percentages 0-100; an ability with no route is ``None`` and left out of
+        "routes_scored", "routes_total", "routes_total_origin"}`` (percentages 0-100; an ability with no route is ``None`` and left out of
         the mean) plus ``ability_counts`` (``[successes, routes]``), ``duplicates`` (route id -> records),
         ``duplicate_policy``, ``unmatched_scenario_types`` and ``reported`` (the totals the file states itself).
 
@@ -421,13 +500,17 @@ def score_results(
         )
     records, dup_counts = _dedupe(_validated_records(data, source), duplicates)
     scored = len(records)
-    total = scored if routes_total is None else int(routes_total)
+    resolved, origin = routes_total_of([(source, data)], routes_total)
+    if resolved is not None and origin == "given" and routes_total_origin:
+        origin = routes_total_origin
+    total = scored if resolved is None else resolved
     if total <= 0:
         raise ResultsFormatError(f"{source}: routes_total must be positive, got {routes_total!r}")
     if scored > total:
+        dup = f", {len(dup_counts)} route id(s) duplicated" if dup_counts else ""
         raise ResultsFormatError(
-            f"{source}: {scored} route records scored but routes_total is {total} "
-            f"(duplicates: {len(dup_counts)} route ids; pass routes_total=None to use the records' count)"
+            f"{source}: {scored} route records but the total is {total} routes ({origin}{dup}); "
+            "pass the right total (--routes-total N, or 'auto' for the records' count)"
         )
 
     composed = sum(float(r["scores"]["score_composed"]) for r in records)
@@ -454,6 +537,7 @@ def score_results(
         "multi_ability_mean": sum(present) / len(present) if present else None,
         "routes_scored": scored,
         "routes_total": total,
+        "routes_total_origin": origin,
         "ability_counts": counts,
         "ability_table": abilities,
         "duplicates": dup_counts,
@@ -495,13 +579,19 @@ def results_files(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
 
 def merge_results(parts: Sequence[tuple[str, Mapping[str, Any]]]) -> dict[str, Any]:
     """Concatenate the records of several results dicts (e.g. the per-GPU files of a multi-process evaluation),
-    in the given order. A single part is returned with its own totals; merged parts carry only records."""
+    in the given order. A single part is returned with its own totals; merged parts carry the records and, when
+    every part has a ``_checkpoint.progress``, their summed progress (the total of the whole evaluation)."""
     if len(parts) == 1:
         return dict(parts[0][1])
     records: list[dict[str, Any]] = []
     for source, data in parts:
         records.extend(_validated_records(data, source))
-    return {"_checkpoint": {"records": records}}
+    merged: dict[str, Any] = {"records": records}
+    totals = [progress_total(data, source) for source, data in parts]
+    if all(t is not None for t in totals):
+        done = sum(int(data["_checkpoint"]["progress"][0]) for _, data in parts)
+        merged["progress"] = [done, sum(totals)]
+    return {"_checkpoint": merged}
 
 
 def format_report(result: Mapping[str, Any], source: str = "") -> str:
@@ -511,12 +601,14 @@ def format_report(result: Mapping[str, Any], source: str = "") -> str:
         return "   n/a" if v is None else f"{v:6.2f}"
 
     head = f"Bench2Drive score{f' of {source}' if source else ''}"
+    total = result["routes_total"]
+    origin = result.get("routes_total_origin", "")
     lines = [
         head,
-        f"  routes scored        {result['routes_scored']} of {result['routes_total']}"
-        f" (abilities: {result.get('ability_table', 'bench2drive')})",
-        f"  Driving Score        {result['driving_score']:6.2f}",
-        f"  Success Rate         {result['success_rate']:6.2f}",
+        f"  routes scored        {result['routes_scored']} of {total}"
+        f" (total: {origin or 'given'}; abilities: {result.get('ability_table', 'bench2drive')})",
+        f"  Driving Score        {result['driving_score']:6.2f}  (sum / {total} routes)",
+        f"  Success Rate         {result['success_rate']:6.2f}  (successes / {total} routes)",
     ]
     for name in ABILITIES:
         s, n = result["ability_counts"][name]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -268,7 +269,7 @@ def test_duplicates_policies_reported(tcp: dict) -> None:
 
 def test_more_routes_than_total_is_an_error() -> None:
     data = _results(*(make_route_record(f"RouteScenario_{i}_rep0", "Accident_1", 100.0) for i in range(3)))
-    with pytest.raises(ResultsFormatError, match="3 route records scored but routes_total is 2"):
+    with pytest.raises(ResultsFormatError, match=r"3 route records but the total is 2 routes \(given\)"):
         score_results(data, 2)
 
 
@@ -348,3 +349,147 @@ def test_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "cannot read" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli_main([str(TCP_MERGED), "--routes-total", "0"])
+
+
+# --- the total: the routes the file was driven from -----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def embedded_100(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[float], int]:
+    """A 100-route results file written by ``moedrive drive``'s own writer (``evaluate_suite``), with the routes
+    themselves made up (driving 100 routes would take minutes): (path, composed scores, successes)."""
+    import moedrive.sim.closed_loop as closed_loop
+    from moedrive.sim.scenarios import suite
+
+    def fake_route(spec, policy, config=None, index=0, **_):
+        k = spec.route_id % 10000
+        infractions = {"collisions_vehicle": ["hit"]} if k % 4 == 1 else {}
+        completion = 100.0 if k % 3 else 40.0 + 5 * (spec.route_id // 10000)
+        rec = make_route_record(f"RouteScenario_{spec.route_id}_rep0", spec.sim_type, completion, infractions)
+        rec.update(index=index, meta={"driven_m": 100.0, "route_length": 120.0})
+        return rec
+
+    routes = suite(10, first_index=500)
+    assert len(routes) == 100
+    out = tmp_path_factory.mktemp("drive") / "r.json"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(closed_loop, "run_route", fake_route)
+    try:
+        data = closed_loop.evaluate_suite(lambda: None, routes, out, progress=False)
+    finally:
+        mp.undo()
+    composed = [r["scores"]["score_composed"] for r in data["_checkpoint"]["records"]]
+    successes = sum(is_success(r) for r in data["_checkpoint"]["records"])
+    assert data["_checkpoint"]["progress"] == [100, 100]
+    return out, composed, successes
+
+
+def test_embedded_file_scores_the_mean_over_its_own_routes(
+    embedded_100: tuple[Path, list[float], int], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, composed, successes = embedded_100
+    mean = sum(composed) / 100
+    assert 60.0 < mean < 95.0 and 0 < successes < 100
+    result = score_results(load_results(path), abilities="embedded")  # default: the file's progress
+    assert result["routes_total"] == 100 and result["routes_total_origin"] == "_checkpoint.progress"
+    assert result["driving_score"] == pytest.approx(mean)
+    assert result["success_rate"] == pytest.approx(successes)
+    out = tmp_path / "s.json"
+    assert cli_main([str(path), "--abilities", "embedded", "--json", str(out)]) == 0
+    printed = capsys.readouterr()
+    assert f"Driving Score        {mean:6.2f}  (sum / 100 routes)" in printed.out
+    assert "routes scored        100 of 100 (total: _checkpoint.progress" in printed.out
+    assert "count as zero" not in printed.err
+    written = json.loads(out.read_text())
+    assert written["routes_total"] == 100 and written["routes_total_origin"] == "_checkpoint.progress"
+    assert written["driving_score"] == pytest.approx(mean)
+
+
+def test_progress_of_220_divides_by_220_and_routes_total_overrides(
+    embedded_100: tuple[Path, list[float], int], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, composed, successes = embedded_100
+    data = load_results(path)
+    data["_checkpoint"]["progress"] = [100, 220]  # a Bench2Drive run that stopped after 100 of its 220 routes
+    partial = tmp_path / "partial.json"
+    partial.write_text(json.dumps(data))
+    assert score_results(data, abilities="embedded")["driving_score"] == pytest.approx(sum(composed) / 220)
+    out = tmp_path / "s.json"
+    assert cli_main([str(partial), "--abilities", "embedded", "--json", str(out)]) == 0
+    printed = capsys.readouterr()
+    assert "routes scored        100 of 220" in printed.out
+    assert "120 of 220 routes have no record and count as zero" in printed.err
+    assert json.loads(out.read_text())["routes_total"] == 220
+    # --routes-total wins over the file; 'auto' divides by the records
+    assert (
+        cli_main([str(partial), "--abilities", "embedded", "--routes-total", "250", "--json", str(out)]) == 0
+    )
+    written = json.loads(out.read_text())
+    assert written["routes_total"] == 250 and written["routes_total_origin"] == "given"
+    assert written["driving_score"] == pytest.approx(sum(composed) / 250)
+    assert "(sum / 250 routes)" in capsys.readouterr().out
+    assert (
+        cli_main([str(partial), "--abilities", "embedded", "--routes-total", "auto", "--json", str(out)]) == 0
+    )
+    written = json.loads(out.read_text())
+    assert written["routes_total"] == 100 and written["routes_total_origin"] == "routes scored"
+    assert written["success_rate"] == pytest.approx(successes)
+
+
+def test_split_files_sum_their_progress(
+    tcp: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    records = _records(tcp)  # 210 records of a 220-route run, split the way a 3-GPU evaluation writes them
+    for i, (chunk, total) in enumerate(((records[:70], 73), (records[70:140], 73), (records[140:], 74))):
+        part = {"_checkpoint": {"records": chunk, "progress": [len(chunk), total]}}
+        (tmp_path / f"eval_{i}.json").write_text(json.dumps(part))
+    out = tmp_path / "scores" / "s.json"
+    assert cli_main([str(tmp_path), "--json", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written["routes_total"] == 220 and written["routes_total_origin"] == "_checkpoint.progress"
+    assert written["driving_score"] == pytest.approx(59.89672075)
+    assert "not Bench2Drive's" not in capsys.readouterr().err
+    (tmp_path / "eval_1.json").rename(tmp_path / "elsewhere.txt")  # a part's file went missing: warned
+    assert cli_main([str(tmp_path)]) == 0  # 2 of the 3 files
+    assert (
+        "2 files' _checkpoint.progress totals sum to 147 routes, not Bench2Drive's 220"
+        in capsys.readouterr().err
+    )
+    (tmp_path / "elsewhere.txt").rename(tmp_path / "eval_1.json")
+    # one of the three without a progress: the total is unknown, unless given
+    (tmp_path / "eval_1.json").write_text(json.dumps({"_checkpoint": {"records": records[70:140]}}))
+    capsys.readouterr()
+    assert cli_main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "eval_1.json: no '_checkpoint.progress'" in err and "--routes-total N" in err
+    assert cli_main([str(tmp_path), "--routes-total", "220", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["driving_score"] == pytest.approx(59.89672075)
+
+
+@pytest.mark.parametrize(
+    ("progress", "argv", "message"),
+    [
+        ([80, 80], [], r"100 route records but the total is 80 routes \(_checkpoint.progress\)"),
+        (None, ["--routes-total", "60"], r"100 route records but the total is 60 routes \(given\)"),
+        ([120, 100], [], r"'_checkpoint.progress' must be \[done, total\].*got \[120, 100\]"),
+        (["a", 100], [], r"'_checkpoint.progress' must be \[done, total\]"),
+    ],
+)
+def test_contradictory_totals_are_one_line_errors(
+    embedded_100: tuple[Path, list[float], int],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    progress: list | None,
+    argv: list[str],
+    message: str,
+) -> None:
+    data = load_results(embedded_100[0])
+    if progress is not None:
+        data["_checkpoint"]["progress"] = progress
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(data))
+    assert cli_main([str(path), "--abilities", "embedded", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("moedrive b2d-score: error: ")
+    assert re.search(message, err), err
