@@ -11,9 +11,20 @@ an agent config (:mod:`moedrive.agents.config`). Each step, as TCP's Bench2Drive
 3. Route planner (min 4 m, max 50 m) over the leaderboard's downsampled global plan -> next route point and its
    command (CARLA RoadOption int); the point in the ego frame (forward, right) is the target point.
 4. :meth:`moedrive.inference.Planner.plan` -> waypoints and the expert that drove; TCP's PID controller
-   (:class:`moedrive.control.PIDController`) -> throttle, steer, brake.
+   (:class:`moedrive.control.PIDController`) -> throttle, steer, brake; then, as Bench2DriveZoo's TCP agent
+   does (config ``zoo_postprocess``, on by default), :func:`zoo_postprocess`'s throttle caps and full brake.
+   Step 0 returns zero control without calling the model (config ``zero_first_step``, on by default), as TCP's
+   agent does (``step < seq_len``, ``seq_len = 1``).
 5. A per-step row (step, expert, uncertainty, throttle, steer, brake, ...) goes to the expert log
    (:mod:`moedrive.agents.expert_log`).
+
+Across routes (Bench2Drive's ``leaderboard_evaluator.py``): the evaluator creates a new agent object per route,
+calls ``set_global_plan`` *before* ``setup``, passes ``setup`` the agent-config string with one more
+``+<route name>`` appended per route, asks ``sensors()`` on the first route only (the agent wrapper asks again per
+route to spawn them), and calls ``destroy()`` after each route, also when ``setup`` failed half-way. So every
+per-route state (PID, route planner, step counter, logs) lives on the agent object and is rebuilt in ``setup``;
+the model is loaded once per process and kept between routes (config ``cache_model``; :func:`release_planner_cache`
+frees it), since a 220-route evaluation would otherwise reload it 220 times.
 
 Importing this module needs neither CARLA nor the leaderboard: the base class comes from
 :mod:`moedrive.agents.leaderboard_compat` (the leaderboard's ``AutonomousAgent`` when importable, else a stand-in
@@ -63,6 +74,48 @@ def load_planner(checkpoint: str | Path, device: str, overrides: dict[str, Any])
     from moedrive.inference import Planner
 
     return Planner.from_checkpoint(checkpoint, device=device, overrides=overrides or None)
+
+
+_PLANNER_CACHE: dict[tuple, Any] = {}
+"""At most one loaded planner, keyed by checkpoint (path, size, mtime), device and overrides."""
+
+
+def _planner_key(checkpoint: Path, device: str, overrides: dict[str, Any]) -> tuple:
+    try:
+        stat = os.stat(checkpoint)
+        identity: tuple = (stat.st_size, stat.st_mtime_ns)
+    except OSError:
+        identity = (None, None)
+    return (
+        os.path.abspath(checkpoint),
+        *identity,
+        device,
+        json.dumps(overrides, sort_keys=True, default=str),
+    )
+
+
+def cached_planner(checkpoint: Path, device: str, overrides: dict[str, Any]) -> Any:
+    """The planner for this checkpoint, loaded once per process: a new route with the same checkpoint, device and
+    overrides reuses it (the planner keeps no per-route state); anything else replaces it."""
+    key = _planner_key(checkpoint, device, overrides)
+    planner = _PLANNER_CACHE.get(key)
+    if planner is None:
+        release_planner_cache()
+        planner = load_planner(checkpoint, device, overrides)
+        _PLANNER_CACHE[key] = planner
+    return planner
+
+
+def release_planner_cache() -> None:
+    """Drop the cached planner (and free CUDA's cached memory when it lived there)."""
+    planners = list(_PLANNER_CACHE.values())
+    _PLANNER_CACHE.clear()
+    on_cuda = any(str(getattr(p, "device", "cpu")).startswith("cuda") for p in planners)
+    del planners
+    if on_cuda:
+        import torch
+
+        torch.cuda.empty_cache()
 
 
 def bgra_to_rgb(image: np.ndarray) -> np.ndarray:
@@ -130,19 +183,29 @@ class MoEDriveAgent(AutonomousAgent):
         self.config: AgentConfig = load_agent_config(config_path)
         stamp = datetime.datetime.now().strftime("%m_%d_%H_%M_%S")
         self.save_name = save_name or f"moedrive_{stamp}"
-        self.planner = load_planner(
-            self.config.checkpoint, self.config.resolved_device(), self.config.model_overrides()
-        )
+        device, overrides = self.config.resolved_device(), self.config.model_overrides()
+        if self.config.cache_model:
+            self.planner = cached_planner(self.config.checkpoint, device, overrides)
+        else:
+            release_planner_cache()
+            self.planner = load_planner(self.config.checkpoint, device, overrides)
         self.controller = PIDController()
         save_path = os.environ.get("SAVE_PATH")
         self.route_dir = Path(save_path) / self.save_name if save_path else None
         log_dir = self.config.log_dir or self.route_dir or Path("agent_logs")
-        self.expert_log = ExpertLog(log_dir, self.save_name, self.config.log_format)
+        self.expert_log: ExpertLog | None = ExpertLog(log_dir, self.save_name, self.config.log_format)
         self.route_planner: RoutePlanner | None = None
         self.geo_reference = (0.0, 0.0)
         self.step = -1
         self.metric_info: dict[int, Any] = {}
         self.last: dict[str, Any] = {}
+
+    def set_global_plan(
+        self, global_plan_gps: list[tuple[Any, Any]], global_plan_world_coord: list[tuple[Any, Any]]
+    ):
+        """The leaderboard's (downsampling) ``set_global_plan``; a new plan restarts the route planner."""
+        super().set_global_plan(global_plan_gps, global_plan_world_coord)
+        self.route_planner = None
 
     def sensors(self) -> list[dict[str, Any]]:
         return [
@@ -229,8 +292,18 @@ class MoEDriveAgent(AutonomousAgent):
         }
 
     def run_step(self, input_data: dict[str, Any], timestamp: float) -> Any:
+        if getattr(self, "planner", None) is None or getattr(self, "expert_log", None) is None:
+            raise RuntimeError(
+                "run_step before setup() or after destroy(): the leaderboard creates and sets up a new agent per route"
+            )
         self.step += 1
         tick = self.tick(input_data)
+        if self.step == 0 and self.config.zero_first_step:
+            # Bench2DriveZoo's TCP agent returns zero control while step < seq_len (= 1), without the model
+            self._log(timestamp, tick, None, None, 0.0, 0.0, 0.0)
+            self.last = {"tick": tick, "plan": None, "pid": None}
+            self._record_metric_info()
+            return make_control(0.0, 0.0, 0.0)
         plan = self.planner.plan(
             tick["image"],
             tick["speed"],
@@ -242,13 +315,29 @@ class MoEDriveAgent(AutonomousAgent):
         throttle, steer, brake = pid.throttle, pid.steer, pid.brake
         if self.config.zoo_postprocess:
             throttle, steer, brake = zoo_postprocess(throttle, steer, brake, tick["speed"])
+        self._log(timestamp, tick, plan, pid, throttle, steer, brake)
+        self.last = {"tick": tick, "plan": plan, "pid": pid}
+        self._record_metric_info()
+        return make_control(throttle, steer, brake)
+
+    def _log(
+        self,
+        timestamp: float,
+        tick: dict[str, Any],
+        plan: Any,
+        pid: Any,
+        throttle: float,
+        steer: float,
+        brake: float,
+    ) -> None:
+        assert self.expert_log is not None
         self.expert_log.write(
             {
                 "step": self.step,
                 "timestamp": float(timestamp),
-                "expert": plan.expert,
-                "expert_index": int(plan.expert_index),
-                "uncertainty": None if plan.uncertainty is None else float(plan.uncertainty),
+                "expert": None if plan is None else plan.expert,
+                "expert_index": -1 if plan is None else int(plan.expert_index),
+                "uncertainty": None if plan is None or plan.uncertainty is None else float(plan.uncertainty),
                 "throttle": float(throttle),
                 "steer": float(steer),
                 "brake": float(brake),
@@ -256,13 +345,10 @@ class MoEDriveAgent(AutonomousAgent):
                 "command": tick["command"],
                 "target_x": float(tick["target_point"][0]),
                 "target_y": float(tick["target_point"][1]),
-                "desired_speed": float(pid.desired_speed),
-                "used_target": bool(pid.used_target),
+                "desired_speed": None if pid is None else float(pid.desired_speed),
+                "used_target": False if pid is None else bool(pid.used_target),
             }
         )
-        self.last = {"tick": tick, "plan": plan, "pid": pid}
-        self._record_metric_info()
-        return make_control(throttle, steer, brake)
 
     def _record_metric_info(self) -> None:
         """Bench2Drive's efficiency/smoothness script reads ``$SAVE_PATH/<save_name>/metric_info.json`` (the
@@ -283,14 +369,23 @@ class MoEDriveAgent(AutonomousAgent):
         )
 
     def destroy(self) -> None:
+        """End of a route: close the logs, write metric_info.json and drop every per-route object. Safe to call
+        twice and after a ``setup`` that failed half-way (the evaluator's clean-up calls it then too). The model
+        stays in the process cache for the next route unless ``cache_model`` is false."""
         log = getattr(self, "expert_log", None)
         if log is not None:
             log.close()
-        if hasattr(self, "metric_info"):
+            self.expert_log = None
+        if getattr(self, "metric_info", None):
             self._write_metric_info()
+        self.metric_info = {}
+        self.route_planner = None
+        self.controller = None
+        self.last = {}
         planner = getattr(self, "planner", None)
-        if planner is not None:
-            self.planner = None
+        self.planner = None
+        config = getattr(self, "config", None)
+        if planner is not None and config is not None and not config.cache_model:
             device = str(getattr(planner, "device", "cpu"))
             del planner
             if device.startswith("cuda"):

@@ -10,10 +10,16 @@ A small YAML or JSON mapping::
     log_format: jsonl                     # jsonl | csv
     jpeg_quality: 20                      # re-encode camera frames like the dataset's JPEGs (null: off)
     all_experts: false                    # also compute every expert's trajectory each step
-    zoo_postprocess: false                # Bench2DriveZoo TCP agent's throttle caps after the PID (see agent)
+    zoo_postprocess: true                 # Bench2DriveZoo TCP agent's throttle caps + full brake after the PID
+    zero_first_step: true                 # Bench2DriveZoo TCP agent's zero control at step 0 (no model call)
+    cache_model: true                     # keep the loaded model between routes of one evaluator process
 
-Bench2Drive's evaluator appends ``+<save_name>`` (the route's run name) to the path it passes to ``setup``;
-:func:`split_agent_config_path` separates the two.
+The two TCP behaviours are on by default because GEMINUS is evaluated with Bench2DriveZoo's TCP agent; turn them
+off for the plain PID of the spec (an ablation).
+
+Bench2Drive's evaluator appends ``+<save_name>`` (the route's run name) to the path it passes to ``setup`` once
+per route, so route ``k`` receives ``conf.yaml+Name1+...+Namek``; :func:`split_agent_config_path` separates the
+config file (before the first ``+``) from the route's name (after the last).
 """
 
 from __future__ import annotations
@@ -39,7 +45,9 @@ class AgentConfig:
     log_format: str = "jsonl"
     jpeg_quality: int | None = 20
     all_experts: bool = False
-    zoo_postprocess: bool = False
+    zoo_postprocess: bool = True
+    zero_first_step: bool = True
+    cache_model: bool = True
 
     def model_overrides(self) -> dict[str, Any]:
         out = dict(self.overrides)
@@ -56,12 +64,24 @@ class AgentConfig:
 
 
 def split_agent_config_path(path: str) -> tuple[str, str | None]:
-    """``"conf.yaml+RouteScenario_1711_rep0_..."`` -> ``("conf.yaml", "RouteScenario_1711_rep0_...")``; a path
-    that exists as given (or has no ``+``) is returned with ``None``."""
+    """The evaluator's ``setup`` argument -> ``(config file, route name)``.
+
+    ``"conf.yaml+Route_A"`` -> ``("conf.yaml", "Route_A")``, and for the third route of a run
+    ``"conf.yaml+Route_A+Route_B+Route_C"`` -> ``("conf.yaml", "Route_C")``: the evaluator appends one
+    ``+<save_name>`` per route to the same string. A path that exists as given (or has no ``+``) is returned with
+    ``None``. A config path that itself contains ``+`` (``/runs/a+b/agent.yaml+Route_A``) is found as the
+    shortest ``+``-prefix that is an existing file; if none exists, the part before the first ``+`` is the
+    config (reading it then fails naming that path).
+    """
     if "+" not in path or os.path.exists(path):
         return path, None
-    head, _, tail = path.rpartition("+")
-    return head, tail or None
+    parts = path.split("+")
+    name = parts[-1] or None
+    for end in range(1, len(parts)):
+        candidate = "+".join(parts[:end])
+        if os.path.isfile(candidate):
+            return candidate, name
+    return parts[0], name
 
 
 def load_agent_config(path: str | os.PathLike[str]) -> AgentConfig:
@@ -126,7 +146,7 @@ def load_agent_config(path: str | os.PathLike[str]) -> AgentConfig:
                 f"agent config {str(path)!r}: 'jpeg_quality' must be 1..95 or null, got {q!r}"
             )
         cfg.jpeg_quality = q
-    for key in ("all_experts", "zoo_postprocess"):
+    for key in ("all_experts", "zoo_postprocess", "zero_first_step", "cache_model"):
         if key in raw:
             if not isinstance(raw[key], bool):
                 raise AgentConfigError(f"agent config {str(path)!r}: {key!r} must be true or false")

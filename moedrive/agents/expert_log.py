@@ -3,7 +3,8 @@
 Columns: ``step``, ``timestamp``, ``expert``, ``expert_index``, ``uncertainty`` (normalised router entropy; empty
 without a router), ``throttle``, ``steer``, ``brake``, ``speed`` (m/s), ``command`` (CARLA RoadOption int),
 ``target_x``, ``target_y`` (ego frame, m), ``desired_speed`` (m/s, from the PID) and ``used_target`` (the PID aimed
-at the route target point instead of the predicted waypoints).
+at the route target point instead of the predicted waypoints). A step without a model call (the agent's
+zero-control first step) has ``expert`` None and ``expert_index`` -1 and is not counted in ``expert_steps``.
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ class ExpertLog:
         else:
             self._file.write(json.dumps(clean) + "\n")
         self._file.flush()
-        self.usage[str(row["expert"])] += 1
+        if row["expert"] is not None:  # None: no model call this step (the agent's zero-control first step)
+            self.usage[str(row["expert"])] += 1
         self.steps += 1
         u = row["uncertainty"]
         if u is not None and math.isfinite(float(u)):
@@ -63,10 +65,11 @@ class ExpertLog:
             self._uncertainty_n += 1
 
     def summary(self) -> dict[str, Any]:
+        planned = sum(self.usage.values())
         return {
             "steps": self.steps,
             "expert_steps": dict(self.usage),
-            "expert_share": {k: v / self.steps for k, v in self.usage.items()} if self.steps else {},
+            "expert_share": {k: v / planned for k, v in self.usage.items()} if planned else {},
             "mean_uncertainty": self._uncertainty_sum / self._uncertainty_n if self._uncertainty_n else None,
             "log": self.path.name,
         }

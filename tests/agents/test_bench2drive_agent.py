@@ -71,6 +71,8 @@ class FakePlanner:
         )
 
 
+PLAIN = "zoo_postprocess: false\nzero_first_step: false\n"  # the spec's plain PID, the model from step 0
+
 STRAIGHT_WP = np.array([[2.0, 0.0], [4.0, 0.0], [6.0, 0.0], [8.0, 0.0]])
 TURN_WP = np.array([[2.0, 0.5], [4.0, 1.5], [6.0, 3.0], [8.0, 5.0]])
 
@@ -118,6 +120,7 @@ def make_agent(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
             return planner
 
         monkeypatch.setattr(agent_module, "load_planner", fake_load)
+        agent_module.release_planner_cache()
         cfg = tmp_path / "agent.yaml"
         cfg.write_text(f"checkpoint: model.ckpt\ndevice: cpu\ntau: 0.3\nlog_dir: logs\n{extra_cfg}")
         agent = agent_module.MoEDriveAgent("localhost", 2000, False)
@@ -258,7 +261,7 @@ def test_target_point_command_and_camera(make_agent) -> None:
     route = [(0.0, -5.0 * k) for k in range(11)]
     commands = [RoadOption.LANEFOLLOW] * 11
     commands[2] = RoadOption.RIGHT
-    agent, planner, _ = make_agent(route=route, commands=commands, extra_cfg="jpeg_quality: null\n")
+    agent, planner, _ = make_agent(route=route, commands=commands, extra_cfg="jpeg_quality: null\n" + PLAIN)
     agent.run_step(_input(0.0, 0.0, 0.0, 3.0), 0.05)
     agent.run_step(_input(0.0, -2.0, 0.0, 3.0), 0.10)
     agent.run_step(_input(0.0, -7.0, float("nan"), 3.0), 0.15)  # NaN compass: treated as north
@@ -278,7 +281,7 @@ def test_target_point_command_and_camera(make_agent) -> None:
 def test_geo_reference_from_route_and_jpeg(make_agent) -> None:
     ref = (42.0, 2.0)
     route = [(-497.6 + 0.0, 3672.9 - 5.0 * k) for k in range(6)]
-    agent, planner, _ = make_agent(route=route, ref=ref)
+    agent, planner, _ = make_agent(route=route, ref=ref, extra_cfg=PLAIN)
     agent.run_step(_input(-497.6, 3672.9 - 0.5, 0.0, 0.0, ref=ref), 0.05)
     assert agent.geo_reference == pytest.approx(ref, abs=1e-9)
     assert agent.last["tick"]["position"] == pytest.approx([-497.6, 3672.4], abs=1e-6)  # = CARLA world x, y
@@ -288,7 +291,7 @@ def test_geo_reference_from_route_and_jpeg(make_agent) -> None:
 
 
 def test_pid_controls(make_agent) -> None:
-    agent, _, _ = make_agent(waypoints=STRAIGHT_WP)
+    agent, _, _ = make_agent(waypoints=STRAIGHT_WP, extra_cfg=PLAIN)
     control = agent.run_step(_input(0.0, 0.0, 0.0, 3.0), 0.05)
     # desired speed 2 m / 0.5 s = 4 m/s; delta = clip(4 - 3, 0, 0.25) = 0.25;
     # throttle = 5 * 0.25 + 0.5 * 0.25 / 40 + 1.0 * 0.25 = 1.503 -> clipped to 0.75; aim straight ahead: steer 0
@@ -298,7 +301,9 @@ def test_pid_controls(make_agent) -> None:
     assert (control.throttle, control.brake) == (0.0, 1.0)
 
     # a right turn; the route target (forward 20, right 10) has a larger angle than the aim point: aim used
-    agent, _, _ = make_agent(waypoints=TURN_WP, route=[(0.0, 0.0), (10.0, -20.0), (20.0, -40.0)])
+    agent, _, _ = make_agent(
+        waypoints=TURN_WP, route=[(0.0, 0.0), (10.0, -20.0), (20.0, -40.0)], extra_cfg=PLAIN
+    )
     control = agent.run_step(_input(0.0, 0.0, 0.0, 5.0), 0.05)
     angle = math.degrees(math.pi / 2 - math.atan2(2.0, 0.5)) / 90.0  # aim = first waypoint (2, 0.5)
     assert angle == pytest.approx(0.155958, abs=1e-6)
@@ -311,17 +316,65 @@ def test_pid_controls(make_agent) -> None:
     assert agent.last["pid"].used_target is False
 
 
-def test_zoo_postprocess(make_agent) -> None:
-    agent, _, _ = make_agent(waypoints=STRAIGHT_WP, extra_cfg="zoo_postprocess: true\n")
-    control = agent.run_step(_input(0.0, 0.0, 0.0, 3.0), 0.05)
-    assert control.throttle == 0.05  # above 1.5 m/s going straight: Bench2DriveZoo's TCP agent caps at 0.05
-    agent, _, _ = make_agent(waypoints=STRAIGHT_WP, extra_cfg="zoo_postprocess: true\n")
-    assert agent.run_step(_input(0.0, 0.0, 0.0, 1.0), 0.05).throttle == 0.5
-    assert agent_module.zoo_postprocess(0.3, 0.0, 0.2, 0.0) == (0.0, 0.0, 1.0)
+@pytest.mark.parametrize(
+    ("pid", "speed", "expected"),
+    [
+        ((0.6, 0.0, 0.0), 1.2, (0.5, 0.0, 0.0)),  # straight, 1.2 <= 1.5 m/s: cap 0.5
+        ((0.6, 0.0, 0.0), 1.6, (0.05, 0.0, 0.0)),  # straight, above 1.5 m/s: cap 0.05
+        ((0.6, 0.1, 0.0), 1.2, (0.05, 0.1, 0.0)),  # steering > 0.07: the threshold drops to 1.0 m/s
+        ((0.6, -0.1, 0.0), 0.9, (0.5, -0.1, 0.0)),  # steering, below 1.0 m/s: cap 0.5
+        ((0.3, 0.07, 0.0), 1.2, (0.3, 0.07, 0.0)),  # |steer| = 0.07 is not turning; under the cap
+        ((0.3, 0.0, 0.2), 0.0, (0.0, 0.0, 1.0)),  # any brake -> full brake, zero throttle
+        ((0.0, 0.2, 1.0), 5.0, (0.0, 0.2, 1.0)),
+    ],
+)
+def test_zoo_postprocess_rules(pid, speed, expected) -> None:
+    assert agent_module.zoo_postprocess(*pid, speed) == pytest.approx(expected)
+
+
+def test_tcp_defaults_zero_first_step_and_caps(make_agent, tmp_path: Path) -> None:
+    """By default the agent behaves as Bench2DriveZoo's TCP agent: zero control at step 0 with no model call,
+    then the PID's throttle capped (0.75 -> 0.05 at 3 m/s going straight)."""
+    agent, planner, _ = make_agent(waypoints=STRAIGHT_WP, name="RouteScenario_9_rep0")
+    assert (agent.config.zoo_postprocess, agent.config.zero_first_step) == (True, True)
+    first = agent.run_step(_input(0.0, 0.0, 0.0, 3.0), 0.05)
+    assert (first.throttle, first.steer, first.brake) == (0.0, 0.0, 0.0)
+    assert planner.calls == []  # the model did not run
+    second = agent.run_step(_input(0.0, -0.1, 0.0, 3.0), 0.10)
+    assert len(planner.calls) == 1
+    assert (second.throttle, second.steer, second.brake) == (0.05, 0.0, 0.0)
+    third = agent.run_step(_input(0.0, -0.2, 0.0, 4.5), 0.15)  # 4.5 / 4 > 1.1: the PID brakes -> full brake
+    assert (third.throttle, third.brake) == (0.0, 1.0)
+    agent.destroy()
+    rows = [
+        json.loads(line)
+        for line in (tmp_path / "logs" / "RouteScenario_9_rep0.jsonl").read_text().splitlines()
+    ]
+    assert [r["step"] for r in rows] == [0, 1, 2]
+    assert (rows[0]["expert"], rows[0]["expert_index"], rows[0]["desired_speed"]) == (None, -1, None)
+    assert rows[0]["target_x"] == pytest.approx(5.0)  # the route planner already ran at step 0
+    summary = json.loads((tmp_path / "logs" / "RouteScenario_9_rep0.summary.json").read_text())
+    assert summary["steps"] == 3
+    assert summary["expert_steps"] == {"merging": 1, "traffic_sign": 1}
+    assert summary["expert_share"] == {"merging": 0.5, "traffic_sign": 0.5}
+
+
+def test_tcp_behaviours_switch_off_separately(make_agent) -> None:
+    agent, planner, _ = make_agent(waypoints=STRAIGHT_WP, extra_cfg="zero_first_step: false\n")
+    control = agent.run_step(_input(0.0, 0.0, 0.0, 3.0), 0.05)  # the model runs at step 0; the caps stay on
+    assert len(planner.calls) == 1
+    assert (control.throttle, control.brake) == (0.05, 0.0)
+    agent, planner, _ = make_agent(waypoints=STRAIGHT_WP, extra_cfg="zoo_postprocess: false\n")
+    assert agent.run_step(_input(0.0, 0.0, 0.0, 3.0), 0.05).throttle == 0.0  # step 0: zero
+    assert agent.run_step(_input(0.0, -0.1, 0.0, 3.0), 0.10).throttle == 0.75  # the plain PID's value
+    agent, _, _ = make_agent(
+        waypoints=STRAIGHT_WP, extra_cfg="zoo_postprocess: false\nzero_first_step: false\n"
+    )
+    assert agent.run_step(_input(0.0, 0.0, 0.0, 1.0), 0.05).throttle == 0.75
 
 
 def test_expert_log_rows_and_summary(make_agent, tmp_path: Path) -> None:
-    agent, _, _ = make_agent(name="RouteScenario_7_rep0")
+    agent, _, _ = make_agent(name="RouteScenario_7_rep0", extra_cfg=PLAIN)
     controls = [agent.run_step(_input(0.0, -0.5 * i, 0.0, 3.0), 0.05 * (i + 1)) for i in range(5)]
     agent.destroy()
     log = tmp_path / "logs" / "RouteScenario_7_rep0.jsonl"
@@ -348,8 +401,18 @@ def test_expert_log_rows_and_summary(make_agent, tmp_path: Path) -> None:
 def test_csv_log_under_save_path(make_agent, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SAVE_PATH", str(tmp_path / "eval"))
     cfg = tmp_path / "agent.json"
-    cfg.write_text(json.dumps({"checkpoint": "model.ckpt", "log_format": "csv"}))
+    cfg.write_text(
+        json.dumps(
+            {
+                "checkpoint": "model.ckpt",
+                "log_format": "csv",
+                "zoo_postprocess": False,
+                "zero_first_step": False,
+            }
+        )
+    )
     monkeypatch.setattr(agent_module, "load_planner", lambda *a: FakePlanner(STRAIGHT_WP))
+    agent_module.release_planner_cache()
     agent = agent_module.MoEDriveAgent()
     agent.set_global_plan(*_plan([(0.0, -5.0 * k) for k in range(4)], [4] * 4))
     agent.setup(f"{cfg}+RouteScenario_3_rep0")
@@ -387,6 +450,28 @@ def test_agent_config_errors(tmp_path: Path) -> None:
         load_agent_config(tmp_path / "absent.yaml")
     assert split_agent_config_path(f"{path}+Route_1") == (str(path), "Route_1")
     assert split_agent_config_path(str(path)) == (str(path), None)
+    path.write_text("checkpoint: a.ckpt\nzero_first_step: 1\n")
+    with pytest.raises(AgentConfigError, match="'zero_first_step' must be true or false"):
+        load_agent_config(path)
+
+
+def test_split_agent_config_path_with_the_evaluators_growing_string(tmp_path: Path) -> None:
+    path = tmp_path / "agent.yaml"
+    path.write_text("checkpoint: a.ckpt\n")
+    grown = str(path)
+    for k, name in enumerate(
+        ["RouteScenario_1_rep0_Town12_A_1_x", "RouteScenario_2_rep0_Town13_B_3_y", "R_3"]
+    ):
+        grown = grown + "+" + name  # leaderboard_evaluator.py: args.agent_config + '+' + save_name, per route
+        assert split_agent_config_path(grown) == (str(path), name), k
+    # a '+' inside the config's own path: the shortest '+'-prefix that is a file
+    odd = tmp_path / "runs+v2" / "agent+b.yaml"
+    odd.parent.mkdir()
+    odd.write_text("checkpoint: a.ckpt\n")
+    assert split_agent_config_path(f"{odd}+Route_1+Route_2") == (str(odd), "Route_2")
+    assert split_agent_config_path(str(odd)) == (str(odd), None)
+    # nothing exists: the part before the first '+' (loading it then names that path)
+    assert split_agent_config_path("/nowhere/agent.yaml+R1+R2") == ("/nowhere/agent.yaml", "R2")
 
 
 def test_end_to_end_with_a_real_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -419,11 +504,145 @@ def test_end_to_end_with_a_real_checkpoint(tmp_path: Path, monkeypatch: pytest.M
         for line in (tmp_path / "logs" / "RouteScenario_1_rep0.jsonl").read_text().splitlines()
     ]
     assert len(rows) == 3
-    assert {r["expert"] for r in rows} == {
-        "global"
-    }  # tau = 0: every frame is uncertain enough for the global expert
-    assert all(0.0 <= r["uncertainty"] <= 1.0 for r in rows)
+    assert rows[0]["expert"] is None  # the zero-control first step
+    # tau = 0: every frame is uncertain enough for the global expert
+    assert {r["expert"] for r in rows[1:]} == {"global"}
+    assert all(0.0 <= r["uncertainty"] <= 1.0 for r in rows[1:])
     for control in controls:
         assert (
             0.0 <= control.throttle <= 0.75 and -1.0 <= control.steer <= 1.0 and control.brake in (0.0, 1.0)
         )
+
+
+# --- several routes in one process, as Bench2Drive's leaderboard_evaluator.py drives them ---------------------
+
+
+ROUTES = {  # name -> (world route, per-step ego (x, y, compass, speed))
+    "RouteScenario_1711_rep0_Town12_ParkingCutIn_1_15_08_17": (
+        [(0.0, -5.0 * k) for k in range(12)],  # north
+        [(0.0, -0.4 * i, 0.0, 2.0 + 0.1 * i) for i in range(8)],
+    ),
+    "RouteScenario_1773_rep0_Town12_Accident_2_15_09_02": (
+        [(5.0 * k, 0.0) for k in range(12)],  # east
+        [(0.4 * i, 0.0, math.pi / 2, 2.0 + 0.1 * i) for i in range(8)],
+    ),
+    "RouteScenario_2084_rep0_Town13_YieldToEmergencyVehicle_5_15_10_44": (
+        [(0.0, 5.0 * k) for k in range(12)],  # south
+        [(0.0, 0.4 * i, math.pi, 2.0 + 0.1 * i) for i in range(8)],
+    ),
+}
+
+
+def _replay_evaluator(cfg: Path, routes: dict, agent_class=None) -> list[dict]:
+    """What ``LeaderboardEvaluator._load_and_run_scenario`` does per route: a new agent object,
+    ``set_global_plan`` before ``setup``, ``setup(args.agent_config)`` with ``'+' + save_name`` appended to the
+    same string every route, ``sensors()`` kept from the first route (the agent wrapper asks again to spawn them),
+    the scenario ticking ``agent()`` (``__call__`` -> ``run_step``), then ``destroy()`` in ``_cleanup``."""
+    agent_class = agent_class or getattr(agent_module, agent_module.get_entry_point())
+    agent_config = str(cfg)
+    first_sensors = None
+    out = []
+    for name, (route, states) in routes.items():
+        agent = agent_class("localhost", 2000, 0)
+        agent.set_global_plan(*_plan(route, [RoadOption.LANEFOLLOW] * len(route)))
+        agent_config = agent_config + "+" + name
+        agent.setup(agent_config)
+        sensors = agent.sensors()
+        first_sensors = first_sensors or sensors
+        assert sensors == first_sensors
+        controls, targets = [], []
+        for i, (x, y, compass, speed) in enumerate(states):
+            controls.append(agent(_input(x, y, compass, speed, frame=i), 0.05 * (i + 1)))
+            targets.append(agent.last["tick"]["target_point"].copy())
+        agent.destroy()
+        out.append(
+            {"name": name, "agent": agent, "controls": controls, "targets": targets, "config": agent_config}
+        )
+    return out
+
+
+def test_several_routes_in_one_process_like_the_evaluator(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("SAVE_PATH", raising=False)
+    loads = []
+
+    def fake_load(checkpoint, device, overrides):
+        loads.append(checkpoint)
+        return FakePlanner(STRAIGHT_WP)
+
+    monkeypatch.setattr(agent_module, "load_planner", fake_load)
+    agent_module.release_planner_cache()
+    (tmp_path / "model.ckpt").write_bytes(b"weights")
+    cfg = tmp_path / "agent.yaml"
+    cfg.write_text("checkpoint: model.ckpt\ndevice: cpu\nlog_dir: logs\n")
+    runs = _replay_evaluator(cfg, ROUTES)
+
+    assert runs[2]["config"].count("+") == 3  # route 3 was set up from 'agent.yaml+R1+R2+R3'
+    assert loads == [tmp_path / "model.ckpt"]  # the model loaded once for the three routes
+    for run in runs:
+        controls = run["controls"]
+        assert len(controls) == 8
+        for control in controls:
+            assert isinstance(control, VehicleControl)
+            values = (control.throttle, control.steer, control.brake)
+            assert all(math.isfinite(v) for v in values), run["name"]
+            assert (
+                0.0 <= control.throttle <= 0.5
+                and -1.0 <= control.steer <= 1.0
+                and control.brake in (0.0, 1.0)
+            )
+        assert (controls[0].throttle, controls[0].steer, controls[0].brake) == (
+            0.0,
+            0.0,
+            0.0,
+        )  # step 0, per route
+        assert controls[0].manual_gear_shift is False
+        # each route's target comes from its own plan (straight ahead), not from the previous route's
+        assert run["targets"][0] == pytest.approx([5.0, 0.0], abs=1e-6), run["name"]
+        rows = [
+            json.loads(line) for line in (tmp_path / "logs" / f"{run['name']}.jsonl").read_text().splitlines()
+        ]
+        assert [r["step"] for r in rows] == list(range(8))  # the step counter restarts per route
+        assert json.loads((tmp_path / "logs" / f"{run['name']}.summary.json").read_text())["steps"] == 8
+        agent = run["agent"]  # destroy() dropped the per-route state
+        assert agent.planner is None and agent.route_planner is None and agent.expert_log is None
+        with pytest.raises(RuntimeError, match="after destroy"):
+            agent.run_step(_input(0.0, 0.0, 0.0, 1.0), 1.0)
+    # same inputs relative to the route -> the same controls: no PID state leaks from one route into the next
+    for a, b in zip(runs[0]["controls"], runs[1]["controls"]):
+        assert (a.throttle, a.steer, a.brake) == pytest.approx((b.throttle, b.steer, b.brake), abs=1e-9)
+
+    agent_module.release_planner_cache()  # cache_model: false -> one load per route, and nothing kept
+    cfg.write_text("checkpoint: model.ckpt\ndevice: cpu\nlog_dir: logs2\ncache_model: false\n")
+    _replay_evaluator(cfg, dict(list(ROUTES.items())[:2]))
+    assert len(loads) == 3
+    assert agent_module._PLANNER_CACHE == {}
+
+
+def test_a_changed_checkpoint_is_reloaded_and_a_failed_setup_still_destroys(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("SAVE_PATH", raising=False)
+    loads = []
+    monkeypatch.setattr(
+        agent_module, "load_planner", lambda c, d, o: loads.append(c) or FakePlanner(STRAIGHT_WP)
+    )
+    agent_module.release_planner_cache()
+    ckpt = tmp_path / "model.ckpt"
+    ckpt.write_bytes(b"v1")
+    cfg = tmp_path / "agent.yaml"
+    cfg.write_text("checkpoint: model.ckpt\nlog_dir: logs\n")
+    one = dict(list(ROUTES.items())[:1])
+    _replay_evaluator(cfg, one)
+    ckpt.write_bytes(b"version 2")  # retrained between two evaluator runs in one process: not the stale model
+    _replay_evaluator(cfg, one)
+    assert len(loads) == 2
+
+    # the evaluator calls destroy() in _cleanup also when setup raised ("Agent couldn't be set up")
+    agent = agent_module.MoEDriveAgent("localhost", 2000, 0)
+    with pytest.raises(AgentConfigError, match="cannot read"):
+        agent.setup(f"{tmp_path / 'missing.yaml'}+RouteScenario_1_rep0")
+    agent.destroy()
+    agent.destroy()
+    agent_module.release_planner_cache()
