@@ -4,11 +4,13 @@ data:
   dataset:
     name: bench2drive
     root: ${oc.env:BENCH2DRIVE_ROOT,???}
-    camera: rgb_front
+    camera: rgb_front            # or tcp_three: left, front, right stitched as Bench2DriveZoo's TCP
     image_size: [256, 900]
     teacher: true
     scenario_table: bench2drive
-    label_rule: last
+    label_rule: duplicate        # a clip in two subsets trains once per label (the authors' release)
+    nan_heading: zero            # a NaN heading is 0, as TCP's loader (counted in index_summary.json)
+    augment: true                # TCP's training-time image augmentation (train split only)
     max_samples: null
   batch_size: 96
   eval_batch_size: 96

@@ -12,6 +12,7 @@ data:
     teacher: false               # the rule-based expert has no feature/value to distil
     scenario_table: embedded     # sim scenario type -> GEMINUS subset (moedrive/scenarios.py)
     label_rule: last
+    augment: false               # off unless a measurement shows it helps on the simulator's camera
     val_clips: ${data.dataset.root}/val_clips.txt
     max_samples: null           # cap per split, evenly spread (the demo uses 4000)
   batch_size: 32

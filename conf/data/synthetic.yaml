@@ -12,6 +12,7 @@ data:
     ambiguous_fraction: 0.05
     overlap_fraction: 0.1
     label_rule: last
+    augment: false
     noise: 12.0
     teacher: false
   batch_size: 32

@@ -12,8 +12,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
-from moedrive.data.bench2drive.clips import CACHE_DIRNAME, SUMMARY_FILENAME
+from moedrive.data.bench2drive.cache import CACHE_FORMATS, DEFAULT_FORMAT, DEFAULT_QUALITY
+from moedrive.data.bench2drive.clips import SUMMARY_FILENAME
 from moedrive.data.bench2drive.errors import ClipError, ConfigError
 from moedrive.data.bench2drive.index import build_index
 from moedrive.data.bench2drive.samples import NAN_HEADING_MODES
@@ -37,10 +39,41 @@ def _parser() -> argparse.ArgumentParser:
         "--strict", action="store_true", help="fail on the first bad clip instead of skipping it"
     )
     index.add_argument(
-        "--camera", default="rgb_front", help="camera folder the samples use (default: rgb_front)"
+        "--camera",
+        default="rgb_front",
+        help="camera folder the samples use, or tcp_three (left, front and right stitched as TCP does; "
+        "default: rgb_front)",
     )
     index.add_argument(
-        "--cache", action="store_true", help="also write every sample frame resized (frame cache)"
+        "--cache",
+        action="store_true",
+        help="also write every sample frame resized and re-encoded (frame cache); reports its size, build "
+        "time and read speed (imports torch for the read test)",
+    )
+    index.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help="base folder of the frame cache (default: $XDG_CACHE_HOME/moedrive or ~/.cache/moedrive; "
+        "training finds it there, or set data.dataset.cache_dir to the same DIR)",
+    )
+    index.add_argument(
+        "--cache-format",
+        choices=CACHE_FORMATS,
+        default=DEFAULT_FORMAT,
+        help=f"how cached frames are stored (default: {DEFAULT_FORMAT}; see docs/performance.md)",
+    )
+    index.add_argument(
+        "--cache-quality",
+        type=int,
+        default=DEFAULT_QUALITY,
+        help=f"JPEG quality of a jpeg cache (default: {DEFAULT_QUALITY})",
+    )
+    index.add_argument(
+        "--measure",
+        type=int,
+        default=256,
+        metavar="N",
+        help="with --cache: time reading N samples from the cache and from the JPEGs (0: skip; default 256)",
     )
     index.add_argument(
         "--image-size",
@@ -74,9 +107,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     index.add_argument(
         "--nan-heading",
-        default="skip",
+        default="zero",
         choices=NAN_HEADING_MODES,
-        help="a NaN heading at a sample frame: skip the clip, or treat it as 0 like GEMINUS (default: skip)",
+        help="a NaN heading at a sample frame: treat it as 0 like TCP's loader (counted in the summary) or "
+        "skip the clip (default: zero; --strict refuses it either way)",
     )
     index.add_argument(
         "--val-clips",
@@ -95,6 +129,7 @@ def _index(args: argparse.Namespace) -> int:
         nan_heading=args.nan_heading,
     )
     out = args.out if args.out is not None else args.root
+    start = time.perf_counter()
     try:
         index, summary = build_index(
             args.root,
@@ -106,19 +141,43 @@ def _index(args: argparse.Namespace) -> int:
             cache_size=tuple(args.image_size) if args.cache else None,
             cache_crop=tuple(args.crop) if args.crop else None,
             val_clips=args.val_clips,
+            cache_dir=args.cache_dir,
+            cache_format=args.cache_format,
+            cache_quality=args.cache_quality,
         )
     except ClipError as exc:
         print(f"moedrive data index: error (--strict): {exc}", file=sys.stderr)
         return 1
-    except ConfigError as exc:
+    except (ConfigError, ValueError) as exc:
         print(f"moedrive data index: error: {exc}", file=sys.stderr)
         return 2
+    seconds = time.perf_counter() - start
     print(format_table(summary))
     print(f"index: {index.directory} ({index.n_samples} samples, {len(index.clips)} clips)")
     print(f"summary: {os.path.join(out, SUMMARY_FILENAME)}")
     if args.cache:
-        print(f"frame cache: {index.index_dir / CACHE_DIRNAME} ({args.image_size[0]}x{args.image_size[1]})")
+        _report_cache(args, index, seconds)
     return 0
+
+
+def _report_cache(args: argparse.Namespace, index: object, seconds: float) -> None:
+    """Print the cache's place, size against the source JPEGs, build time and read speed."""
+    from moedrive.data.bench2drive.cache import cache_directory
+    from moedrive.data.bench2drive.throughput import cache_read_report
+
+    directory = cache_directory(
+        index.index_dir,  # type: ignore[attr-defined]
+        args.camera,
+        args.image_size,
+        args.crop,
+        root=index.meta.get("root"),  # type: ignore[attr-defined]
+        cache_dir=args.cache_dir,
+    )
+    lines = cache_read_report(
+        directory, args.root, args.out, args.measure, build_seconds=seconds, cache_dir=args.cache_dir
+    )
+    for line in lines:
+        print(line)
 
 
 def main(argv: list[str]) -> int:

@@ -6,9 +6,10 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from torch.utils.data import Dataset
+if TYPE_CHECKING:  # imported lazily: `moedrive data index` must not pay for torch
+    from torch.utils.data import Dataset
 
 
 def _synthetic(cfg: dict[str, Any], split: str) -> Dataset:

@@ -13,6 +13,7 @@ Everything is generated in memory from ``seed`` and the split, so two runs see i
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +45,8 @@ CUE_BOXES = {
     TRAFFIC_SIGN: (0.05, 0.20, 0.85, 0.95),
 }
 _SPLIT_IDS = {"train": 0, "val": 1, "test": 2}
+LABEL_RULES = ("last", "first", "duplicate")
+"""``duplicate``: a train sample with two subsets appears once per label; val/test use ``last``."""
 
 
 @dataclass
@@ -59,6 +62,32 @@ class SyntheticConfig:
     """Std of the per-pixel noise (0-255 scale)."""
     teacher: bool = False
     """Also emit teacher feature/value targets (a fixed random projection of the waypoints) to exercise distillation."""
+    augment: bool = False
+    """Augment ``train`` images as Bench2DriveZoo's TCP does (:mod:`moedrive.data.augment`)."""
+
+    def validate(self) -> None:
+        """One-line errors naming the key (as ``data.dataset.<key>``) for values that cannot give data."""
+        key = "data.dataset"
+        if not isinstance(self.num_samples, Mapping):
+            raise ValueError(f"{key}.num_samples={self.num_samples!r}: must map split -> count")
+        for split, n in self.num_samples.items():
+            if isinstance(n, bool) or not isinstance(n, int):
+                raise ValueError(f"{key}.num_samples.{split}={n!r}: must be an integer > 0")
+            if n <= 0:
+                raise ValueError(f"{key}.num_samples.{split}={n}: must be > 0")
+        size = list(self.image_size) if isinstance(self.image_size, Sequence) else [self.image_size]
+        if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+            raise ValueError(f"{key}.image_size={self.image_size!r}: must be [H, W] integers > 0")
+        for name in ("ambiguous_fraction", "overlap_fraction"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+                raise ValueError(f"{key}.{name}={value!r}: must be in [0, 1]")
+        if not isinstance(self.noise, (int, float)) or self.noise < 0:
+            raise ValueError(f"{key}.noise={self.noise!r}: must be >= 0")
+        if self.label_rule not in LABEL_RULES:
+            raise ValueError(f"{key}.label_rule={self.label_rule!r}: must be one of {', '.join(LABEL_RULES)}")
+        if not isinstance(self.augment, bool):
+            raise ValueError(f"{key}.augment={self.augment!r}: must be true or false")
 
 
 def manoeuvre(subset: int, speed: float, times: np.ndarray) -> np.ndarray:
@@ -90,6 +119,7 @@ class SyntheticDrivingDataset(Dataset):
             raise ValueError(f"unknown split {split!r}; use one of {sorted(_SPLIT_IDS)}")
         if split not in config.num_samples:
             raise ValueError(f"synthetic data: num_samples has no entry for split {split!r}")
+        config.validate()
         self.config = config
         self.split = split
         n = int(config.num_samples[split])
@@ -131,7 +161,20 @@ class SyntheticDrivingDataset(Dataset):
         multi[np.arange(n), subsets] = True
         multi[overlap, TRAFFIC_SIGN] = True
         self.scenario_multi = torch.from_numpy(multi)
-        self.scenario = torch.tensor([single_label(np.flatnonzero(row), config.label_rule) for row in multi])
+        rule = "last" if config.label_rule == "duplicate" else config.label_rule
+        self.scenario = torch.tensor([single_label(np.flatnonzero(row), rule) for row in multi])
+        # entry k -> (sample, router target): ``duplicate`` repeats a two-label train sample once per label
+        self._entry = torch.arange(n)
+        self._entry_label = self.scenario.clone()
+        if config.label_rule == "duplicate" and split == "train":
+            sample, subset = np.nonzero(multi)  # row-major: a sample's labels next to each other
+            self._entry = torch.from_numpy(sample)
+            self._entry_label = torch.from_numpy(subset.astype(np.int64))
+        self._augmenter = None
+        if config.augment and split == "train":
+            from moedrive.data.augment import TcpAugment
+
+            self._augmenter = TcpAugment()
         self.ambiguous = torch.from_numpy(ambiguous)
         self.teacher = None
         if config.teacher:
@@ -140,16 +183,18 @@ class SyntheticDrivingDataset(Dataset):
             self.teacher = torch.from_numpy(teacher)
 
     def __len__(self) -> int:
-        return len(self.speed)
+        return len(self._entry)
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        i = int(self._entry[k])
+        image = self.image[i] if self._augmenter is None else self._augmenter(self.image[i])
         sample = {
-            "image": self.image[i],
+            "image": image,
             "speed": self.speed[i],
             "target_point": self.target_point[i],
             "command": self.command[i],
             "waypoints": self.waypoints[i],
-            "scenario": self.scenario[i],
+            "scenario": self._entry_label[k],
             "scenario_multi": self.scenario_multi[i],
         }
         if self.teacher is not None:

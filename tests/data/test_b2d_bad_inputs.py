@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 
 import pytest
@@ -22,11 +23,19 @@ DEFECTS = [
     ("missing_key", 2, "speed", "missing_key", "key 'speed'"),
     ("missing_key", 23, "x", "missing_key", "anno/00023.json.gz, key 'x'"),
     ("bad_value", 1, "y_target", "bad_value", "key 'y_target', value None"),
-    ("nan_heading", 2, "theta", "nan_heading", "anno/00002.json.gz, key 'theta', value nan"),
     ("bad_command", 0, "theta", "bad_command", "key 'next_command', value 9"),
     ("missing_frame", 12, "theta", "missing_frame", "anno/00012.json.gz"),
     ("missing_teacher", 0, "theta", "missing_teacher", "expert_assessment"),
     ("corrupt_teacher", 3, "theta", "corrupt_teacher", "expert_assessment/00003.npz"),
+    # incomplete writes: a 0-byte file anywhere, also in frames no sample reads
+    ("empty_jpeg", 27, "theta", "incomplete_clip", "camera/rgb_front/00027.jpg"),
+    ("empty_jpeg", 1, "theta", "incomplete_clip", "camera/rgb_front/00001.jpg"),
+    ("empty_gzip", 29, "theta", "incomplete_clip", "anno/00029.json.gz"),
+    # physically implausible values (issue 10: 1e6 m waypoints trained without a word)
+    ("position_jump", 10, "theta", "implausible", "anno/00010.json.gz"),
+    ("huge_value", 21, "x", "implausible", "anno/00021.json.gz, key 'x', value 1000000.0"),
+    ("huge_value", 2, "speed", "implausible", "key 'speed', value 1000000.0"),
+    ("huge_value", 0, "x_target", "implausible", "key 'x_target'"),
 ]
 
 
@@ -98,12 +107,65 @@ def test_only_what_samples_use_is_checked(make_clip):
     assert _summary(make_clip.root)["totals"]["train"]["samples"] == 4
 
 
-def test_nan_heading_zero_keeps_the_clip_and_reports_it(make_clip, capsys):
-    break_clip(make_clip(BAD), "nan_heading", frame=1)
-    assert _index(make_clip.root, "--nan-heading", "zero", "--strict") == 0
+def test_nan_heading_is_zero_and_counted_by_default_skip_on_request_refused_when_strict(make_clip, capsys):
+    make_clip(GOOD)
+    clip = make_clip(BAD)
+    break_clip(clip, "nan_heading", frame=1)
+    break_clip(clip, "nan_heading", frame=3)
+    assert _index(make_clip.root) == 0  # TCP's loader: theta NaN -> 0
     summary = _summary(make_clip.root)
-    assert summary["skipped"] == [] and summary["zeroed_headings"] == [{"clip": BAD, "frames": [1]}]
-    assert "NaN heading treated as 0 at 1 sample frames in 1 clips" in capsys.readouterr().out
+    assert summary["skipped"] == [] and summary["zeroed_headings"] == [{"clip": BAD, "frames": [1, 3]}]
+    assert summary["nan_heading"] == {"clips": 1, "frames": 2}
+    assert summary["totals"]["train"]["samples"] == 8  # the clip trains
+    assert "NaN heading treated as 0 at 2 sample frames in 1 clips" in capsys.readouterr().out
+
+    assert _index(make_clip.root, "--nan-heading", "skip") == 0
+    assert [(s["clip"], s["reason"]) for s in _summary(make_clip.root)["skipped"]] == [(BAD, "nan_heading")]
+    capsys.readouterr()
+    for mode in ("zero", "skip"):
+        assert _index(make_clip.root, "--strict", "--nan-heading", mode) == 1
+        err = capsys.readouterr().err
+        assert f"clip {BAD}: nan_heading" in err and "anno/00001.json.gz, key 'theta', value nan" in err
+
+
+def test_zeroed_heading_gives_world_axis_waypoints(make_clip):
+    from moedrive.data.bench2drive import load_index
+
+    clip = make_clip(BAD)
+    break_clip(clip, "nan_heading", frame=0)
+    assert _index(make_clip.root) == 0
+    index = load_index(make_clip.root)
+    anno = [json.loads(gzip.decompress((clip / f"anno/{f:05d}.json.gz").read_bytes())) for f in (0, 5)]
+    # theta = 0: forward = -(y - y0) (north = -y), right = x - x0
+    forward, right = index.arrays["waypoints"][0, 0]
+    assert forward == pytest.approx(-(anno[1]["y"] - anno[0]["y"]), abs=1e-4)
+    assert right == pytest.approx(anno[1]["x"] - anno[0]["x"], abs=1e-4)
+
+
+def test_unfinished_recording_is_an_incomplete_clip(make_clip, capsys):
+    # clips of the embedded recorder (scenario_table embedded) count only once the recorder listed them
+    done, unfinished = "SimCutIn_Town01_Route1_Weather0", "SimCutIn_Town01_Route2_Weather0"
+    make_clip(done, teacher=False)
+    make_clip(unfinished, teacher=False)
+    args = ["--no-teacher", "--scenario-table", "embedded", "--val-clips"]
+    val = make_clip.root / "val_clips.txt"
+    val.write_text("")
+    assert _index(make_clip.root, *args, str(val)) == 0  # no summary.json: the recording never finished
+    skipped = _summary(make_clip.root)["skipped"]
+    assert [(s["clip"], s["reason"]) for s in skipped] == [
+        (done, "incomplete_clip"),
+        (unfinished, "incomplete_clip"),
+    ]
+    assert "summary.json is missing" in skipped[0]["detail"]
+    (make_clip.root / "summary.json").write_text("{}")
+    (make_clip.root / "train_clips.txt").write_text(f"{done}\n")
+    assert _index(make_clip.root, *args, str(val)) == 0
+    summary = _summary(make_clip.root)
+    assert [(s["clip"], s["reason"]) for s in summary["skipped"]] == [(unfinished, "incomplete_clip")]
+    assert summary["totals"]["train"]["clips"] == 1
+    capsys.readouterr()
+    assert _index(make_clip.root, *args, str(val), "--strict") == 1
+    assert f"clip {unfinished}: incomplete_clip" in capsys.readouterr().err
 
 
 def test_no_teacher_accepts_clips_without_expert_assessment(make_clip):

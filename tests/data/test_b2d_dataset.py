@@ -92,12 +92,37 @@ def test_teacher_target_of_frame_i_is_npz_i_which_holds_expert_step_i_plus_1(mak
         ("TJunction_Town01_Route1_Weather1", [0, 0, 0, 0, 1], 4, 4),
     ],
 )
-def test_scenario_labels_multi_hot_and_both_rules(make_clip, name, multi, last, first):
-    make_clip(name)
-    sample = _dataset(make_clip.root)[0]
+def test_scenario_labels_multi_hot_and_every_rule(make_clip, name, multi, last, first):
+    make_clip(name)  # 30 annotations: 4 sample frames
+    sample = _dataset(make_clip.root, label_rule="last")[0]
     assert sample["scenario_multi"].tolist() == [bool(v) for v in multi]
     assert sample["scenario"].item() == last
     assert _dataset(make_clip.root, label_rule="first")[0]["scenario"].item() == first
+    # duplicate (the default): one train sample per (frame, label), entries of a frame side by side
+    labels = [k for k, v in enumerate(multi) if v]
+    train = _dataset(make_clip.root)
+    assert len(train) == 4 * len(labels)
+    assert [int(train[k]["scenario"]) for k in range(len(train))] == labels * 4
+    assert [int(f) for f in train._frame] == [f for f in range(4) for _ in labels]
+    for k in range(len(train)):  # the same frame under each label: same image, waypoints, multi-hot
+        same = train[(k // len(labels)) * len(labels)]
+        for key in ("image", "waypoints", "scenario_multi", "teacher_feature"):
+            assert torch.equal(train[k][key], same[key]), key
+
+
+def test_duplicate_counts_each_frame_once_in_evaluation(make_clip):
+    make_clip(VAL_CLIP)  # Accident: Overtaking only
+    official_overlap = "SignalizedJunctionRightTurn_Town03_Route1_Weather1"  # Merging + TrafficSign
+    make_clip(official_overlap)
+    val = _dataset(make_clip.root, "val", val_clips=[VAL_CLIP, official_overlap])
+    assert len(val) == 8  # 2 clips x 4 frames, each once
+    assert sorted(int(val[k]["scenario"]) for k in range(8)) == [1] * 4 + [4] * 4  # strict label: last
+    assert int(sum(val[k]["scenario_multi"].sum() for k in range(8))) == 4 + 8  # any-label: both
+    train = _dataset(make_clip.root, val_clips=[VAL_CLIP])
+    assert len(train) == 8 and sorted({int(train[k]["scenario"]) for k in range(8)}) == [0, 4]
+    assert len(_dataset(make_clip.root, max_samples=3, val_clips=[VAL_CLIP])) == 3
+    with pytest.raises(ConfigError, match="label_rule"):
+        _dataset(make_clip.root, label_rule="both")
 
 
 def test_splits_by_the_official_list_and_test_is_val(make_clip):

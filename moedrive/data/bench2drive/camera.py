@@ -13,6 +13,14 @@ columns ``left:right``), applied before the resize. Default: no crop, the whole 
 reference, Bench2DriveZoo's TCP does not crop its front camera alone: it stitches ``front_left[:, :1400]``,
 ``front[:, 200:1400]`` and ``front_right[:, 200:]`` and resizes that panorama to 256x900 (torch bilinear); the
 front part of that is ``crop=(0, 900, 200, 1400)`` here.
+
+Camera ``tcp_three`` (:data:`CAMERA_SETS`) is that three-camera input: :func:`stitch_tcp_three` cuts the same
+columns (as fractions of the frame width, so 1600-px frames get exactly TCP's 1400/1200/1400 columns) and
+places left, front and right side by side (4000x900 for Bench2Drive's frames); :func:`prepare_camera` then
+resizes the panorama to ``image_size`` (256x900 = TCP's input) with PIL's bilinear filter, the same filter as
+the front camera (TCP's torch ``interpolate`` does not antialias; PIL's does: pixel values differ slightly).
+The three JPEGs are decoded at full size, so a closed-loop agent calling :func:`prepare_tcp_three` on its
+three camera frames gets the same arithmetic.
 """
 
 from __future__ import annotations
@@ -21,14 +29,22 @@ import io
 import math
 import os
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from PIL import Image
 
 from moedrive.data.bench2drive.errors import CorruptJpegError
 
+if TYPE_CHECKING:  # torch only for to_chw_tensor: indexing and caching run without it
+    import torch
+
 Crop = tuple[int, int, int, int]
+TCP_THREE = ("rgb_front_left", "rgb_front", "rgb_front_right")
+"""Bench2Drive's camera folders of TCP's three-camera input, left to right."""
+CAMERA_SETS: dict[str, tuple[str, ...]] = {"tcp_three": TCP_THREE}
+"""Camera options that combine several camera folders; any other ``camera`` is one folder's name."""
+_TCP_COLUMNS = ((0, 1400), (200, 1400), (200, 1600))  # TCP's columns of 1600-px left, front, right frames
 _JPEG_SOI = b"\xff\xd8"
 _JPEG_EOI = b"\xff\xd9"
 
@@ -189,4 +205,72 @@ def chw_array(image: np.ndarray | Image.Image, out: np.ndarray | None = None) ->
 
 def to_chw_tensor(image: np.ndarray | Image.Image) -> torch.Tensor:
     """``uint8 [H, W, 3]`` array (or PIL RGB image) -> ``uint8 [3, H, W]`` tensor (the sample's ``image``)."""
+    import torch
+
     return torch.from_numpy(chw_array(image))
+
+
+def camera_folders(camera: str) -> tuple[str, ...]:
+    """The ``camera/`` sub-folders a ``camera`` option reads (``tcp_three``: left, front, right)."""
+    return CAMERA_SETS.get(camera, (camera,))
+
+
+def tcp_three_columns(width: int) -> tuple[tuple[int, int], ...]:
+    """TCP's ``(start, stop)`` columns of the left, front and right frames, scaled to ``width``."""
+    return tuple((round(a * width / 1600), round(b * width / 1600)) for a, b in _TCP_COLUMNS)
+
+
+def stitch_tcp_three(left: np.ndarray, front: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """TCP's panorama: ``left[:, :1400]``, ``front[:, 200:1400]``, ``right[:, 200:]`` side by side (for
+    1600-px frames; other widths cut the same fractions). All three must be ``uint8 [H, W, 3]`` of one size."""
+    frames = [np.asarray(f) for f in (left, front, right)]
+    shapes = {f.shape for f in frames}
+    if len(shapes) != 1 or frames[0].ndim != 3 or frames[0].shape[2] != 3 or frames[0].dtype != np.uint8:
+        raise ValueError(
+            "tcp_three needs three uint8 [H, W, 3] frames of one size, got "
+            + ", ".join(f"{f.dtype} {list(f.shape)}" for f in frames)
+        )
+    columns = tcp_three_columns(frames[0].shape[1])
+    return np.concatenate([f[:, a:b] for f, (a, b) in zip(frames, columns, strict=True)], axis=1)
+
+
+def prepare_tcp_three(
+    left: np.ndarray,
+    front: np.ndarray,
+    right: np.ndarray,
+    image_size: Sequence[int],
+    crop: Sequence[int] | None = None,
+) -> np.ndarray:
+    """:func:`stitch_tcp_three` then :func:`prepare_camera` (``crop`` is in panorama coordinates)."""
+    return prepare_camera(stitch_tcp_three(left, front, right), image_size, crop)
+
+
+def _decode_full(path: str | os.PathLike[str]) -> np.ndarray:
+    try:
+        image = _open_jpeg(_read(path))
+        _decode(image)
+    except CorruptJpegError as exc:
+        raise CorruptJpegError(f"{os.fspath(path)}: {exc}") from exc
+    return np.asarray(image.convert("RGB") if image.mode != "RGB" else image)
+
+
+def open_camera_frames(
+    paths: Sequence[str | os.PathLike[str]], image_size: Sequence[int], crop: Sequence[int] | None = None
+) -> Image.Image | np.ndarray:
+    """The model input of one sample from its camera file(s): one path is :func:`open_camera_jpeg` (a PIL
+    image); three (left, front, right) are decoded in full and go through :func:`prepare_tcp_three` (an
+    ``uint8 [H, W, 3]`` array).
+
+    Raises:
+        CorruptJpegError: a file is not a complete, decodable JPEG (the message names it).
+        ValueError: three frames of different sizes, or a crop that does not fit.
+    """
+    if len(paths) == 1:
+        return open_camera_jpeg(paths[0], image_size, crop)
+    if len(paths) != 3:
+        raise ValueError(f"a sample has one camera or three (left, front, right), got {len(paths)}")
+    left, front, right = (_decode_full(p) for p in paths)
+    try:
+        return prepare_tcp_three(left, front, right, image_size, crop)
+    except ValueError as exc:
+        raise ValueError(f"{os.fspath(paths[1])} and its side cameras: {exc}") from None

@@ -17,6 +17,7 @@ from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
 
+from moedrive.data.bench2drive.camera import camera_folders
 from moedrive.data.bench2drive.errors import ConfigError, UnknownScenarioTypeError
 from moedrive.scenarios import UnknownScenarioError, scenario_type_of_clip, subsets_of
 
@@ -35,6 +36,10 @@ ANNO_DIR = "anno"
 CAMERA_DIR = "camera"
 TEACHER_DIR = "expert_assessment"
 OFFICIAL_VAL_LIST = "bench2drive_val_clips.txt"
+RECORDER_SUMMARY = "summary.json"
+"""Written by ``moedrive sim record`` into its output folder once the recording is complete."""
+RECORDER_LISTS = ("train_clips.txt", "val_clips.txt")
+"""The recorder's lists of the clips it completed (written with its summary)."""
 
 
 def anno_file(frame: int) -> str:
@@ -147,7 +152,7 @@ def tree_fingerprint(root: Path, clip_names: list[str], camera: str) -> str:
                 name,
                 _mtime(clip),
                 _mtime(clip / ANNO_DIR),
-                _mtime(clip / CAMERA_DIR / camera),
+                *(_mtime(clip / CAMERA_DIR / folder) for folder in camera_folders(camera)),
                 _mtime(clip / TEACHER_DIR),
             ]
         )

@@ -20,9 +20,9 @@ import torch
 from torch.utils.data import Dataset
 
 from moedrive.data.bench2drive.cache import FrameCache
-from moedrive.data.bench2drive.camera import chw_array, open_camera_jpeg
+from moedrive.data.bench2drive.camera import camera_folders, chw_array, open_camera_frames
 from moedrive.data.bench2drive.clips import CAMERA_DIR, resolve_val_clips, split_of
-from moedrive.data.bench2drive.errors import ConfigError, EmptySplitError, IndexFormatError
+from moedrive.data.bench2drive.errors import ConfigError, EmptySplitError, IndexFormatError, StaleFileError
 from moedrive.data.bench2drive.index import ensure_index, load_index
 from moedrive.data.bench2drive.samples import NAN_HEADING_MODES
 from moedrive.data.bench2drive.scan import ScanOptions
@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test")
 """``test`` is the validation clips again: the paper's open-loop evaluation."""
+LABEL_RULES = ("duplicate", "last", "first")
 
 
 @dataclass
@@ -55,6 +56,7 @@ class Bench2DriveConfig:
     index_dir: str | None = None
     """Where the index (and frame cache, summary) lives; default ``root``."""
     camera: str = "rgb_front"
+    """A ``camera/`` folder, or ``tcp_three``: left, front and right stitched as Bench2DriveZoo's TCP does."""
     image_size: Sequence[int] = (256, 900)
     """``(H, W)`` of ``image`` (TCP/GEMINUS: 256x900)."""
     crop: Sequence[int] | None = None
@@ -63,12 +65,19 @@ class Bench2DriveConfig:
     """Emit ``teacher_feature``/``teacher_value``; clips without ``expert_assessment`` are then skipped."""
     scenario_table: str = "bench2drive"
     """``bench2drive`` or ``embedded`` (moedrive's simulator clips)."""
-    label_rule: str = "last"
-    """Single router label of an overlapping clip (see :func:`moedrive.scenarios.single_label`)."""
-    nan_heading: str = "skip"
-    """``skip``: a NaN heading at a sample frame skips the clip; ``zero``: treat it as 0 (GEMINUS)."""
+    label_rule: str = "duplicate"
+    """Router target of a frame of a clip in two subsets. ``duplicate`` (the authors' release): in ``train``
+    one sample per (frame, label), so the frame trains both experts and the router sees both targets; in
+    ``val``/``test`` each frame once, labelled by ``last``. ``last``/``first``: one sample per frame, with
+    the highest/lowest subset id (see :func:`moedrive.scenarios.single_label`)."""
+    nan_heading: str = "zero"
+    """``zero``: a NaN heading is 0, as TCP's loader (counted in the summary); ``skip``: skip the clip."""
+    augment: bool = False
+    """Augment ``train`` images as Bench2DriveZoo's TCP does (:mod:`moedrive.data.augment`); never val/test."""
     cache: bool = True
     """Use the resized-frame cache when ``moedrive data index --cache`` built one for this size and crop."""
+    cache_dir: str | None = None
+    """Base folder of the frame cache (``--cache-dir``; default ``$XDG_CACHE_HOME/moedrive``, see ``cache.py``)."""
     max_samples: int | None = None
     """Keep at most this many samples, evenly spread over the split (quick runs)."""
     val_clips: str | Sequence[str] | None = None
@@ -113,8 +122,10 @@ class Bench2DriveConfig:
             raise ConfigError(
                 f"scenario_table {self.scenario_table!r} unknown; known: {sorted(SCENARIO_TABLES)}"
             )
-        if self.label_rule not in ("first", "last"):
-            raise ConfigError(f"label_rule must be 'first' or 'last', got {self.label_rule!r}")
+        if self.label_rule not in LABEL_RULES:
+            raise ConfigError(f"label_rule must be one of {LABEL_RULES}, got {self.label_rule!r}")
+        if not isinstance(self.augment, bool):
+            raise ConfigError(f"augment must be true or false, got {self.augment!r}")
         if self.nan_heading not in NAN_HEADING_MODES:
             raise ConfigError(f"nan_heading must be one of {NAN_HEADING_MODES}, got {self.nan_heading!r}")
         if self.max_samples is not None and (not isinstance(self.max_samples, int) or self.max_samples < 1):
@@ -122,6 +133,7 @@ class Bench2DriveConfig:
 
     @property
     def scan_options(self) -> ScanOptions:
+        """What the index must have checked (the camera, teacher, table and NaN-heading options)."""
         return ScanOptions(self.camera, bool(self.teacher), self.scenario_table, self.nan_heading)
 
 
@@ -159,8 +171,15 @@ class Bench2DriveDataset(Dataset):
                 f"{len(index.clips)} indexed clips are in it; validation list: {val_source}); "
                 f"see {index.index_dir / 'index_summary.json'}"
             )
+        subsets = [c.subsets for c in index.clips]
+        if config.label_rule == "duplicate" and wanted == "train":
+            rows, labels = _one_row_per_label(rows, clip_of, subsets)
+        else:
+            rule = "last" if config.label_rule == "duplicate" else config.label_rule
+            labels = np.array([single_label(s, rule) for s in subsets], dtype=np.int64)[clip_of[rows]]
         if config.max_samples is not None and config.max_samples < rows.size:
-            rows = rows[(np.arange(config.max_samples) * rows.size) // config.max_samples]
+            keep = (np.arange(config.max_samples) * rows.size) // config.max_samples
+            rows, labels = rows[keep], labels[keep]
         if wanted == "val":
             found = len(val_names & {c.name for c in index.clips})
             log.info(
@@ -184,9 +203,8 @@ class Bench2DriveDataset(Dataset):
         multi = np.zeros((len(index.clips), len(SUBSETS)), dtype=bool)
         for k, clip in enumerate(index.clips):
             multi[k, list(clip.subsets)] = True
-        single = np.array([single_label(c.subsets, config.label_rule) for c in index.clips], dtype=np.int64)
-        self.scenario_labels = single[self._clip]
-        """Single-label router target of every sample (e.g. for a class-balanced sampler)."""
+        self.scenario_labels = labels
+        """Router target of every sample (e.g. for a class-balanced sampler)."""
         self._scenario_multi = multi[self._clip]
         self.teacher = bool(config.teacher)
         if self.teacher:
@@ -195,8 +213,18 @@ class Bench2DriveDataset(Dataset):
         self._teacher_feature: np.ndarray | None = arrays["teacher_feature"] if self.teacher else None
         self._index_dir, self._build_id = index.index_dir, index.build_id
         self.clip_names = [c.name for c in index.clips]
-        self._image_dirs = [os.path.join(self.root, c.name, CAMERA_DIR, config.camera) for c in index.clips]
-        self._cache = FrameCache.open(index, self.image_size, self.crop) if config.cache else None
+        folders = camera_folders(config.camera)
+        self._image_dirs = [
+            tuple(os.path.join(self.root, c.name, CAMERA_DIR, f) for f in folders) for c in index.clips
+        ]
+        self._image_stats = arrays["image_stats"][rows]  # [n, cameras, (size, mtime_ns)] at index time
+        self.augment = bool(config.augment) and split == "train"
+        self._augmenter = None
+        self._cache = (
+            FrameCache.open(index, self.image_size, self.crop, cache_dir=config.cache_dir)
+            if config.cache
+            else None
+        )
         log.info(
             "bench2drive %s: %d samples from %d clips (%s)",
             split,
@@ -208,18 +236,46 @@ class Bench2DriveDataset(Dataset):
     def __len__(self) -> int:
         return int(self._rows.size)
 
+    def image_paths(self, k: int) -> list[str]:
+        """The camera JPEG(s) of sample ``k`` (``tcp_three``: left, front, right)."""
+        name = f"{int(self._frame[k]):05d}.jpg"
+        return [os.path.join(d, name) for d in self._image_dirs[self._clip[k]]]
+
     def image_path(self, k: int) -> str:
-        """The camera JPEG of sample ``k``."""
-        return os.path.join(self._image_dirs[self._clip[k]], f"{int(self._frame[k]):05d}.jpg")
+        """The camera JPEG of sample ``k`` (``tcp_three``: the front camera's)."""
+        paths = self.image_paths(k)
+        return paths[len(paths) // 2]
+
+    def check_unchanged(self, k: int) -> list[str]:
+        """The camera files of sample ``k``, after checking each still has the size and modification time
+        the index recorded (an edit after indexing is not what the index checked).
+
+        Raises:
+            StaleFileError: naming the changed file and how to re-index.
+        """
+        paths = self.image_paths(k)
+        for path, (size, mtime) in zip(paths, self._image_stats[k], strict=True):
+            try:
+                st = os.stat(path)
+            except FileNotFoundError:
+                raise StaleFileError(
+                    f"{path}: deleted after the index was built; re-run `moedrive data index {self.root}`"
+                ) from None
+            if st.st_size != size or st.st_mtime_ns != mtime:
+                raise StaleFileError(
+                    f"{path}: changed after the index was built (size {int(size)} -> {st.st_size} bytes, "
+                    f"mtime {int(mtime)} -> {st.st_mtime_ns} ns); its content was not checked: "
+                    f"re-run `moedrive data index {self.root}`"
+                )
+        return paths
 
     def load_image(self, k: int, out: np.ndarray | None = None) -> np.ndarray:
         """``uint8 [3, H, W]`` model input of sample ``k`` (frame cache, else JPEG), written into ``out``."""
         if out is None:
             out = np.empty((3, *self.image_size), dtype=np.uint8)
         if self._cache is not None:
-            out[...] = self._cache.frame(int(self._clip[k]), int(self._cache_row[k]))
-            return out
-        return chw_array(open_camera_jpeg(self.image_path(k), self.image_size, self.crop), out)
+            return self._cache.read_into(int(self._clip[k]), int(self._cache_row[k]), out)
+        return chw_array(open_camera_frames(self.check_unchanged(k), self.image_size, self.crop), out)
 
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         return self.__getitems__([k])[0]
@@ -237,8 +293,15 @@ class Bench2DriveDataset(Dataset):
         images = np.empty((ks.size, 3, *self.image_size), dtype=np.uint8)
         for row, k in enumerate(ks):
             self.load_image(int(k), images[row])
+        image_tensors = torch.from_numpy(images).unbind(0)
+        if self.augment:
+            if self._augmenter is None:
+                from moedrive.data.augment import TcpAugment  # torchvision only where augmentation is on
+
+                self._augmenter = TcpAugment()
+            image_tensors = tuple(self._augmenter(image) for image in image_tensors)
         columns = {
-            IMAGE: torch.from_numpy(images).unbind(0),
+            IMAGE: image_tensors,
             SPEED: torch.from_numpy(self._speed[ks]).unbind(0),
             TARGET_POINT: torch.from_numpy(self._target[ks]).unbind(0),
             COMMAND: torch.from_numpy(self._command[ks]).unbind(0),
@@ -265,6 +328,20 @@ class Bench2DriveDataset(Dataset):
 
     def __getstate__(self) -> dict[str, Any]:  # a spawned loader worker reopens the memory map itself
         return {**self.__dict__, "_teacher_feature": None}
+
+
+def _one_row_per_label(
+    rows: np.ndarray, clip_of: np.ndarray, subsets: list[tuple[int, ...]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """``label_rule: duplicate``: every index row once per subset of its clip, the entries of one frame next
+    to each other (ascending subset id)."""
+    width = max((len(s) for s in subsets), default=1)
+    table = np.full((len(subsets), width), -1, dtype=np.int64)  # subset ids of each clip, -1 padded
+    for k, ids in enumerate(subsets):
+        table[k, : len(ids)] = sorted(ids)
+    labels = table[clip_of[rows]]  # [n, width]
+    keep = labels >= 0
+    return np.repeat(rows, keep.sum(1)), labels[keep]
 
 
 def build_bench2drive_dataset(cfg: Mapping[str, Any], split: str) -> Bench2DriveDataset:

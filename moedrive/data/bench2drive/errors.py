@@ -30,6 +30,10 @@ class CorruptJpegError(Bench2DriveError, ValueError):
     """A camera frame is not a complete, decodable JPEG."""
 
 
+class StaleFileError(Bench2DriveError, RuntimeError):
+    """A file the index vouched for changed (size or modification time) after the index was built."""
+
+
 _NO_VALUE: Any = object()  # "no value given" (a JSON null is a value worth naming)
 
 
@@ -137,9 +141,21 @@ class InvalidCommandError(ClipError):
 
 
 class NanHeadingError(ClipError):
-    """``theta`` is NaN at a sample frame and ``nan_heading`` is ``"skip"``."""
+    """``theta`` is NaN at a sample frame and ``nan_heading`` is ``"skip"`` (or the index is built strictly)."""
 
     reason = "nan_heading"
+
+
+class ImplausibleValueError(ClipError):
+    """A finite value no car can have: a position jump faster than any car, a speed or coordinate out of range."""
+
+    reason = "implausible"
+
+
+class IncompleteClipError(ClipError):
+    """A clip whose writing was interrupted: a 0-byte file, or (recorder clips) no completed recording."""
+
+    reason = "incomplete_clip"
 
 
 class MissingImageError(ClipError):
@@ -177,6 +193,8 @@ SKIP_REASONS: tuple[str, ...] = tuple(
         BadValueError,
         InvalidCommandError,
         NanHeadingError,
+        ImplausibleValueError,
+        IncompleteClipError,
         MissingImageError,
         CorruptImageError,
         MissingTeacherError,

@@ -49,6 +49,11 @@ DEFECTS = (
     "missing_frame",
     "missing_teacher",
     "corrupt_teacher",
+    "empty_jpeg",
+    "empty_gzip",
+    "position_jump",
+    "huge_value",
+    "zeroed_jpeg",
 )
 """What :func:`break_clip` can do to a clip (too few frames and unknown types are made by naming/length)."""
 
@@ -277,6 +282,20 @@ def break_clip(
     elif defect == "missing_teacher":
         shutil.rmtree(clip / TEACHER_DIR)
         return clip / TEACHER_DIR
+    elif defect == "empty_jpeg":  # a write that never finished (killed recorder, full disk)
+        _replace(image, b"")
+    elif defect == "empty_gzip":
+        _replace(anno, b"")
+    elif defect == "position_jump":  # 50 m in one 0.1 s frame: 500 m/s
+        position = json.loads(gzip.decompress(anno.read_bytes()))
+        _rewrite_annotation(clip, frame, {"x": position["x"] + 50.0})
+    elif defect == "huge_value":
+        _rewrite_annotation(clip, frame, {key: 1.0e6})
+    elif defect == "zeroed_jpeg":  # zeros in the middle, markers and length intact, written in place
+        size = image.stat().st_size
+        with open(image, "r+b") as f:
+            f.seek(size // 3)
+            f.write(bytes(size // 3))
     elif defect == "corrupt_teacher":
         buffer = io.BytesIO()
         np.savez(buffer, np.zeros(7, dtype=np.float32))

@@ -30,23 +30,33 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from moedrive.data.bench2drive.cache import cache_directory, write_cache_meta
+from moedrive.data.bench2drive.cache import DEFAULT_FORMAT, DEFAULT_QUALITY, prepare_cache, write_cache_meta
+from moedrive.data.bench2drive.camera import camera_folders
 from moedrive.data.bench2drive.clips import (
     INDEX_DIRNAME,
+    RECORDER_LISTS,
+    RECORDER_SUMMARY,
     SUMMARY_FILENAME,
+    anno_file,
     list_clip_dirs,
     resolve_val_clips,
     tree_fingerprint,
 )
-from moedrive.data.bench2drive.errors import ClipError, ConfigError, IndexFormatError
+from moedrive.data.bench2drive.errors import (
+    ClipError,
+    ConfigError,
+    IncompleteClipError,
+    IndexFormatError,
+    NanHeadingError,
+)
 from moedrive.data.bench2drive.scan import CacheSpec, ClipScan, ScanOptions, scan_clip_or_error
 from moedrive.data.bench2drive.summary import summarize, write_summary
 from moedrive.types import TEACHER_FEATURE_DIM
 
 log = logging.getLogger(__name__)
 
-INDEX_VERSION = 1
-_SAMPLE_ARRAYS = ("clip", "frame", "speed", "target_point", "command", "waypoints")
+INDEX_VERSION = 2  # 2: image_stats (size and mtime of every camera file a sample reads)
+_SAMPLE_ARRAYS = ("clip", "frame", "speed", "target_point", "command", "waypoints", "image_stats")
 _TEACHER_ARRAYS = ("teacher_feature", "teacher_value")
 _MEMMAPPED = ("teacher_feature",)  # large: shared through the page cache instead of copied into each worker
 
@@ -112,12 +122,22 @@ class StoredIndex:
 def _write_npy(path: Path, array: np.ndarray) -> None:
     with open(path, "wb") as f:
         np.save(f, np.ascontiguousarray(array), allow_pickle=False)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _atomic_write_json(path: Path, payload: dict[str, Any]) -> None:
+    """Write to a temp file in the same folder, flush it to disk, then rename: never half a file."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(payload, indent=1), encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(json.dumps(payload, indent=1))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load_index(index_dir: str | os.PathLike[str]) -> StoredIndex:
@@ -197,6 +217,16 @@ def _scan_all(
         )
         for result in results:
             bar.update(1)
+            if strict and not isinstance(result, ClipError) and result.samples.zeroed_heading_frames:
+                frames = result.samples.zeroed_heading_frames
+                raise NanHeadingError(
+                    result.name,
+                    f"heading is NaN at {len(frames)} sample frame(s) (without --strict it is treated as 0, "
+                    "as TCP's loader does, and counted in the summary)",
+                    path=anno_file(frames[0]),
+                    key="theta",
+                    value=float("nan"),
+                )
             if isinstance(result, ClipError):
                 if strict:
                     raise result
@@ -210,11 +240,59 @@ def _scan_all(
     return good, bad
 
 
+def _recorder_unfinished(
+    root: Path, names: list[str], scenario_table: str
+) -> tuple[list[str], list[ClipError]]:
+    """Clips of the embedded recorder that it never finished, as skips; the rest to scan.
+
+    ``moedrive sim record`` writes its ``summary.json`` and clip lists (``train_clips.txt``,
+    ``val_clips.txt``) once it is done: a recording without them was interrupted, and a clip folder it does not
+    list was being written when it stopped. Bench2Drive's own clips (``scenario_table: bench2drive``) have no
+    such files and are not checked here.
+    """
+    if scenario_table != "embedded":
+        return names, []
+    if not (root / RECORDER_SUMMARY).is_file():
+        detail = (
+            f"the recorder's {RECORDER_SUMMARY} is missing from the data folder: the recording did not "
+            "finish (re-run `moedrive sim record`)"
+        )
+        return [], [IncompleteClipError(n, detail, path=f"../{RECORDER_SUMMARY}") for n in names]
+    listed: set[str] = set()
+    for list_name in RECORDER_LISTS:
+        path = root / list_name
+        if path.is_file():
+            listed.update(line.strip() for line in path.read_text(encoding="utf-8").splitlines())
+    unfinished = [
+        IncompleteClipError(
+            n,
+            f"not in the recorder's {' or '.join(RECORDER_LISTS)}: a clip it was writing when it stopped",
+            path=f"../{RECORDER_LISTS[0]}",
+        )
+        for n in names
+        if n not in listed
+    ]
+    return [n for n in names if n in listed], unfinished
+
+
 def _write_index(directory: Path, meta: dict[str, Any], scans: list[ClipScan], teacher: bool) -> None:
     """Write arrays, then meta.json, into a fresh folder and swap it in: no reader sees half an index."""
     tmp = directory.with_name(f"{directory.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    try:
+        _write_index_files(tmp, meta, scans, teacher)
+    except BaseException:  # a full disk, a kill: the previous index stays as it was
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = directory.with_name(f"{directory.name}.old-{os.getpid()}")
+    if directory.exists():
+        os.replace(directory, old)
+    os.replace(tmp, directory)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_index_files(tmp: Path, meta: dict[str, Any], scans: list[ClipScan], teacher: bool) -> None:
     n = meta["n_samples"]
     columns = {
         "clip": (np.int32, (), [np.full(len(s.samples.frames), k, np.int32) for k, s in enumerate(scans)]),
@@ -223,6 +301,7 @@ def _write_index(directory: Path, meta: dict[str, Any], scans: list[ClipScan], t
         "target_point": (np.float32, (2,), [s.samples.target_point for s in scans]),
         "command": (np.int8, (), [s.samples.command for s in scans]),
         "waypoints": (np.float32, (4, 2), [s.samples.waypoints for s in scans]),
+        "image_stats": (np.int64, (meta["n_cameras"], 2), [s.image_stats for s in scans]),
     }
     for name, (dtype, shape, parts) in columns.items():
         _write_npy(
@@ -242,11 +321,6 @@ def _write_index(directory: Path, meta: dict[str, Any], scans: list[ClipScan], t
             out.flush()
             del out
     _atomic_write_json(tmp / "meta.json", meta)
-    old = directory.with_name(f"{directory.name}.old-{os.getpid()}")
-    if directory.exists():
-        os.replace(directory, old)
-    os.replace(tmp, directory)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _build(
@@ -260,16 +334,30 @@ def _build(
     cache_size: tuple[int, int] | None,
     cache_crop: tuple[int, int, int, int] | None,
     val_clips: Any,
+    cache_dir: str | os.PathLike[str] | None = None,
+    cache_format: str = DEFAULT_FORMAT,
+    cache_quality: int = DEFAULT_QUALITY,
 ) -> tuple[StoredIndex, dict[str, Any]]:
     val_names, val_source = resolve_val_clips(val_clips)
     names = list_clip_dirs(root)
     fingerprint = tree_fingerprint(root, names, options.camera)
     cache = None
     if cache_size is not None:
-        cache_dir = cache_directory(index_dir, options.camera, cache_size, cache_crop)
-        cache_dir.mkdir(parents=True, exist_ok=True)
-        cache = CacheSpec(str(cache_dir), tuple(cache_size), cache_crop)
-    good, bad = _scan_all(root, names, options, cache, workers, strict, progress)
+        cache = prepare_cache(
+            root,
+            index_dir,
+            options.camera,
+            cache_size,
+            cache_crop,
+            cache_dir=cache_dir,
+            fmt=cache_format,
+            quality=cache_quality,
+        )
+    to_scan, unfinished = _recorder_unfinished(root, names, options.scenario_table)
+    if strict and unfinished:
+        raise unfinished[0]
+    good, bad = _scan_all(root, to_scan, options, cache, workers, strict, progress)
+    bad = sorted(unfinished + bad, key=lambda e: e.clip)
     clips, start = [], 0
     for scan in good:
         n = len(scan.samples.frames)
@@ -284,8 +372,15 @@ def _build(
             }
         )
         start += n
+    files = hashlib.sha256(b"".join(np.ascontiguousarray(s.image_stats).tobytes() for s in good))
     identity = json.dumps(
-        [fingerprint, asdict(options), INDEX_VERSION, [(c["name"], c["n_samples"]) for c in clips]]
+        [
+            fingerprint,
+            asdict(options),
+            INDEX_VERSION,
+            [(c["name"], c["n_samples"]) for c in clips],
+            files.hexdigest(),  # a camera file rewritten in place gives another build (and cache) id
+        ]
     )
     meta = {
         "version": INDEX_VERSION,
@@ -294,6 +389,7 @@ def _build(
         "build_id": hashlib.sha256(identity.encode()).hexdigest()[:16],
         "root": str(root),
         "n_samples": start,
+        "n_cameras": len(camera_folders(options.camera)),
         "clips": clips,
         "skipped": [e.to_json() for e in bad],
         "zeroed_headings": [
@@ -304,13 +400,16 @@ def _build(
     }
     try:
         _write_index(index_dir / INDEX_DIRNAME, meta, good, options.teacher)
-    except PermissionError as exc:
+    except OSError as exc:  # read-only folder, full disk, quota: the previous index (if any) is untouched
         raise ConfigError(
-            f"cannot write the index into {index_dir} ({exc}); choose another index_dir / --out"
+            f"cannot write the index into {index_dir} ({exc.strerror or exc}); the previous index is "
+            "unchanged; free space or choose another index_dir / --out"
         ) from exc
     index = load_index(index_dir)
     if cache is not None:
-        write_cache_meta(Path(cache.directory), index, cache.image_size, cache.crop)
+        write_cache_meta(
+            Path(cache.directory), index, cache.image_size, cache.crop, cache.format, cache.quality
+        )
     summary = summarize(index, val_names, val_source)
     write_summary(index_dir, summary)
     if bad:
@@ -336,6 +435,9 @@ def build_index(
     cache_size: tuple[int, int] | None = None,
     cache_crop: tuple[int, int, int, int] | None = None,
     val_clips: Any = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    cache_format: str = DEFAULT_FORMAT,
+    cache_quality: int = DEFAULT_QUALITY,
 ) -> tuple[StoredIndex, dict[str, Any]]:
     """Scan every clip under ``root`` and write the index (always rescans).
 
@@ -348,6 +450,8 @@ def build_index(
         progress: tqdm bar; ``None`` shows it only on a terminal.
         cache_size: ``(H, W)``: also write every sample frame resized to this size (the frame cache).
         cache_crop: crop applied before the cache's resize.
+        cache_dir: base folder of the frame cache (default ``$XDG_CACHE_HOME/moedrive``, see ``cache.py``).
+        cache_format, cache_quality: how the cached frames are encoded (``jpeg`` at quality 90 by default).
         val_clips: validation clips for the summary's split counts (see :func:`resolve_val_clips`).
 
     Returns:
@@ -368,6 +472,9 @@ def build_index(
             cache_size=cache_size,
             cache_crop=cache_crop,
             val_clips=val_clips,
+            cache_dir=cache_dir,
+            cache_format=cache_format,
+            cache_quality=cache_quality,
         )
 
 

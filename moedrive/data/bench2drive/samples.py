@@ -11,9 +11,13 @@
   compass heading (0 = north = world -y).
 * Command: CARLA RoadOption ``next_command`` (VOID -1, LEFT 1 ... CHANGELANERIGHT 6); -1 becomes 4
   (LANEFOLLOW), then minus one gives the one-hot index 0..5. Anything else is an :class:`InvalidCommandError`.
-* NaN heading: GEMINUS/TCP replace a NaN ``theta`` by 0, which silently expresses that sample's waypoints in
-  the world axes. moedrive's default ``nan_heading="skip"`` reports the clip instead (``nan_heading``);
-  ``nan_heading="zero"`` reproduces GEMINUS and lists the zeroed frames in the summary.
+* NaN heading: TCP's loader (and so GEMINUS) replaces a NaN ``theta`` by 0, which expresses that sample's
+  waypoints in the world axes. moedrive does the same by default (``nan_heading="zero"``) and counts the
+  zeroed frames in the summary (``nan_heading``, ``zeroed_headings``); ``nan_heading="skip"`` skips such a
+  clip instead, and a strict index build (``moedrive data index --strict``) refuses it.
+* Plausibility: a finite value no car can have is an :class:`ImplausibleValueError` (``implausible``): a
+  position or target coordinate beyond ``MAX_COORDINATE`` m, a speed beyond ``MAX_SPEED`` m/s, or a jump
+  between consecutive frames faster than ``MAX_SPEED`` at the 10 Hz frame rate (e.g. 1e6 m waypoints).
 
 Teacher offset (decided from the collector): at step ``f`` Bench2Drive's data agent writes ``anno/f`` and the
 expert output it computed at that step to ``expert_assessment/(f-1).npz``. So npz ``i`` holds the expert's
@@ -33,7 +37,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from moedrive.data.bench2drive.clips import anno_file
-from moedrive.data.bench2drive.errors import BadValueError, InvalidCommandError, NanHeadingError
+from moedrive.data.bench2drive.errors import (
+    BadValueError,
+    ImplausibleValueError,
+    InvalidCommandError,
+    NanHeadingError,
+)
 from moedrive.types import NUM_COMMANDS, NUM_WAYPOINTS
 
 MIN_LENGTH = 21
@@ -46,7 +55,14 @@ WAYPOINT_OFFSETS = tuple(WAYPOINT_STRIDE * (k + 1) for k in range(NUM_WAYPOINTS)
 FUTURE_FRAMES = WAYPOINT_OFFSETS[-1]
 ROAD_OPTIONS = (-1, 1, 2, 3, 4, 5, 6)
 """CARLA RoadOption values: VOID, LEFT, RIGHT, STRAIGHT, LANEFOLLOW, CHANGELANELEFT, CHANGELANERIGHT."""
-NAN_HEADING_MODES = ("skip", "zero")
+NAN_HEADING_MODES = ("zero", "skip")
+"""``zero``: a NaN heading is 0 (TCP's loader, the default); ``skip``: skip the clip."""
+FRAME_DT = 0.1
+"""Seconds between consecutive annotations (Bench2Drive and the embedded recorder: 10 Hz)."""
+MAX_SPEED = 100.0
+"""m/s (360 km/h): no car in CARLA goes faster; a faster speed or frame-to-frame jump is implausible."""
+MAX_COORDINATE = 1.0e5
+"""m: CARLA's largest towns span about 10 km; a coordinate beyond 100 km is a broken annotation."""
 
 EGO_KEYS = ("x", "y", "theta", "speed", "x_target", "y_target", "next_command")
 """Annotation keys read at a sample frame."""
@@ -144,12 +160,54 @@ def _first_bad(values: np.ndarray) -> int | None:
     return int(bad[0]) if bad.size else None
 
 
-def build_samples(clip: str, track: ClipTrack, nan_heading: str = "skip") -> SampleArrays:
+def check_plausible(clip: str, track: ClipTrack) -> None:
+    """Refuse finite values no car can have (see the module docstring); all values must be finite already."""
+    for key, values in (
+        ("x", track.x),
+        ("y", track.y),
+        ("x_target", track.x_target),
+        ("y_target", track.y_target),
+    ):
+        far = np.flatnonzero(np.abs(values) > MAX_COORDINATE)
+        if far.size:
+            frame = int(far[0])
+            raise ImplausibleValueError(
+                clip,
+                f"coordinate beyond {MAX_COORDINATE:g} m",
+                path=anno_file(frame),
+                key=key,
+                value=float(values[frame]),
+            )
+    fast = np.flatnonzero(np.abs(track.speed) > MAX_SPEED)
+    if fast.size:
+        frame = int(fast[0])
+        raise ImplausibleValueError(
+            clip,
+            f"speed beyond {MAX_SPEED:g} m/s",
+            path=anno_file(frame),
+            key="speed",
+            value=float(track.speed[frame]),
+        )
+    step = np.hypot(np.diff(track.x), np.diff(track.y)) / FRAME_DT  # m/s between frame f and f + 1
+    jumps = np.flatnonzero(step > MAX_SPEED)
+    if jumps.size:
+        frame = int(jumps[0]) + 1
+        raise ImplausibleValueError(
+            clip,
+            f"position jumps {step[frame - 1] * FRAME_DT:.1f} m from frame {frame - 1} "
+            f"({step[frame - 1]:.0f} m/s at {1 / FRAME_DT:g} Hz, faster than any car: {MAX_SPEED:g} m/s)",
+            path=anno_file(frame),
+            key="x, y",
+        )
+
+
+def build_samples(clip: str, track: ClipTrack, nan_heading: str = "zero") -> SampleArrays:
     """Samples of one clip from its track (see the module docstring for the rules).
 
     Raises:
         NanHeadingError: a NaN ``theta`` at a sample frame with ``nan_heading="skip"``.
         BadValueError: a non-finite position, speed, target, or an infinite heading.
+        ImplausibleValueError: a coordinate, speed or frame-to-frame jump no car can have.
         InvalidCommandError: a ``next_command`` that is not a RoadOption.
     """
     if nan_heading not in NAN_HEADING_MODES:
@@ -166,6 +224,7 @@ def build_samples(clip: str, track: ClipTrack, nan_heading: str = "skip") -> Sam
             raise BadValueError(
                 clip, "value is not finite", path=anno_file(bad), key=key, value=float(values[bad])
             )
+    check_plausible(clip, track)
     theta = track.theta.copy()
     if (bad := _first_bad(np.where(np.isnan(theta), 0.0, theta))) is not None:
         raise BadValueError(

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from moedrive.data.bench2drive.camera import Crop, check_jpeg, chw_array, open_camera_jpeg
+from moedrive.data.bench2drive.cache import CacheSpec, ClipFrameWriter
+from moedrive.data.bench2drive.camera import camera_folders, check_jpeg, open_camera_frames
 from moedrive.data.bench2drive.clips import (
     ANNO_DIR,
     CAMERA_DIR,
@@ -36,6 +37,7 @@ from moedrive.data.bench2drive.errors import (
     CorruptImageError,
     CorruptJpegError,
     CorruptTeacherError,
+    IncompleteClipError,
     MissingFrameError,
     MissingImageError,
     MissingKeyError,
@@ -67,16 +69,7 @@ class ScanOptions:
     camera: str = "rgb_front"
     teacher: bool = True
     scenario_table: str = "bench2drive"
-    nan_heading: str = "skip"
-
-
-@dataclass(frozen=True)
-class CacheSpec:
-    """Where and at which size a scan also writes the resized sample frames of each clip (``<clip>.npy``)."""
-
-    directory: str
-    image_size: tuple[int, int]
-    crop: Crop | None = None
+    nan_heading: str = "zero"
 
 
 @dataclass
@@ -90,15 +83,25 @@ class ClipScan:
     samples: SampleArrays
     teacher_feature: np.ndarray | None  # f32 [n, 1536]
     teacher_value: np.ndarray | None  # f32 [n, 1]
+    image_stats: np.ndarray  # int64 [n, n_cameras, 2]: size and mtime (ns) of each sample's camera file(s)
 
 
 def count_annotations(clip: str, clip_dir: Path) -> int:
     """Number of annotation files, which must be numbered ``00000 .. N-1`` without gaps."""
     try:
-        names = os.listdir(clip_dir / ANNO_DIR)
+        entries = {e.name: e for e in os.scandir(clip_dir / ANNO_DIR)}
     except FileNotFoundError:
         raise MissingFrameError(clip, "clip has no anno/ folder", path=ANNO_DIR) from None
-    frames = sorted(int(m.group(1)) for n in names if (m := _ANNO_NAME.match(n)))
+    found = sorted((int(m.group(1)), n) for n in entries if (m := _ANNO_NAME.match(n)))
+    # a 0-byte annotation anywhere (also past the frames samples read) is a write that never finished
+    empty = [frame for frame, name in found if entries[name].stat().st_size == 0]
+    if empty:
+        raise IncompleteClipError(
+            clip,
+            f"0-byte annotation (an interrupted write?); {len(empty)} in anno/",
+            path=anno_file(empty[0]),
+        )
+    frames = [frame for frame, _ in found]
     for expected, frame in enumerate(frames):
         if frame != expected:
             raise MissingFrameError(clip, "gap in the annotation numbering", path=anno_file(expected))
@@ -181,36 +184,74 @@ def read_teacher(clip: str, clip_dir: Path, frames: np.ndarray) -> tuple[np.ndar
     return feature, value
 
 
-def check_images(clip: str, clip_dir: Path, camera: str, frames: np.ndarray, cache: CacheSpec | None) -> None:
-    """Decode every sample frame's JPEG; with ``cache``, write them resized to ``<cache>/<clip>.npy``."""
+def _camera_listing(clip: str, clip_dir: Path, folder: str) -> set[str]:
+    """The file names of one camera folder; a 0-byte file anywhere in it is an interrupted write."""
+    rel_dir = f"{CAMERA_DIR}/{folder}"
+    names, empty = set(), []
     try:
-        present = set(os.listdir(clip_dir / CAMERA_DIR / camera)) if len(frames) else set()
+        with os.scandir(clip_dir / rel_dir) as entries:
+            for entry in entries:
+                names.add(entry.name)
+                if entry.stat().st_size == 0:
+                    empty.append(entry.name)
     except FileNotFoundError:
-        raise MissingImageError(
-            clip, f"clip has no camera/{camera}/ folder", path=f"{CAMERA_DIR}/{camera}"
-        ) from None
-    out = None
-    if cache is not None:
-        out = np.empty((len(frames), 3, *cache.image_size), dtype=np.uint8)
-    for row, frame in enumerate(frames):
-        rel = image_file(camera, int(frame))
-        if rel.rsplit("/", 1)[1] not in present:
-            raise MissingImageError(clip, "sample frame has no camera image", path=rel)
-        try:
-            if out is None:
-                check_jpeg(clip_dir / rel)
-            else:
-                out[row] = chw_array(open_camera_jpeg(clip_dir / rel, cache.image_size, cache.crop))
-        except CorruptJpegError as exc:
-            raise CorruptImageError(clip, str(exc).split(": ", 1)[-1], path=rel) from None
-        except ValueError as exc:  # a crop that does not fit this camera's frames
-            raise CorruptImageError(clip, str(exc), path=rel) from None
-    if out is not None:
-        target = Path(cache.directory) / f"{clip}.npy"
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            np.save(f, out, allow_pickle=False)
-        os.replace(tmp, target)
+        raise MissingImageError(clip, f"clip has no {rel_dir}/ folder", path=rel_dir) from None
+    empty.sort()
+    if empty:
+        raise IncompleteClipError(
+            clip,
+            f"0-byte camera file (an interrupted write?); {len(empty)} in the folder",
+            path=f"{rel_dir}/{empty[0]}",
+        )
+    return names
+
+
+def check_images(
+    clip: str, clip_dir: Path, camera: str, frames: np.ndarray, cache: CacheSpec | None
+) -> np.ndarray:
+    """Decode every sample frame's JPEG(s); with ``cache``, stream them resized and re-encoded into the frame
+    cache (one frame in memory at a time, see :mod:`moedrive.data.bench2drive.cache`).
+
+    Returns:
+        ``int64 [n_frames, n_cameras, 2]``: size (bytes) and modification time (ns) of each file read, so the
+        dataset can tell when a file changed after indexing (``camera_folders(camera)`` order).
+    """
+    folders = camera_folders(camera)
+    stats = np.zeros((len(frames), len(folders), 2), dtype=np.int64)
+    if not len(frames):
+        return stats
+    listings = [_camera_listing(clip, clip_dir, folder) for folder in folders]
+    writer = None if cache is None else ClipFrameWriter(cache, clip)
+    try:
+        for row, frame in enumerate(frames):
+            rels = [image_file(folder, int(frame)) for folder in folders]
+            for k, (rel, listing) in enumerate(zip(rels, listings, strict=True)):
+                if rel.rsplit("/", 1)[1] not in listing:
+                    raise MissingImageError(clip, "sample frame has no camera image", path=rel)
+                st = os.stat(clip_dir / rel)
+                stats[row, k] = (st.st_size, st.st_mtime_ns)
+            rel = rels[0]
+            try:
+                if writer is None:
+                    sizes = set()
+                    for rel in rels:
+                        sizes.add(check_jpeg(clip_dir / rel))
+                    if len(sizes) > 1:  # the three frames of tcp_three must stitch
+                        raise ValueError(f"the cameras' frames differ in size: {sorted(sizes)}")
+                else:
+                    image = open_camera_frames([clip_dir / r for r in rels], cache.image_size, cache.crop)
+                    writer.add(image, int(frame), int(stats[row, :, 0].sum()))
+            except CorruptJpegError as exc:
+                raise CorruptImageError(clip, str(exc).split(": ", 1)[-1], path=rel) from None
+            except ValueError as exc:  # a crop that does not fit this camera's frames, or unequal frames
+                raise CorruptImageError(clip, str(exc), path=rel) from None
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    if writer is not None:
+        writer.close()
+    return stats
 
 
 def scan_clip(clip_dir: Path, options: ScanOptions, cache: CacheSpec | None = None) -> ClipScan:
@@ -238,8 +279,8 @@ def scan_clip(clip_dir: Path, options: ScanOptions, cache: CacheSpec | None = No
     feature = value = None
     if options.teacher:
         feature, value = read_teacher(clip, clip_dir, samples.frames)
-    check_images(clip, clip_dir, options.camera, samples.frames, cache)
-    return ClipScan(clip, scenario_type, subsets, n_annotations, samples, feature, value)
+    stats = check_images(clip, clip_dir, options.camera, samples.frames, cache)
+    return ClipScan(clip, scenario_type, subsets, n_annotations, samples, feature, value, stats)
 
 
 def scan_clip_or_error(clip_dir: str, options: ScanOptions, cache: CacheSpec | None) -> ClipScan | ClipError:

@@ -46,16 +46,29 @@ def summarize(index: StoredIndex, val_names: frozenset[str], val_source: str) ->
         "totals": totals,
         "val_clips": {"source": val_source, "listed": len(val_names), "indexed": len(val_names & indexed)},
         "zeroed_headings": index.meta["zeroed_headings"],
+        "nan_heading": {
+            "clips": len(index.meta["zeroed_headings"]),
+            "frames": sum(len(z["frames"]) for z in index.meta["zeroed_headings"]),
+        },
+        "skipped_by_reason": dict(sorted(Counter(e["reason"] for e in index.meta["skipped"]).items())),
         "options": index.meta["options"],
         "root": index.meta["root"],
     }
 
 
 def write_summary(index_dir: str | os.PathLike[str], summary: dict[str, Any]) -> Path:
+    """Write ``index_summary.json`` atomically (temp file in the same folder, fsync, rename)."""
     path = Path(index_dir) / SUMMARY_FILENAME
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(summary, indent=1), encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(json.dumps(summary, indent=1))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
@@ -98,6 +111,7 @@ def format_table(summary: dict[str, Any]) -> str:
     if zeroed:
         frames = sum(len(z["frames"]) for z in zeroed)
         lines.append(
-            f"NaN heading treated as 0 at {frames} sample frames in {len(zeroed)} clips (nan_heading=zero)"
+            f"NaN heading treated as 0 at {frames} sample frames in {len(zeroed)} clips (nan_heading=zero, "
+            "as TCP's loader; --strict refuses them)"
         )
     return "\n".join(lines)

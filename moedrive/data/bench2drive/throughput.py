@@ -1,30 +1,86 @@
-"""Data-path speed: the real loader against the bare cost of decoding and resizing the same JPEGs.
+"""Data-path speed: the real loader against the bare cost of decoding the same frames.
 
 :func:`measure_loader_throughput` times a ``DataLoader`` over :class:`Bench2DriveDataset` (default collate,
-the same as training); :func:`measure_decode_bound` times only :func:`load_camera_jpeg` on the same files with
-the same number of worker processes. Their ratio says how much the dataset adds on top of decoding (index
-lookups, tensor building, collation, inter-process transfer). Both measure a warm steady state: worker
-processes are started and have done one warm-up batch before the clock starts, and nothing is prefetched into
-the timed part.
+the same as training); :func:`measure_decode_bound` times only the decoding of the same frames -- the source JPEGs
+(decode + resize) or, with ``source="cache"``, the frame cache's entries (read + check + decode) -- with the same
+number of worker processes. Their ratio says how much the dataset adds on top of decoding (index lookups, tensor
+building, collation, inter-process transfer). Both measure a warm steady state: worker processes are started and
+have done one warm-up batch before the clock starts, and nothing is prefetched into the timed part.
+
+Each result has two rates: ``samples_per_s`` (wall clock) and ``samples_per_cpu_s`` (samples per CPU-second of
+every process involved: the workers, read from ``/proc/<pid>/stat``, plus this process). On a shared machine the
+wall-clock rate mostly measures how long the scheduler kept the workers waiting; CPU time measures the work done,
+so the ratio of two CPU rates is what the benchmark compares (``None`` where ``/proc`` is unavailable).
+
+:func:`cache_read_report` is what ``moedrive data index --cache`` prints: the cache's size against the source
+JPEGs, its build time and the read speed of one worker (torch-free: it reads through :class:`FrameCache`).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from torch.utils.data import DataLoader
+import numpy as np
 
-from moedrive.data.bench2drive.camera import load_camera_jpeg
-from moedrive.data.bench2drive.dataset import Bench2DriveDataset, build_bench2drive_dataset
-from moedrive.types import IMAGE
+from moedrive.data.bench2drive.camera import chw_array, load_camera_jpeg, open_camera_jpeg
+
+if TYPE_CHECKING:
+    from moedrive.data.bench2drive.dataset import Bench2DriveDataset
+
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def process_cpu_seconds(pids: Iterable[int]) -> float | None:
+    """User + system CPU seconds of the live processes ``pids`` (``None`` if one cannot be read)."""
+    total = 0.0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+        total += (int(fields[11]) + int(fields[12])) / _TICK  # utime, stime (fields 14 and 15 of stat)
+    return total
+
+
+class _CpuClock:
+    """CPU seconds of this process plus a set of worker processes, between :meth:`start` and :meth:`stop`."""
+
+    def __init__(self, pids: Sequence[int]) -> None:
+        self.pids = list(pids)
+
+    def start(self) -> None:
+        self._own = time.process_time()
+        self._workers = process_cpu_seconds(self.pids)
+
+    def stop(self) -> float | None:
+        own = time.process_time() - self._own
+        workers = process_cpu_seconds(self.pids)
+        if self._workers is None or workers is None:
+            return None
+        return own + workers - self._workers
 
 
 def _dataset(root: str | os.PathLike[str], split: str, cfg: Mapping[str, Any] | None) -> Bench2DriveDataset:
+    from moedrive.data.bench2drive.dataset import build_bench2drive_dataset
+
     return build_bench2drive_dataset({"root": str(root), **(cfg or {})}, split)
+
+
+def _rates(samples: int, seconds: float, cpu: float | None) -> dict[str, Any]:
+    return {
+        "samples_per_s": samples / seconds,
+        "samples_per_cpu_s": None if not cpu else samples / cpu,
+        "samples": samples,
+        "seconds": seconds,
+        "cpu_seconds": cpu,
+    }
 
 
 def measure_loader_throughput(
@@ -44,6 +100,10 @@ def measure_loader_throughput(
         batches (samples repeat if the split is small). cfg: further dataset options (e.g. ``{"image_size":
         [128, 450], "cache": False}``).
     """
+    from torch.utils.data import DataLoader
+
+    from moedrive.types import IMAGE
+
     dataset = _dataset(root, split, cfg)
     indices = [k % len(dataset) for k in range(n_batches * batch_size)]
     loader = DataLoader(
@@ -53,14 +113,16 @@ def measure_loader_throughput(
     next(warm)  # starts the workers and touches every code path once
     timed = iter(loader)  # a new epoch: persistent workers first finish (untimed) what the warm-up prefetched
     del warm
+    pids = [w.pid for w in getattr(timed, "_workers", [])] if workers > 0 else []
+    clock = _CpuClock(pids)
+    clock.start()
     start = time.perf_counter()
     samples = sum(batch[IMAGE].shape[0] for batch in timed)
     seconds = time.perf_counter() - start
+    cpu = clock.stop()
     del timed, loader  # shuts the workers down
     return {
-        "samples_per_s": samples / seconds,
-        "samples": samples,
-        "seconds": seconds,
+        **_rates(samples, seconds, cpu),
         "workers": workers,
         "batch_size": batch_size,
         "split": split,
@@ -75,6 +137,19 @@ def _decode_chunk(paths: Sequence[str], image_size: tuple[int, int], crop: tuple
     return len(paths)
 
 
+_WORKER_CACHE: dict[str, Any] = {}
+
+
+def _decode_cache_chunk(cache: Any, items: Sequence[tuple[int, int]]) -> int:
+    """Read + check + decode cache entries (the cache object is unpickled once per worker process)."""
+    key = str(cache.directory)
+    cache = _WORKER_CACHE.setdefault(key, cache)
+    out = np.empty((3, *cache.shape), dtype=np.uint8)
+    for clip, row in items:
+        cache.read_into(clip, row, out)
+    return len(items)
+
+
 def measure_decode_bound(
     root: str | os.PathLike[str],
     split: str = "train",
@@ -83,35 +158,148 @@ def measure_decode_bound(
     *,
     cfg: Mapping[str, Any] | None = None,
     chunk: int = 8,
+    source: str = "jpeg",
 ) -> dict[str, Any]:
-    """Samples per second of decoding + resizing the loader's JPEGs alone, in ``workers`` processes.
+    """Samples per second of decoding the loader's frames alone, in ``workers`` processes.
 
-    The files are those :func:`measure_loader_throughput` reads first (same split order, same size and crop);
-    each process decodes chunks of ``chunk`` files and returns only a count -- no dataset, tensors or
-    transfer.
+    ``source="jpeg"``: decode + resize the source JPEGs; ``source="cache"``: read, CRC-check and decode the frame
+    cache's entries. The frames are those :func:`measure_loader_throughput` reads first (same split order, same
+    size and crop); each process decodes chunks of ``chunk`` frames and returns only a count -- no dataset,
+    tensors or transfer.
     """
-    dataset = _dataset(root, split, {**(cfg or {}), "cache": False})
-    paths = [dataset.image_path(k % len(dataset)) for k in range(n_images)]
-    chunks = [paths[i : i + chunk] for i in range(0, len(paths), chunk)]
+    if source not in ("jpeg", "cache"):
+        raise ValueError(f"source must be 'jpeg' or 'cache', got {source!r}")
+    dataset = _dataset(root, split, {**(cfg or {}), "cache": source == "cache"})
     size, crop = dataset.image_size, dataset.crop
+    if source == "cache":
+        if dataset._cache is None:
+            raise ValueError(f"no frame cache for {root} at {size[0]}x{size[1]}: build it first")
+        cache = dataset._cache
+        items = [
+            (int(dataset._clip[k % len(dataset)]), int(dataset._cache_row[k % len(dataset)]))
+            for k in range(n_images)
+        ]
+        fn: Any = _decode_cache_chunk
+
+        def call(c: Sequence[Any]) -> int:
+            return _decode_cache_chunk(cache, c)
+    else:
+        items = [dataset.image_path(k % len(dataset)) for k in range(n_images)]
+        fn = _decode_chunk
+
+        def call(c: Sequence[Any]) -> int:
+            return _decode_chunk(c, size, crop)
+
+    chunks = [items[i : i + chunk] for i in range(0, len(items), chunk)]
+
     if workers <= 0:
-        _decode_chunk(paths[:chunk], size, crop)  # warm-up
+        call(items[:chunk])  # warm-up
+        clock = _CpuClock([])
+        clock.start()
         start = time.perf_counter()
-        decoded = sum(_decode_chunk(c, size, crop) for c in chunks)
+        decoded = sum(call(c) for c in chunks)
         seconds = time.perf_counter() - start
+        cpu = clock.stop()
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            list(
-                pool.map(_decode_chunk, [paths[:1]] * workers, [size] * workers, [crop] * workers)
-            )  # start them
+            if source == "cache":
+                list(pool.map(fn, [cache] * workers, [items[:1]] * workers))  # start them, unpickle the cache
+                submit = lambda: pool.map(fn, [cache] * len(chunks), chunks)  # noqa: E731
+            else:
+                list(pool.map(fn, [items[:1]] * workers, [size] * workers, [crop] * workers))  # start them
+                submit = lambda: pool.map(fn, chunks, [size] * len(chunks), [crop] * len(chunks))  # noqa: E731
+            clock = _CpuClock(list(pool._processes))
+            clock.start()
             start = time.perf_counter()
-            decoded = sum(pool.map(_decode_chunk, chunks, [size] * len(chunks), [crop] * len(chunks)))
+            decoded = sum(submit())
             seconds = time.perf_counter() - start
+            cpu = clock.stop()
     return {
-        "samples_per_s": decoded / seconds,
-        "samples": decoded,
-        "seconds": seconds,
+        **_rates(decoded, seconds, cpu),
         "workers": workers,
         "split": split,
         "image_size": list(size),
+        "source": source,
     }
+
+
+# --- `moedrive data index --cache` ---------------------------------------------------------------------------------
+def measure_cache_reads(
+    root: str | os.PathLike[str],
+    index_dir: str | os.PathLike[str] | None,
+    image_size: Sequence[int],
+    crop: Sequence[int] | None,
+    cache_dir: str | os.PathLike[str] | None,
+    n: int,
+) -> dict[str, Any]:
+    """One process reads ``n`` samples (spread over the index) from the frame cache, then decodes and resizes
+    their source JPEGs: samples per second and per CPU-second of each (what one loader worker achieves)."""
+    from moedrive.data.bench2drive.cache import FrameCache
+    from moedrive.data.bench2drive.clips import CAMERA_DIR
+    from moedrive.data.bench2drive.index import load_index
+
+    index = load_index(index_dir if index_dir is not None else root)
+    cache = FrameCache.open(index, image_size, crop, cache_dir=cache_dir)
+    if cache is None:
+        raise ValueError(f"the frame cache of {root} was not found after building it")
+    total = index.n_samples
+    rows = [(k * total) // max(1, n) for k in range(min(n, total))] if total else []
+    clip_of = np.searchsorted(cache.clip_starts, np.asarray(rows, dtype=np.int64), side="right") - 1
+    out = np.empty((3, *cache.shape), dtype=np.uint8)
+    root_path = Path(index.meta.get("root") or root)
+    results = {}
+    for what in ("cache", "jpeg"):
+        if not rows:
+            break
+        start, cpu0 = time.perf_counter(), time.process_time()
+        for row, clip in zip(rows, clip_of):
+            clip = int(clip)
+            if what == "cache":
+                cache.read_into(clip, row - int(cache.clip_starts[clip]), out)
+            else:
+                frame = int(cache.entries[row][4])
+                path = (
+                    root_path
+                    / cache.clip_names[clip]
+                    / CAMERA_DIR
+                    / index.options.camera
+                    / f"{frame:05d}.jpg"
+                )
+                chw_array(open_camera_jpeg(path, image_size, crop), out)
+        results[what] = _rates(len(rows), time.perf_counter() - start, time.process_time() - cpu0)
+    cache.close()
+    return results
+
+
+def cache_read_report(
+    directory: Path,
+    root: str | os.PathLike[str],
+    index_dir: str | os.PathLike[str] | None,
+    n: int,
+    *,
+    build_seconds: float,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> list[str]:
+    """The lines ``moedrive data index --cache`` prints about the cache it built."""
+    meta = json.loads((Path(directory) / "meta.json").read_text(encoding="utf-8"))
+    n_samples = max(1, int(meta["n_samples"]))
+    size, source = int(meta["bytes"]), int(meta["source_jpeg_bytes"])
+    fmt = meta["format"] + (f" q{meta['quality']}" if meta["format"] == "jpeg" else "")
+    h, w = meta["image_size"]
+    lines = [
+        f"frame cache: {directory}",
+        f"  {meta['n_samples']} samples at {h}x{w}, {fmt}: {size / 1e6:.1f} MB, {size / n_samples / 1e3:.1f} kB a "
+        f"sample; source JPEGs {source / n_samples / 1e3:.1f} kB a sample "
+        f"(cache / source = {size / max(1, source):.2f})",
+        f"  built in {build_seconds:.1f} s (scan + cache)",
+    ]
+    if n > 0 and meta["n_samples"]:
+        reads = measure_cache_reads(root, index_dir, meta["image_size"], meta["crop"], cache_dir, n)
+        c, j = reads["cache"], reads["jpeg"]
+        lines.append(
+            f"  one worker reads {c['samples_per_s']:.0f} samples/s from the cache "
+            f"({c['samples_per_cpu_s']:.0f} per CPU-second), {j['samples_per_s']:.0f} samples/s decoding the "
+            f"JPEGs ({j['samples_per_cpu_s']:.0f} per CPU-second): x{c['samples_per_cpu_s'] / j['samples_per_cpu_s']:.1f}"
+            f" over {c['samples']} samples"
+        )
+    return lines
