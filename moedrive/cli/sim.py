@@ -1,7 +1,9 @@
 """``moedrive sim record`` and ``moedrive drive``: the embedded simulator from the command line.
 
 moedrive sim record --out DIR [--routes-per-type N] [--seed S] [--val-routes-per-type V] [--workers W]
-    record N successful expert clips per scenario type (Bench2Drive format) and the val_clips.txt split
+    record N successful expert clips per scenario type (Bench2Drive format) and the val_clips.txt split;
+    re-running it into the same DIR keeps the complete clips and redoes unfinished ones. Exit status 1 and one
+    line naming the file when a write fails (e.g. a full disk); 128 + signal when interrupted (SIGTERM, Ctrl-C)
 moedrive drive (ckpt_path=PATH | --ckpt PATH | --policy expert|zero) [--tau T] [--routes-per-type N]
                [--seed S] [--out results.json] [--gif-dir DIR]
     closed-loop evaluation over the suite's evaluation routes; writes Bench2Drive leaderboard results
@@ -61,20 +63,47 @@ def record_main(argv: list[str] | None = None) -> int:
     _camera_args(parser)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
-    from moedrive.sim.recorder import RecorderConfig, record_dataset
-
-    summary = record_dataset(
-        args.out,
-        args.routes_per_type,
-        seed=args.seed,
-        val_routes_per_type=args.val_routes_per_type,
-        config=RecorderConfig(camera=_camera(args)),
-        types=_types(args.types),
-        workers=args.workers,
-        progress=not args.no_progress,
+    from moedrive.sim.recorder import (
+        RecorderConfig,
+        RecordingInterrupted,
+        RecordingWriteError,
+        record_dataset,
     )
+
+    prog = "moedrive sim record"
+    try:
+        summary = record_dataset(
+            args.out,
+            args.routes_per_type,
+            seed=args.seed,
+            val_routes_per_type=args.val_routes_per_type,
+            config=RecorderConfig(camera=_camera(args)),
+            types=_types(args.types),
+            workers=args.workers,
+            progress=not args.no_progress,
+        )
+    except RecordingWriteError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    except (RecordingInterrupted, KeyboardInterrupt) as exc:
+        signum = exc.signum if isinstance(exc, RecordingInterrupted) else 2
+        print(
+            f"{prog}: interrupted by {_signal_name(signum)}; complete clips are kept, "
+            f"re-run the same command to finish {args.out}",
+            file=sys.stderr,
+        )
+        return 128 + signum
     print(json.dumps({k: v for k, v in summary.items() if k != "per_type"}, indent=2))
     return 0 if summary["clips"] > 0 else 1
+
+
+def _signal_name(signum: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
 
 
 def _split_hydra_style(argv: list[str]) -> tuple[list[str], dict[str, str]]:
