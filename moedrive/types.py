@@ -21,11 +21,13 @@ key                 dtype/shape  meaning
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import torch
-from torch import Tensor
+if TYPE_CHECKING:  # torch-free at import: `moedrive data index` and the tools read these constants
+    import torch
+    from torch import Tensor
 
-Batch = dict[str, Tensor]
+Batch = dict[str, "Tensor"]
 
 IMAGE = "image"
 SPEED = "speed"

@@ -35,8 +35,12 @@ SPLITS = ("train", "val", "test")
 def build_dataset(cfg: Mapping[str, Any], split: str) -> Dataset:
     cfg = dict(cfg)
     name = cfg.pop("name", None)
-    if name not in DATASETS:
-        raise ValueError(f"unknown dataset {name!r}; known datasets: {sorted(DATASETS)}")
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; use one of {SPLITS}")
+    if name not in DATASETS:  # a plugin's dataset (@register_dataset, moedrive.registry.DATASETS)
+        from moedrive.registry import DATASETS as REGISTERED
+
+        if name is None:
+            raise ValueError(f"the dataset config needs a 'name'; registered datasets: {REGISTERED.list()}")
+        return REGISTERED.build({"name": name, **cfg}, split=split)  # unknown names: a "did you mean"
     return DATASETS[name](cfg, split)

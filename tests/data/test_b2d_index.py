@@ -112,13 +112,12 @@ def test_index_out_of_tree_and_parallel_scan_match(make_clip, tmp_path):
     assert serial.build_id == parallel.build_id
 
 
-def test_frame_cache_gives_the_same_pixels_as_decoding(make_clip, capsys):
+def test_frame_cache_gives_the_same_pixels_as_decoding(make_clip, capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))  # the cache's default base folder
     make_clip("Accident_Town01_Route1_Weather1")
     root = make_clip.root
-    assert (
-        main(["index", str(root), "--cache", "--image-size", "16", "32", "--workers", "0", "--no-progress"])
-        == 0
-    )
+    argv = ["index", str(root), "--cache", "--cache-format", "raw", "--image-size", "16", "32"]
+    assert main([*argv, "--workers", "0", "--no-progress"]) == 0  # raw: lossless, so pixels are equal
     assert "frame cache:" in capsys.readouterr().out
     cached = build_bench2drive_dataset(_cfg(root), "train")
     decoded = build_bench2drive_dataset(_cfg(root, cache=False), "train")
