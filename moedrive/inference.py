@@ -1,22 +1,156 @@
-"""Inference API for closed-loop agents: load a checkpoint, plan one frame at a time.
+"""Inference API: load a checkpoint with torch and timm alone, plan one frame or a batch.
 
-Used by the embedded simulator's policy adapter and by the Bench2Drive/CARLA agent, so both feed the model
-exactly what training fed it (image size and crop come from the checkpoint's data config).
+Used by the embedded simulator's policy adapter, the Bench2Drive/CARLA agent and ``moedrive export``, so all of
+them feed the model exactly what training fed it (image size and crop come from the checkpoint's data config).
+
+Nothing here imports Lightning (``tests/test_inference.py`` blocks its import and still loads, plans and drives):
+a checkpoint written by Lightning is a plain dict (``state_dict`` with ``policy.`` prefixes, ``hyper_parameters``
+with the ``model`` config, ``datamodule_hyper_parameters``), read with ``torch.load(weights_only=True)``; the
+policy is rebuilt from the saved model config with the same builder training uses.
+
+The boundary between the two worlds is typed: :class:`PlannerInput` holds what a planner reads (image, speed,
+target point, command) and nothing a training batch also carries (waypoints, scenario labels, teacher targets);
+:meth:`Planner.plan_batch` returns a :class:`BatchPlan` (waypoints ``[B, K, 2]`` and the expert that drove each
+sample).
+
+A checkpoint that holds pickled Python objects (a class, a function) is refused: moedrive never unpickles code.
+:func:`convert_checkpoint` re-saves one from a trusted source with plain types only (the refusal says how).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
+import pickle
+import re
+import shlex
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields, is_dataclass
+from pathlib import Path, PurePath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
-from moedrive.types import NUM_COMMANDS
+from moedrive.types import COMMAND, IMAGE, NUM_COMMANDS, SPEED, TARGET_POINT, Batch
 
 if TYPE_CHECKING:
     from moedrive.models.acceleration import RuntimeOptions
+
+POLICY_PREFIX = "policy."
+"""The LightningModule keeps the policy as ``self.policy``: its state-dict keys carry this prefix."""
+
+
+# --- inputs and outputs ------------------------------------------------------------------------------------------
+
+
+def command_one_hot(command: int) -> torch.Tensor:
+    """CARLA RoadOption (VOID -1, LEFT 1 ... CHANGELANERIGHT 6) -> 6-way one-hot (-1 maps to LANEFOLLOW)."""
+    return commands_one_hot([command])[0]
+
+
+def commands_one_hot(commands: Sequence[int] | np.ndarray | Tensor) -> torch.Tensor:
+    """RoadOption values ``[B]`` -> one-hot ``[B, 6]`` float32 (-1 -> LANEFOLLOW, as TCP's agent does)."""
+    values = [int(c) for c in (commands.tolist() if isinstance(commands, Tensor | np.ndarray) else commands)]
+    out = torch.zeros(len(values), NUM_COMMANDS)
+    for row, command in enumerate(values):
+        if command == -1:
+            command = 4
+        if not 1 <= command <= NUM_COMMANDS:
+            raise ValueError(f"navigation command {command} is not a CARLA RoadOption in -1, 1..6")
+        out[row, command - 1] = 1.0
+    return out
+
+
+@dataclass(frozen=True)
+class PlannerInput:
+    """What a planner reads, batched: no training targets.
+
+    Attributes:
+        image: uint8 ``[B, 3, H, W]`` RGB, prepared as in training
+            (:func:`moedrive.data.bench2drive.camera.prepare_camera`).
+        speed: float32 ``[B]`` ego speed, m/s.
+        target_point: float32 ``[B, 2]`` route target in the ego frame (forward, right), m.
+        command: float32 ``[B, 6]`` one-hot navigation command (:func:`commands_one_hot`).
+    """
+
+    image: Tensor
+    speed: Tensor
+    target_point: Tensor
+    command: Tensor
+
+    def __post_init__(self) -> None:
+        b = self.image.shape[0] if self.image.ndim == 4 else None
+        problems = []
+        if self.image.ndim != 4 or self.image.shape[1] != 3 or self.image.dtype != torch.uint8:
+            problems.append(
+                f"image must be uint8 [B, 3, H, W], got {self.image.dtype} {list(self.image.shape)}"
+            )
+        if list(self.speed.shape) != [b]:
+            problems.append(f"speed must be [B={b}], got {list(self.speed.shape)}")
+        if list(self.target_point.shape) != [b, 2]:
+            problems.append(f"target_point must be [B={b}, 2], got {list(self.target_point.shape)}")
+        if list(self.command.shape) != [b, NUM_COMMANDS]:
+            problems.append(
+                f"command must be one-hot [B={b}, {NUM_COMMANDS}], got {list(self.command.shape)}"
+            )
+        if problems:
+            raise ValueError("PlannerInput: " + "; ".join(problems))
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.image.shape[0])
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return int(self.image.shape[2]), int(self.image.shape[3])
+
+    @classmethod
+    def from_arrays(
+        cls,
+        images: np.ndarray | Sequence[np.ndarray] | Tensor,
+        speeds: Sequence[float] | np.ndarray | Tensor,
+        target_points: Sequence[Sequence[float]] | np.ndarray | Tensor,
+        commands: Sequence[int] | np.ndarray | Tensor,
+    ) -> PlannerInput:
+        """From camera frames ``[B, H, W, 3]`` uint8 (numpy, or a list of ``[H, W, 3]``; a torch tensor is read as
+        ``[B, 3, H, W]``), speeds ``[B]`` (m/s), target points ``[B, 2]`` and RoadOption ints ``[B]``."""
+        if isinstance(images, Tensor):
+            image = images
+        else:
+            array = np.stack([np.asarray(i) for i in images]) if isinstance(images, list | tuple) else images
+            array = np.asarray(array)
+            if array.ndim != 4 or array.shape[-1] != 3 or array.dtype != np.uint8:
+                raise ValueError(
+                    f"images must be uint8 [B, H, W, 3] RGB (prepare them with "
+                    f"moedrive.data.bench2drive.camera.prepare_camera); got {array.dtype} {list(array.shape)}"
+                )
+            array = np.ascontiguousarray(array)
+            if not array.flags.writeable:  # e.g. a decoded JPEG; torch wants a writable buffer
+                array = array.copy()
+            image = torch.from_numpy(array).permute(0, 3, 1, 2)
+        return cls(
+            image=image,
+            speed=torch.as_tensor(np.asarray(speeds, dtype=np.float32).reshape(-1)),
+            target_point=torch.as_tensor(np.asarray(target_points, dtype=np.float32).reshape(-1, 2)),
+            command=commands_one_hot(commands),
+        )
+
+    @classmethod
+    def from_batch(cls, batch: Mapping[str, Tensor]) -> PlannerInput:
+        """The input part of a training/evaluation batch (its targets are left behind)."""
+        return cls(batch[IMAGE], batch[SPEED], batch[TARGET_POINT], batch[COMMAND])
+
+    def to(self, device: torch.device | str) -> PlannerInput:
+        return PlannerInput(
+            self.image.to(device),
+            self.speed.to(device, torch.float32),
+            self.target_point.to(device, torch.float32),
+            self.command.to(device, torch.float32),
+        )
+
+    def as_policy_batch(self) -> Batch:
+        """The dict the policy's ``forward`` reads (see :mod:`moedrive.types`)."""
+        return {IMAGE: self.image, SPEED: self.speed, TARGET_POINT: self.target_point, COMMAND: self.command}
 
 
 @dataclass
@@ -32,16 +166,179 @@ class Plan:
     """Every expert's trajectory (when asked for with ``all_experts=True``)."""
 
 
-def command_one_hot(command: int) -> torch.Tensor:
-    """CARLA RoadOption (VOID -1, LEFT 1 ... CHANGELANERIGHT 6) -> 6-way one-hot (-1 maps to LANEFOLLOW)."""
-    command = int(command)
-    if command == -1:
-        command = 4
-    if not 1 <= command <= NUM_COMMANDS:
-        raise ValueError(f"navigation command {command} is not a CARLA RoadOption in -1, 1..6")
-    one_hot = torch.zeros(NUM_COMMANDS)
-    one_hot[command - 1] = 1.0
-    return one_hot
+@dataclass
+class BatchPlan:
+    """The plans of a batch; ``plans[i]`` is sample ``i``'s :class:`Plan`."""
+
+    waypoints: np.ndarray
+    """[B, K, 2] planned waypoints (ego frame, m)."""
+    expert_index: np.ndarray
+    """int64 [B]: the expert that drove each sample (index into ``expert_names``)."""
+    expert_names: list[str]
+    uncertainty: np.ndarray | None = None
+    """[B] normalised router entropy, or None without a scenario router."""
+    all_waypoints: np.ndarray | None = None
+    """[E, B, K, 2] every expert's trajectory (``all_experts=True``)."""
+
+    @property
+    def experts(self) -> list[str]:
+        """The name of the expert that drove each sample."""
+        return [self.expert_names[int(i)] for i in self.expert_index]
+
+    def __len__(self) -> int:
+        return int(self.waypoints.shape[0])
+
+    def __getitem__(self, i: int) -> Plan:
+        index = int(self.expert_index[i])
+        every = None
+        if self.all_waypoints is not None:
+            every = {name: self.all_waypoints[e, i] for e, name in enumerate(self.expert_names)}
+        return Plan(
+            waypoints=self.waypoints[i],
+            expert=self.expert_names[index],
+            expert_index=index,
+            uncertainty=None if self.uncertainty is None else float(self.uncertainty[i]),
+            all_waypoints=every,
+        )
+
+
+# --- checkpoints -------------------------------------------------------------------------------------------------
+
+
+class CheckpointError(ValueError):
+    """A checkpoint moedrive cannot use; the message names the file."""
+
+
+class CheckpointRefusedError(CheckpointError):
+    """A checkpoint that holds pickled Python objects (refused: moedrive never unpickles code)."""
+
+
+def conversion_command(path: str | Path, out: str | Path | None = None) -> str:
+    """The one-line shell command that re-saves ``path`` with plain types (see :func:`convert_checkpoint`)."""
+    path = Path(path)
+    out = Path(out) if out is not None else path.with_name(f"{path.stem}.plain{path.suffix or '.ckpt'}")
+    code = (
+        f"from moedrive.inference import convert_checkpoint; convert_checkpoint({str(path)!r}, {str(out)!r})"
+    )
+    return f"python -c {shlex.quote(code)}"
+
+
+def _refusal(path: Path, exc: BaseException) -> str:
+    found = re.search(r"GLOBAL ([\w.]+)", str(exc)) or re.search(r"global[: ]+([\w.]+)", str(exc))
+    what = f" ({found.group(1)})" if found else ""
+    return (
+        f"{path}: refused: it contains pickled Python objects{what}; moedrive never loads pickled code. "
+        f"If you trust its source, convert it once with: {conversion_command(path)}"
+    )
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """``torch.load(path, weights_only=True)`` on CPU, with one-line errors naming the file.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointRefusedError: the file pickles Python objects (the message gives the conversion command).
+        CheckpointError: not a readable torch file (truncated, another format) or not a mapping.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointRefusedError(_refusal(path, exc)) from None
+    except (RuntimeError, EOFError, OSError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(
+            f"{path}: cannot read the checkpoint (truncated or not a torch file): {first}"
+        ) from None
+    if not isinstance(checkpoint, dict):
+        raise CheckpointError(f"{path}: expected a checkpoint dict, got {type(checkpoint).__name__}")
+    return checkpoint
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A moedrive checkpoint (weights-only, see :func:`read_checkpoint`) with its ``hyper_parameters.model``."""
+    checkpoint = read_checkpoint(path)
+    hparams = checkpoint.get("hyper_parameters")
+    if not isinstance(hparams, dict) or not isinstance(hparams.get("model"), dict):
+        raise CheckpointError(f"{path}: not a moedrive checkpoint (no hyper_parameters.model)")
+    if not isinstance(checkpoint.get("state_dict"), dict):
+        raise CheckpointError(f"{path}: not a moedrive checkpoint (no state_dict)")
+    return checkpoint
+
+
+def _to_plain(value: Any, where: str) -> Any:
+    if isinstance(value, Tensor):
+        return value.detach().cpu()
+    if value is None or isinstance(value, bool | int | float | str | bytes | torch.dtype | torch.device):
+        return value
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.array(value))
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, PurePath):
+        return str(value)
+    try:  # OmegaConf containers (Hydra configs) -> dicts and lists
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(value, DictConfig | ListConfig):
+            return _to_plain(OmegaConf.to_container(value, resolve=True), where)
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(value, Mapping):
+        return {k if isinstance(k, int) else str(k): _to_plain(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, tuple | list | set | frozenset):
+        items = [_to_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if isinstance(value, tuple) else items
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _to_plain(getattr(value, f.name), f"{where}.{f.name}") for f in fields(value)}
+    import enum
+
+    if isinstance(value, enum.Enum):
+        return _to_plain(value.value, where)
+    raise CheckpointError(
+        f"checkpoint key {where or '<root>'!r}: cannot convert a {type(value).__module__}.{type(value).__qualname__} "
+        f"to plain types; remove it from the checkpoint first"
+    )
+
+
+def convert_checkpoint(src: str | Path, dst: str | Path) -> Path:
+    """Re-save a checkpoint **from a trusted source** with plain types only, so moedrive can read it.
+
+    This is the one place that unpickles (``weights_only=False``): it runs whatever code the file names, which is
+    why moedrive never does it on its own. Tensors, numbers, strings, lists, tuples and dicts are kept; OmegaConf
+    configs, dataclasses, paths, enums and numpy values become their plain equivalents; anything else stops the
+    conversion naming its key. The result is verified by reading it back with ``weights_only=True``.
+    """
+    src, dst = Path(src), Path(dst)
+    raw = torch.load(src, map_location="cpu", weights_only=False)
+    plain = _to_plain(raw, "")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    torch.save(plain, tmp)
+    tmp.replace(dst)
+    read_checkpoint(dst)
+    return dst
+
+
+def _build_policy(model_cfg: dict[str, Any]) -> torch.nn.Module:
+    """The policy from its saved config, with the builder training uses (no Lightning)."""
+    from moedrive.models import policy as policy_module
+
+    build = getattr(policy_module, "build_policy", None)
+    return build(model_cfg) if build is not None else policy_module.DrivingPolicy(**model_cfg)
+
+
+def policy_state_dict(checkpoint: Mapping[str, Any], path: str | Path = "checkpoint") -> dict[str, Tensor]:
+    """The policy's weights of a Lightning-written checkpoint (the ``policy.`` keys, prefix stripped)."""
+    state = checkpoint["state_dict"]
+    out = {k[len(POLICY_PREFIX) :]: v for k, v in state.items() if k.startswith(POLICY_PREFIX)}
+    if not out:
+        raise CheckpointError(
+            f"{path}: state_dict has no '{POLICY_PREFIX}*' keys (have {sorted(state)[:5]} ...)"
+        )
+    return out
 
 
 def _apply_overrides(model_cfg: dict[str, Any], overrides: dict[str, Any]) -> None:
@@ -58,32 +355,46 @@ def _apply_overrides(model_cfg: dict[str, Any], overrides: dict[str, Any]) -> No
         node[path[-1]] = value
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a moedrive checkpoint with weights-only unpickling (no arbitrary code runs)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    if "hyper_parameters" not in checkpoint or "model" not in checkpoint["hyper_parameters"]:
-        raise ValueError(f"{str(path)!r} is not a moedrive checkpoint (no hyper_parameters.model)")
-    return checkpoint
+def load_policy(
+    path: str | Path, overrides: dict[str, Any] | None = None
+) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """``(policy in eval mode, checkpoint)`` from a moedrive checkpoint; ``overrides`` change the model config
+    before building (``{"router.tau": 0.3}``; ``tau`` alone is ``router.tau``)."""
+    checkpoint = load_checkpoint(path)
+    model_cfg = checkpoint["hyper_parameters"]["model"]
+    if overrides:
+        _apply_overrides(model_cfg, overrides)
+    policy = _build_policy(model_cfg)
+    try:
+        policy.load_state_dict(policy_state_dict(checkpoint, path))
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()
+        detail = " ".join(line.strip() for line in first[:3])
+        raise CheckpointError(
+            f"{path}: its weights do not fit the model its config builds (a checkpoint of another moedrive "
+            f"version or layout?): {detail[:400]}"
+        ) from None
+    return policy.eval(), checkpoint
+
+
+# --- the planner -------------------------------------------------------------------------------------------------
 
 
 class Planner:
-    """A trained policy ready to plan single frames (eval mode, no gradients)."""
+    """A trained policy ready to plan (eval mode, no gradients)."""
 
     def __init__(
         self,
-        module: torch.nn.Module,
+        policy: torch.nn.Module,
         image_size: tuple[int, int],
         camera_crop: tuple[int, int, int, int] | None = None,
         device: str = "cpu",
     ) -> None:
-        self.module = module.to(device).eval()
-        self.policy = module.policy
+        policy = getattr(policy, "policy", policy)  # a LightningModule holding the policy works too
+        self.device = torch.device(device)
+        self.policy = policy.to(self.device).eval()
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.camera_crop = tuple(camera_crop) if camera_crop else None  # type: ignore[assignment]
-        self.device = torch.device(device)
 
     @property
     def expert_names(self) -> list[str]:
@@ -99,26 +410,56 @@ class Planner:
     ) -> Planner:
         """Load a checkpoint for planning; ``runtime`` applies channels-last / bf16 / compile to the image
         encoder (see :mod:`moedrive.models.acceleration`; default: eager fp32)."""
-        from moedrive.models.acceleration import apply_runtime
-        from moedrive.training.module import MoEDriveModule
-
-        checkpoint = load_checkpoint(path)
-        hparams = checkpoint["hyper_parameters"]
-        model_cfg = hparams["model"]
-        if overrides:
-            _apply_overrides(model_cfg, overrides)
-        module = MoEDriveModule(model=model_cfg, loss=hparams.get("loss"), optimizer=hparams.get("optimizer"))
-        module.load_state_dict(checkpoint["state_dict"])
+        policy, checkpoint = load_policy(path, overrides)
         dataset = (checkpoint.get("datamodule_hyper_parameters") or {}).get("dataset") or {}
         image_size = dataset.get("image_size")
         if image_size is None:
-            raise ValueError(f"checkpoint {str(path)!r} records no data.dataset.image_size")
-        planner = cls(module, tuple(image_size), dataset.get("crop"), device)
+            raise CheckpointError(f"{path}: records no data.dataset.image_size")
+        planner = cls(policy, tuple(image_size), dataset.get("crop"), device)
         if runtime is not None:
+            from moedrive.models.acceleration import apply_runtime
+
             apply_runtime(planner.policy, runtime)
         return planner
 
+    def _check_size(self, inputs: PlannerInput) -> None:
+        if inputs.image_size != self.image_size:
+            raise ValueError(
+                f"planner expects {self.image_size[0]}x{self.image_size[1]} images (the checkpoint's image_size; "
+                f"prepare them with moedrive.data.bench2drive.camera.prepare_camera); got "
+                f"{inputs.image_size[0]}x{inputs.image_size[1]}"
+            )
+
     @torch.inference_mode()
+    def plan_input(self, inputs: PlannerInput, all_experts: bool = False) -> BatchPlan:
+        """Plan a typed batch (see :class:`PlannerInput`)."""
+        self._check_size(inputs)
+        output = self.policy(inputs.to(self.device).as_policy_batch(), all_experts=all_experts)
+        uncertainty = output.routing.uncertainty
+        every = None
+        if all_experts and output.all_experts is not None:
+            every = output.all_experts.waypoints.float().cpu().numpy()
+        return BatchPlan(
+            waypoints=output.waypoints.float().cpu().numpy(),
+            expert_index=output.routing.assignment.cpu().numpy().astype(np.int64),
+            expert_names=self.expert_names,
+            uncertainty=None if uncertainty is None else uncertainty.float().cpu().numpy(),
+            all_waypoints=every,
+        )
+
+    def plan_batch(
+        self,
+        images: np.ndarray | Sequence[np.ndarray] | Tensor,
+        speeds: Sequence[float] | np.ndarray | Tensor,
+        target_points: Sequence[Sequence[float]] | np.ndarray | Tensor,
+        commands: Sequence[int] | np.ndarray | Tensor,
+        all_experts: bool = False,
+    ) -> BatchPlan:
+        """Plan ``B`` frames at once: images ``[B, H, W, 3]`` uint8 RGB at ``image_size``, speeds ``[B]`` (m/s),
+        target points ``[B, 2]`` (ego frame), RoadOption commands ``[B]`` -> :class:`BatchPlan` (waypoints
+        ``[B, K, 2]``, the expert of each sample)."""
+        return self.plan_input(PlannerInput.from_arrays(images, speeds, target_points, commands), all_experts)
+
     def plan(
         self,
         image: np.ndarray,
@@ -134,26 +475,4 @@ class Planner:
                 f"planner expects a {self.image_size[0]}x{self.image_size[1]}x3 uint8 RGB image "
                 f"(prepare it with moedrive.data.bench2drive.camera.prepare_camera); got {image.shape} {image.dtype}"
             )
-        batch = {
-            "image": torch.from_numpy(np.array(image, copy=True)).permute(2, 0, 1)[None].to(self.device),
-            "speed": torch.tensor([float(speed)], device=self.device),
-            "target_point": torch.as_tensor(
-                np.asarray(target_point, dtype=np.float32).reshape(1, 2), device=self.device
-            ),
-            "command": command_one_hot(command)[None].to(self.device),
-        }
-        output = self.policy(batch, all_experts=all_experts)
-        index = int(output.routing.assignment[0])
-        uncertainty = output.routing.uncertainty
-        names = self.expert_names
-        every = None
-        if all_experts and output.all_experts is not None:
-            trajectories = output.all_experts.waypoints[:, 0].cpu().numpy()
-            every = {name: trajectories[e] for e, name in enumerate(names)}
-        return Plan(
-            waypoints=output.waypoints[0].cpu().numpy(),
-            expert=names[index],
-            expert_index=index,
-            uncertainty=None if uncertainty is None else float(uncertainty[0]),
-            all_waypoints=every,
-        )
+        return self.plan_batch(image[None], [speed], [target_point], [command], all_experts=all_experts)[0]

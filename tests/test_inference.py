@@ -1,0 +1,272 @@
+"""Inference without Lightning: checkpoint loading, the batched plan API, typed inputs, refused checkpoints."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from moedrive.inference import (
+    BatchPlan,
+    CheckpointError,
+    CheckpointRefusedError,
+    Planner,
+    PlannerInput,
+    commands_one_hot,
+    convert_checkpoint,
+    load_policy,
+    read_checkpoint,
+)
+from moedrive.testing import random_batch, tiny_model
+
+IMAGE_SIZE = (32, 64)
+
+
+def save_tiny_checkpoint(path: Path, router: dict | None = None, seed: int = 0) -> dict:
+    """A checkpoint with the keys Lightning writes (``state_dict`` with ``policy.`` prefixes, hyper-parameters),
+    built from the LightningModule as training builds it."""
+    from moedrive.training.module import MoEDriveModule
+
+    torch.manual_seed(seed)
+    module = MoEDriveModule(model=tiny_model(router or {"name": "dual_aware", "tau": 0.5}))
+    checkpoint = {
+        "state_dict": module.state_dict(),
+        "hyper_parameters": dict(module.hparams),
+        "datamodule_hyper_parameters": {"dataset": {"image_size": list(IMAGE_SIZE), "crop": None}},
+        "epoch": 0,
+        "global_step": 0,
+    }
+    torch.save(checkpoint, path)
+    return checkpoint
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
+    save_tiny_checkpoint(path)
+    return path
+
+
+def _arrays(batch_size: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 256, (batch_size, *IMAGE_SIZE, 3), dtype=np.uint8)
+    speeds = rng.uniform(0, 8, batch_size)
+    targets = rng.normal(0, 5, (batch_size, 2)) + [10.0, 0.0]
+    commands = rng.choice([-1, 1, 2, 3, 4, 5, 6], batch_size)
+    return images, speeds, targets, commands
+
+
+def test_plan_batch_equals_single_plans_and_the_policy(tiny_ckpt: Path) -> None:
+    planner = Planner.from_checkpoint(tiny_ckpt)
+    images, speeds, targets, commands = _arrays(4)
+    plans = planner.plan_batch(images, speeds, targets, commands)
+    assert isinstance(plans, BatchPlan) and len(plans) == 4
+    assert plans.waypoints.shape == (4, 4, 2) and plans.waypoints.dtype == np.float32
+    assert plans.expert_index.shape == (4,) and plans.uncertainty.shape == (4,)
+    assert plans.experts == [planner.expert_names[i] for i in plans.expert_index]
+    assert ((plans.uncertainty >= 0) & (plans.uncertainty <= 1)).all()
+    for i in range(4):
+        single = planner.plan(images[i], speeds[i], targets[i], commands[i])
+        np.testing.assert_allclose(single.waypoints, plans.waypoints[i], atol=1e-5)
+        assert single.expert == plans.experts[i] == plans[i].expert
+        assert single.uncertainty == pytest.approx(float(plans.uncertainty[i]), abs=1e-6)
+    # the same numbers as the policy itself on the equivalent tensors
+    inputs = PlannerInput.from_arrays(images, speeds, targets, commands)
+    with torch.no_grad():
+        out = planner.policy(inputs.as_policy_batch())
+    np.testing.assert_allclose(out.waypoints.numpy(), plans.waypoints, atol=1e-6)
+    every = planner.plan_batch(images, speeds, targets, commands, all_experts=True)
+    assert every.all_waypoints.shape == (len(planner.expert_names), 4, 4, 2)
+    for i, e in enumerate(every.expert_index):
+        np.testing.assert_allclose(every.all_waypoints[e, i], plans.waypoints[i], atol=1e-5)
+    assert set(every[0].all_waypoints) == set(planner.expert_names)
+
+
+def test_planner_input_is_typed_and_holds_no_targets() -> None:
+    batch = random_batch(batch_size=3, height=8, width=16)
+    inputs = PlannerInput.from_batch(batch)
+    assert inputs.batch_size == 3 and inputs.image_size == (8, 16)
+    assert set(inputs.as_policy_batch()) == {"image", "speed", "target_point", "command"}
+    assert not hasattr(inputs, "waypoints") and not hasattr(inputs, "scenario")
+    assert commands_one_hot([-1, 1, 6]).argmax(1).tolist() == [3, 0, 5]  # VOID -> LANEFOLLOW
+    with pytest.raises(ValueError, match="RoadOption"):
+        commands_one_hot([0])
+    with pytest.raises(ValueError, match=r"target_point must be \[B=3, 2\]"):
+        PlannerInput(batch["image"], batch["speed"], batch["target_point"][:2], batch["command"])
+    with pytest.raises(ValueError, match=r"image must be uint8 \[B, 3, H, W\]"):
+        PlannerInput(batch["image"].float(), batch["speed"], batch["target_point"], batch["command"])
+    with pytest.raises(ValueError, match=r"images must be uint8 \[B, H, W, 3\]"):
+        PlannerInput.from_arrays(np.zeros((2, 8, 16, 3), np.float32), [0, 0], [[1, 0], [1, 0]], [4, 4])
+
+
+def test_planner_refuses_a_wrong_image_size(tiny_ckpt: Path) -> None:
+    planner = Planner.from_checkpoint(tiny_ckpt)
+    images, speeds, targets, commands = _arrays(2)
+    with pytest.raises(ValueError, match="planner expects 32x64 images"):
+        planner.plan_batch(images[:, :16], speeds, targets, commands)
+
+
+def test_load_policy_weights_and_overrides(tiny_ckpt: Path) -> None:
+    policy, checkpoint = load_policy(tiny_ckpt, overrides={"router.tau": 0.0})
+    assert not policy.training
+    assert policy.router.tau == 0.0
+    saved = checkpoint["state_dict"]
+    for key, value in policy.state_dict().items():
+        torch.testing.assert_close(value, saved[f"policy.{key}"], rtol=0, atol=0)
+    with pytest.raises(KeyError, match="no key 'taus'"):
+        load_policy(tiny_ckpt, overrides={"router.taus": 0.0})
+
+
+def test_bad_checkpoints_get_one_line(tmp_path: Path, tiny_ckpt: Path) -> None:
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(tiny_ckpt.read_bytes()[:2000])
+    with pytest.raises(CheckpointError, match=r"truncated\.ckpt: cannot read the checkpoint") as info:
+        Planner.from_checkpoint(truncated)
+    assert "\n" not in str(info.value)
+    other = tmp_path / "other.ckpt"
+    torch.save({"state_dict": {}}, other)
+    with pytest.raises(CheckpointError, match="not a moedrive checkpoint"):
+        Planner.from_checkpoint(other)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        Planner.from_checkpoint(tmp_path / "absent.ckpt")
+    wrong = tmp_path / "wrong.ckpt"
+    checkpoint = torch.load(tiny_ckpt, weights_only=True)
+    checkpoint["hyper_parameters"]["model"]["image_encoder"]["num_features"] = 32
+    torch.save(checkpoint, wrong)
+    with pytest.raises(CheckpointError, match="weights do not fit the model its config builds"):
+        Planner.from_checkpoint(wrong)
+
+
+@dataclass
+class TrainingNote:
+    """A custom class pickled into a checkpoint (as a training script's callback state might be)."""
+
+    author: str
+    lr: float
+
+
+def test_a_pickled_class_is_refused_with_a_working_conversion_command(
+    tmp_path: Path, tiny_ckpt: Path
+) -> None:
+    checkpoint = torch.load(tiny_ckpt, weights_only=True)
+    checkpoint["note"] = TrainingNote("me", 1e-4)
+    path = tmp_path / "with code.ckpt"  # a space: the command must quote it
+    torch.save(checkpoint, path)
+    with pytest.raises(CheckpointRefusedError) as info:
+        Planner.from_checkpoint(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: refused: it contains pickled Python objects")
+    assert "TrainingNote" in message  # names what it found
+    assert "moedrive never loads pickled code" in message
+    assert "weights_only=False" not in message  # not torch's advice
+    command = message.split("convert it once with: ", 1)[1]
+    # the printed command works as given (the test module must be importable for the trusted load)
+    env_path = str(Path(__file__).parent)
+    done = subprocess.run(
+        command, shell=True, capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        env={"PATH": str(Path(sys.executable).parent) + ":/usr/bin:/bin", "PYTHONPATH": env_path},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    converted = tmp_path / "with code.plain.ckpt"
+    loaded = read_checkpoint(converted)
+    assert loaded["note"] == {"author": "me", "lr": 1e-4}
+    planner = Planner.from_checkpoint(converted)
+    reference = Planner.from_checkpoint(tiny_ckpt)
+    images, speeds, targets, commands = _arrays(2)
+    np.testing.assert_array_equal(
+        planner.plan_batch(images, speeds, targets, commands).waypoints,
+        reference.plan_batch(images, speeds, targets, commands).waypoints,
+    )
+
+
+def test_convert_names_what_it_cannot_convert(tmp_path: Path) -> None:
+    path = tmp_path / "fn.ckpt"
+    torch.save({"state_dict": {}, "callbacks": {"hook": len}}, path)  # a builtin function: not data
+    with pytest.raises(CheckpointError, match=r"checkpoint key '\.callbacks\.hook': cannot convert"):
+        convert_checkpoint(path, tmp_path / "out.ckpt")
+    assert not (tmp_path / "out.ckpt").exists()
+
+
+BLOCK_LIGHTNING = textwrap.dedent(
+    """
+    import sys
+
+    class BlockLightning:
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in ("lightning", "pytorch_lightning", "lightning_fabric"):
+                raise ImportError(f"{name} is blocked: inference must not need Lightning")
+            return None
+
+    sys.meta_path.insert(0, BlockLightning())
+    """
+)
+
+
+def test_inference_agent_and_simulator_without_lightning(tmp_path: Path, tiny_ckpt: Path) -> None:
+    """With Lightning's import blocked: load, plan a batch, drive the embedded simulator (``moedrive drive``'s
+    code path, for 2 s of simulated time) and run the CARLA agent; Lightning is never imported."""
+    agent_cfg = tmp_path / "agent.yaml"
+    agent_cfg.write_text(f"checkpoint: {tiny_ckpt}\ndevice: cpu\nlog_dir: logs\n")
+    code = BLOCK_LIGHTNING + textwrap.dedent(
+        f"""
+        import json
+        import numpy as np
+        import moedrive.inference as inference
+        planner = inference.Planner.from_checkpoint({str(tiny_ckpt)!r})
+        rng = np.random.default_rng(0)
+        plans = planner.plan_batch(
+            rng.integers(0, 256, (3, 32, 64, 3), dtype=np.uint8), [1.0, 2.0, 3.0],
+            [[10.0, 0.0], [8.0, 1.0], [12.0, -2.0]], [4, 1, -1],
+        )
+        assert plans.waypoints.shape == (3, 4, 2), plans.waypoints.shape
+
+        from moedrive.sim.closed_loop import EpisodeConfig, run_route
+        from moedrive.sim.policies import PlannerPolicy
+        from moedrive.sim.scenarios import RouteSpec
+        policy = PlannerPolicy.from_checkpoint({str(tiny_ckpt)!r})
+        record = run_route(RouteSpec("SimSpeedLimit", seed=0, route_id=0), policy, EpisodeConfig(time_limit_s=2.0))
+        usage = record["meta"]["expert_usage"]
+
+        import moedrive.cli.sim  # noqa: F401  (``moedrive drive``: PlannerPolicy.from_checkpoint + run_route)
+
+        import moedrive.agents.bench2drive_agent as agent_module
+        sys.path.insert(0, {str(Path(__file__).parent / "agents")!r})
+        from test_bench2drive_agent import _input, _plan
+        agent = agent_module.MoEDriveAgent("localhost", 2000, 0)
+        agent.set_global_plan(*_plan([(0.0, -5.0 * k) for k in range(6)], [4] * 6))
+        agent.setup({str(agent_cfg)!r} + "+RouteScenario_1_rep0")
+        controls = [agent.run_step(_input(0.0, -0.5 * i, 0.0, 2.0), 0.05 * (i + 1)) for i in range(3)]
+        agent.destroy()
+
+        print(json.dumps({{
+            "lightning": sorted(m for m in sys.modules if "lightning" in m),
+            "status": record["status"], "steps": record["meta"].get("steps"), "usage": usage,
+            "controls": [[c.throttle, c.steer, c.brake] for c in controls],
+        }}))
+        """
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=tmp_path
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["lightning"] == []
+    assert sum(result["usage"].values()) == pytest.approx(1.0)
+    assert set(result["usage"]) <= {
+        "merging",
+        "overtaking",
+        "emergency_brake",
+        "give_way",
+        "traffic_sign",
+        "global",
+    }
+    assert len(result["controls"]) == 3 and result["controls"][0] == [0.0, 0.0, 0.0]
+    assert result["steps"] >= 20  # 2 s at 10 Hz
