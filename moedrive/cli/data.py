@@ -1,6 +1,8 @@
 """``moedrive data index ROOT``: scan Bench2Drive clips once and write the index that training reuses.
 
     moedrive data index ROOT [--out DIR] [--strict] [--camera rgb_front] [--cache] [--workers N] ...
+    moedrive data verify ARCHIVES_DIR --clips bench2drive_base_1000.json
+    moedrive data extract ARCHIVES_DIR --clips bench2drive_base_1000.json --out ROOT
 
 Prints clips and samples per subset and split, and writes ``index_summary.json`` beside the index. Bad clips
 are skipped and listed with their reason; ``--strict`` stops at the first one instead (exit status 1, the
@@ -118,7 +120,67 @@ def _parser() -> argparse.ArgumentParser:
         help="validation clip list for the split counts (default: the 50 official clips)",
     )
     index.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_archive_commands(commands)
     return parser
+
+
+def _add_archive_commands(commands: argparse._SubParsersAction) -> None:
+    clips_help = (
+        "Bench2Drive's clip list JSON ({archive: {sha256, size}}, e.g. bench2drive_base_1000.json) or a list "
+        "of {name, sha256[, size]}"
+    )
+    verify = commands.add_parser(
+        "verify",
+        help="check clip archives against their published sha256",
+        description="Hash every archive the clip list names (found in ROOT or below) and report each missing "
+        "or mismatching one by name; exit status 1 if any.",
+    )
+    verify.add_argument("root", metavar="ROOT", help="folder holding the downloaded <clip>.tar.gz archives")
+    verify.add_argument("--clips", required=True, metavar="CLIPLIST.json", help=clips_help)
+    extract = commands.add_parser(
+        "extract",
+        help="verify clip archives and extract the good ones",
+        description="Verify each listed archive, then extract only verified ones into OUT (one clip folder "
+        "each, via a temp folder renamed when complete; members escaping OUT are refused). Clips already in "
+        "OUT are skipped. Exit status 1 if any archive is missing, mismatching or cannot be extracted.",
+    )
+    extract.add_argument("archives", metavar="ARCHIVES_DIR", help="folder holding the <clip>.tar.gz archives")
+    extract.add_argument("--clips", required=True, metavar="CLIPLIST.json", help=clips_help)
+    extract.add_argument("--out", required=True, metavar="ROOT", help="data root to extract the clips into")
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from moedrive.data.bench2drive.archives import ClipListError, load_clip_list, verify_archives
+
+    try:
+        checks = verify_archives(args.root, load_clip_list(args.clips))
+    except ClipListError as exc:
+        print(f"moedrive data verify: error: {exc}", file=sys.stderr)
+        return 2
+    bad = [c for c in checks if not c.ok]
+    for check in bad:
+        print(check.line(), file=sys.stderr)
+    print(f"verified {len(checks) - len(bad)} of {len(checks)} archives; {len(bad)} missing or mismatching")
+    return 1 if bad else 0
+
+
+def _extract(args: argparse.Namespace) -> int:
+    from moedrive.data.bench2drive.archives import ClipListError, extract_archives, load_clip_list
+
+    try:
+        results = extract_archives(args.archives, load_clip_list(args.clips), args.out)
+    except ClipListError as exc:
+        print(f"moedrive data extract: error: {exc}", file=sys.stderr)
+        return 2
+    counts = {s: sum(r.status == s for r in results) for s in ("extracted", "present", "refused", "failed")}
+    for result in results:
+        if result.status in ("refused", "failed"):
+            print(result.line(), file=sys.stderr)
+    print(
+        f"extracted {counts['extracted']}, already present {counts['present']}, not verified "
+        f"{counts['refused']}, failed {counts['failed']} (of {len(results)} listed) into {args.out}"
+    )
+    return 1 if counts["refused"] or counts["failed"] else 0
 
 
 def _index(args: argparse.Namespace) -> int:
@@ -188,6 +250,10 @@ def main(argv: list[str]) -> int:
         return int(exc.code or 0)
     if args.command == "index":
         return _index(args)
+    if args.command == "verify":
+        return _verify(args)
+    if args.command == "extract":
+        return _extract(args)
     return 2  # pragma: no cover - argparse rejects other commands
 
 
