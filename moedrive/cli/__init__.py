@@ -1,0 +1,4 @@
+"""moedrive's command line (``moedrive``): Lightning's verbs through Hydra, plus tools."""
+
+#: Lightning's verbs, run through Hydra (moedrive.cli.hydra_app); everything else is a tool.
+VERBS = ("fit", "validate", "test", "predict")
