@@ -47,10 +47,11 @@ from PIL import Image
 
 from moedrive.agents.config import AgentConfig, load_agent_config, split_agent_config_path
 from moedrive.agents.expert_log import ExpertLog
-from moedrive.agents.geo import clean_compass, gps_to_xy, solve_geo_reference, world_to_ego
+from moedrive.agents.geo import clean_compass, gps_to_xy, solve_geo_reference
 from moedrive.agents.leaderboard_compat import AutonomousAgent, Track, make_control
 from moedrive.agents.route_planner import RoutePlanner, command_value
 from moedrive.control import PIDController
+from moedrive.geometry import world_to_ego
 
 CAMERA_ID = "rgb_front"
 IMU_ID = "imu"

@@ -1,4 +1,4 @@
-"""GNSS -> CARLA world coordinates and the world -> ego-frame transform the training data uses.
+"""GNSS -> CARLA world coordinates (the world -> ego-frame transform is :func:`moedrive.geometry.world_to_ego`).
 
 CARLA places its towns on a Mercator projection around a geo reference ``(lat_ref, lon_ref)`` (the OpenDRIVE
 ``geoReference``) with world ``x`` east and world ``y`` *south*. Bench2DriveZoo's TCP agent
@@ -14,14 +14,14 @@ Newton steps). Ego position and route points go through the same conversion, so 
 only shifts both by the same offset and leaves the ego-frame target point unchanged.
 
 The compass (IMU, radians) is 0 facing north (world ``-y``) and grows clockwise; it can be NaN for a few frames,
-which TCP treats as 0. World -> ego: ``phi = compass - pi/2``, ``R = [[cos phi, sin phi], [-sin phi, cos phi]]``,
-``local = R (p - p_ego)`` = (forward, right) in metres; the same transform the training annotations use.
+which TCP treats as 0 (:func:`clean_compass`). World -> ego is :func:`moedrive.geometry.world_to_ego`
+(``phi = compass - pi/2``, ``R = [[cos phi, sin phi], [-sin phi, cos phi]]``, ``local = R (p - p_ego)``), the
+same function the training annotations and the embedded simulator use.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -77,12 +77,3 @@ def clean_compass(compass: float) -> float:
     """The IMU compass with NaN replaced by 0.0 (CARLA's IMU sends NaN for a few frames; TCP does the same)."""
     compass = float(compass)
     return 0.0 if math.isnan(compass) else compass
-
-
-def world_to_ego(point: Sequence[float], ego_xy: Sequence[float], compass: float) -> np.ndarray:
-    """A world ``(x, y)`` point in the ego frame ``(forward, right)`` of a vehicle at ``ego_xy`` with heading
-    ``compass`` (NaN is treated as 0)."""
-    phi = clean_compass(compass) - math.pi / 2.0
-    rot = np.array([[math.cos(phi), math.sin(phi)], [-math.sin(phi), math.cos(phi)]])
-    delta = np.asarray(point, dtype=np.float64)[:2] - np.asarray(ego_xy, dtype=np.float64)[:2]
-    return rot @ delta

@@ -10,7 +10,8 @@ world ``-y``, growing clockwise). For highway-env that is ``theta = heading + pi
 turns a world point into the ego frame with ``phi = theta - pi/2`` and
 ``R = [[cos phi, sin phi], [-sin phi, cos phi]]``: ``local = R (p - p_ego)`` = (forward, right), which with
 ``phi = heading`` is precisely the projection on (heading direction, right-hand direction). No axis flip is
-needed; :func:`world_to_ego` implements the reader's formula and the tests pin it on a right turn.
+needed; :func:`moedrive.geometry.world_to_ego` (re-exported here) implements the reader's formula and the tests
+pin it on a right turn.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from moedrive.geometry import ego_to_world, world_to_ego  # noqa: F401  (the shared transform, re-exported)
 
 # CARLA RoadOption values as Bench2Drive stores them in ``next_command``.
 VOID, LEFT, RIGHT, STRAIGHT, LANEFOLLOW, CHANGELANELEFT, CHANGELANERIGHT = -1, 1, 2, 3, 4, 5, 6
@@ -44,21 +47,6 @@ def compass_from_heading(heading: float) -> float:
 
 def heading_from_compass(theta: float) -> float:
     return wrap_angle(theta - math.pi / 2.0)
-
-
-def world_to_ego(points: np.ndarray, ego_xy: np.ndarray, theta: float) -> np.ndarray:
-    """World points ``[..., 2]`` -> ego frame (forward, right), with the Bench2Drive reader's formula."""
-    phi = theta - math.pi / 2.0
-    rotation = np.array([[math.cos(phi), math.sin(phi)], [-math.sin(phi), math.cos(phi)]])
-    delta = np.asarray(points, dtype=np.float64) - np.asarray(ego_xy, dtype=np.float64)
-    return delta @ rotation.T
-
-
-def ego_to_world(points: np.ndarray, ego_xy: np.ndarray, theta: float) -> np.ndarray:
-    """Inverse of :func:`world_to_ego`: ego-frame (forward, right) points -> world."""
-    phi = theta - math.pi / 2.0
-    rotation = np.array([[math.cos(phi), math.sin(phi)], [-math.sin(phi), math.cos(phi)]])
-    return np.asarray(points, dtype=np.float64) @ rotation + np.asarray(ego_xy, dtype=np.float64)
 
 
 def right_normal(direction: np.ndarray) -> np.ndarray:

@@ -16,9 +16,10 @@ import pytest
 
 from moedrive.agents import bench2drive_agent as agent_module
 from moedrive.agents.config import AgentConfigError, load_agent_config, split_agent_config_path
-from moedrive.agents.geo import EARTH_RADIUS_EQUA, gps_to_xy, solve_geo_reference, world_to_ego
+from moedrive.agents.geo import EARTH_RADIUS_EQUA, clean_compass, gps_to_xy, solve_geo_reference
 from moedrive.agents.leaderboard_compat import VehicleControl, make_control
 from moedrive.agents.route_planner import RoutePlanner
+from moedrive.geometry import world_to_ego
 
 K = math.pi / 180.0
 
@@ -206,7 +207,9 @@ def test_world_to_ego() -> None:
     assert world_to_ego((0.0, 4.0), (0.0, 0.0), math.pi / 2) == pytest.approx(
         [0.0, 4.0], abs=1e-12
     )  # south=right
-    assert world_to_ego((0.0, -5.0), (0.0, 0.0), float("nan")) == pytest.approx([5.0, 0.0], abs=1e-12)
+    assert world_to_ego((0.0, -5.0), (0.0, 0.0), clean_compass(float("nan"))) == pytest.approx(
+        [5.0, 0.0], abs=1e-12
+    )
 
 
 def test_route_planner_pops_reached_points() -> None:

@@ -31,7 +31,6 @@ trained with.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +42,7 @@ from moedrive.data.bench2drive.errors import (
     InvalidCommandError,
     NanHeadingError,
 )
+from moedrive.geometry import world_to_ego  # the shared world -> ego transform (re-exported here)
 from moedrive.types import NUM_COMMANDS, NUM_WAYPOINTS
 
 MIN_LENGTH = 21
@@ -80,24 +80,6 @@ def sample_frames(length: int) -> range:
     if length < MIN_LENGTH:
         return range(0)
     return range(0, max(0, length - SAMPLE_MARGIN))
-
-
-def world_to_ego(points: np.ndarray, ego_xy: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
-    """World points into the ego frame of a vehicle at ``ego_xy`` with compass heading ``theta``.
-
-    Args:
-        points: world ``(x, y)``, shape ``[..., 2]`` (broadcasts against ``ego_xy``).
-        ego_xy: ego world position, shape ``[..., 2]``.
-        theta: compass heading in rad (0 = north = world -y), shape ``[...]``.
-
-    Returns:
-        ``(forward, right)`` in metres, shape of ``points``.
-    """
-    phi = np.asarray(theta, dtype=np.float64) - math.pi / 2
-    cos, sin = np.cos(phi), np.sin(phi)
-    delta = np.asarray(points, dtype=np.float64) - np.asarray(ego_xy, dtype=np.float64)
-    dx, dy = delta[..., 0], delta[..., 1]
-    return np.stack([cos * dx + sin * dy, -sin * dx + cos * dy], axis=-1)
 
 
 def command_index(raw: object) -> int:
