@@ -6,8 +6,13 @@ vector; a measurement encoder maps (speed, target point, command one-hot) to a f
 
 from __future__ import annotations
 
+import contextlib
+import os
+import socket
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlparse
 
 import timm
 import torch
@@ -32,7 +37,25 @@ class MeasurementEncoder(nn.Module):
 
 
 class WeightsLoadError(RuntimeError):
-    pass
+    """Pretrained weights cannot be had (offline without a file, a file that does not fit); one line, for the user."""
+
+
+_load_pretrained = True
+
+
+@contextlib.contextmanager
+def pretrained_weights_disabled() -> Iterator[None]:
+    """Build image encoders without loading pretrained weights (``pretrained`` / ``weights_path`` ignored).
+
+    For policies whose weights come from elsewhere: a checkpoint about to be loaded, or a parameter count
+    (``moedrive summary``). Nothing is downloaded or read inside the block.
+    """
+    global _load_pretrained
+    previous, _load_pretrained = _load_pretrained, False
+    try:
+        yield
+    finally:
+        _load_pretrained = previous
 
 
 def load_state_dict_file(path: str | Path) -> dict[str, Tensor]:
@@ -64,17 +87,112 @@ def load_state_dict_file(path: str | Path) -> dict[str, Tensor]:
 @dataclass
 class TimmImageEncoderConfig:
     backbone: str = "resnet34"
-    """Any timm model name (``timm.list_models()``)."""
+    """Any timm model name (``timm.list_models()``), optionally with a weights tag (``resnet34.tv_in1k``)."""
     pretrained: bool = False
-    """Download timm's weights (needs internet). Offline, point ``weights_path`` at a local file instead."""
+    """Start from ImageNet weights: ``weights_path`` when given, else timm's download (needs internet or timm's
+    local cache). Offline with neither, building stops with one line saying how to supply a file."""
     weights_path: str | None = None
-    """Local ``.safetensors`` / ``.pth`` state dict for the backbone (e.g. timm's ImageNet weights)."""
+    """Local ``.safetensors`` / ``.pth`` state dict for the backbone (timm's or torchvision's ImageNet weights);
+    read whenever given, whatever ``pretrained`` says."""
     strip_prefix: str = ""
     """Prefix to strip from the file's keys (e.g. ``image_encoder.backbone.`` for a moedrive checkpoint)."""
     num_features: int = 1000
     """Output size. TCP keeps ResNet's 1000-d classifier output as the feature; 0 uses pooled features."""
     normalize: bool = True
     """ImageNet mean/std normalisation of the uint8 input."""
+
+
+def create_backbone(config: TimmImageEncoderConfig, pretrained: bool = False) -> nn.Module:
+    """``timm.create_model`` for the config; an unknown name fails with timm's close matches."""
+    try:
+        return timm.create_model(config.backbone, pretrained=pretrained, num_classes=config.num_features)
+    except RuntimeError as exc:
+        if "Unknown model" in str(exc) or "Invalid pretrained tag" in str(exc):
+            import difflib
+
+            close = difflib.get_close_matches(config.backbone.split(".")[0], timm.list_models(), n=3)
+            raise ValueError(
+                f"model.image_encoder.backbone={config.backbone!r}: unknown timm backbone; close matches: {close}"
+            ) from exc
+        raise
+
+
+def _no_weights_message(backbone: str, reason: str) -> str:
+    arch = backbone.split(".")[0]
+    return (
+        f"model.image_encoder.pretrained=true: ImageNet weights for {backbone!r} are not available ({reason}). "
+        f"Supply a local file with model.image_encoder.weights_path=/path/{arch}.pth (a timm or torchvision "
+        "state dict, .pth or .safetensors) or train from scratch with model.image_encoder.pretrained=false"
+    )
+
+
+def check_pretrained_available(backbone: nn.Module, name: str, timeout: float = 3.0) -> None:
+    """Fail fast, in one line, when timm would have to download ``name``'s weights and cannot.
+
+    Weights in timm's local cache (Hugging Face hub cache or torch hub's) need no network. Otherwise the weights'
+    host must answer within ``timeout`` seconds (timm itself would retry for minutes before failing).
+    """
+    cfg = getattr(backbone, "pretrained_cfg", None) or {}
+    hub_id, url = cfg.get("hf_hub_id"), cfg.get("url")
+    if not hub_id and not url:
+        raise WeightsLoadError(_no_weights_message(name, "timm lists no pretrained weights for it"))
+    if hub_id:
+        from huggingface_hub import try_to_load_from_cache
+
+        for filename in ("model.safetensors", "pytorch_model.bin"):
+            if isinstance(try_to_load_from_cache(hub_id, filename), str):
+                return
+        if os.environ.get("HF_HUB_OFFLINE", "").lower() in ("1", "true", "yes", "on"):
+            raise WeightsLoadError(
+                _no_weights_message(name, "not in the local cache and HF_HUB_OFFLINE is set")
+            )
+        host = urlparse(os.environ.get("HF_ENDPOINT", "https://huggingface.co")).hostname or "huggingface.co"
+    else:
+        if (Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(url).path).name).is_file():
+            return
+        host = urlparse(url).hostname or url
+    try:
+        socket.create_connection((host, 443), timeout=timeout).close()
+    except OSError as exc:
+        raise WeightsLoadError(_no_weights_message(name, f"offline: {host} is unreachable ({exc})")) from None
+
+
+def backbone_min_image_size(backbone: str) -> int:
+    """The smallest image side ``backbone`` is meant for: its total stride (the last feature map's reduction),
+    below which the final feature map has less than one pixel. Built on the meta device: no memory, no weights."""
+    with torch.device("meta"):
+        model = timm.create_model(backbone, pretrained=False)
+    info = getattr(model, "feature_info", None)
+    if info:
+        return int(info[-1].get("reduction", 1))
+    return 1
+
+
+def check_image_size(config: TimmImageEncoderConfig, image_size: Sequence[int]) -> int:
+    """Raise ValueError unless the backbone takes ``[H, W]`` images; returns the encoder's output size.
+
+    The check runs the backbone on the meta device (shapes only): it needs no weights and costs milliseconds.
+    """
+    height, width = (int(v) for v in image_size)
+    try:
+        minimum = backbone_min_image_size(config.backbone)
+    except RuntimeError as exc:
+        raise ValueError(f"model.image_encoder.backbone={config.backbone!r}: {exc}") from None
+    if height < minimum or width < minimum:
+        raise ValueError(
+            f"data.dataset.image_size=[{height}, {width}]: backbone {config.backbone!r} (model.image_encoder) "
+            f"needs at least {minimum}x{minimum} pixels (its total stride)"
+        )
+    with torch.device("meta"):
+        model = timm.create_model(config.backbone, pretrained=False, num_classes=config.num_features).eval()
+        try:
+            out = model(torch.empty(2, 3, height, width))
+        except Exception as exc:  # noqa: BLE001 - a backbone with a fixed input size, for instance
+            raise ValueError(
+                f"data.dataset.image_size=[{height}, {width}]: backbone {config.backbone!r} (model.image_encoder) "
+                f"does not take this size: {exc}"
+            ) from None
+    return int(out.shape[-1])
 
 
 @register_encoder("timm", config=TimmImageEncoderConfig)
@@ -84,21 +202,19 @@ class TimmImageEncoder(ImageEncoder):
     def __init__(self, config: TimmImageEncoderConfig) -> None:
         super().__init__()
         self.config = config
-        try:
-            self.backbone = timm.create_model(
-                config.backbone, pretrained=config.pretrained, num_classes=config.num_features
-            )
-        except RuntimeError as exc:
-            if "Unknown model" in str(exc):
-                import difflib
-
-                close = difflib.get_close_matches(config.backbone, timm.list_models(), n=3)
-                raise ValueError(
-                    f"unknown timm backbone {config.backbone!r}; close matches: {close}"
+        weights_path = config.weights_path if _load_pretrained else None
+        download = config.pretrained and not weights_path and _load_pretrained
+        self.backbone = create_backbone(config)
+        if download:
+            check_pretrained_available(self.backbone, config.backbone)
+            try:
+                self.backbone = create_backbone(config, pretrained=True)
+            except Exception as exc:  # noqa: BLE001 - one line for the user instead of a hub traceback
+                raise WeightsLoadError(
+                    _no_weights_message(config.backbone, f"{type(exc).__name__}: {exc}")
                 ) from exc
-            raise
-        if config.weights_path:
-            self.load_weights(config.weights_path, config.strip_prefix)
+        if weights_path:
+            self.load_weights(weights_path, config.strip_prefix)
         self.out_dim = self.backbone.num_classes or self.backbone.num_features
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
@@ -117,6 +233,16 @@ class TimmImageEncoder(ImageEncoder):
             if k in own and own[k].shape != v.shape and k.rsplit(".", 1)[0] in head_names
         }
         state = {k: v for k, v in state.items() if k not in resized}
+        shapes = [
+            f"{k} {tuple(v.shape)} vs {tuple(own[k].shape)}"
+            for k, v in state.items()
+            if k in own and own[k].shape != v.shape
+        ]
+        if shapes:
+            raise WeightsLoadError(
+                f"weights {str(path)!r} do not fit timm backbone {self.config.backbone!r}: "
+                f"{len(shapes)} tensor(s) of other shapes, e.g. {shapes[:3]}"
+            )
         missing, unexpected = self.backbone.load_state_dict(state, strict=False)
         missing = [k for k in missing if k not in resized]
         if missing or unexpected:

@@ -3,6 +3,10 @@
     L_total = l_Global * L_Global + l_Adaptive * L_Adaptive + l_scenario * L_scenario + l_speed * L_speed
               (+ l_balance * L_balance for the vanilla top-k gate)
 
+The router's auxiliary terms (L_scenario, L_balance, a plugin's own) are weighted by the router's own config
+(``model.router.scenario_weight``, ``model.router.balance_weight``: see moedrive.models.routers); the weights
+here (``loss:`` in the config) are the terms every variant shares.
+
     L_Global   : every dense expert (the Global Expert) on every sample
     L_Adaptive : for each sample, only the expert(s) it was routed to (gate-scaled trajectory for top-k)
     each expert term = l_traj * L1(waypoints) + l_F * MSE(feature, teacher) + l_V * MSE(value, teacher),
@@ -20,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from moedrive.models.routers import Router
+from moedrive.models.routers import Router, aux_loss_weight
 from moedrive.types import (
     SCENARIO,
     SPEED,
@@ -42,15 +46,21 @@ class LossWeights:
     value: float = 0.001
     global_expert: float = 1.0
     adaptive: float = 1.0
-    scenario: float = 1.0
     speed: float = 0.05
-    balance: float = 0.01
     speed_scale: float = 12.0
     """The speed head predicts speed / speed_scale (TCP)."""
 
     @classmethod
     def from_dict(cls, values: dict | None) -> LossWeights:
         values = dict(values or {})
+        for key, (field, default) in ROUTER_OWNED.items():
+            if key not in values:
+                continue
+            value = values.pop(key)
+            if float(value) != default:  # a checkpoint from before the move carries the default: harmless
+                raise ValueError(
+                    f"loss.{key}={value}: this weight belongs to the router now; set model.router.{field}={value}"
+                )
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
@@ -59,6 +69,13 @@ class LossWeights:
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
+
+
+ROUTER_OWNED: dict[str, tuple[str, float]] = {
+    "scenario": ("scenario_weight", 1.0),
+    "balance": ("balance_weight", 0.01),
+}
+"""Former ``loss:`` keys now in the router's config: ``loss key -> (router field, paper default)``."""
 
 
 def expert_terms(
@@ -103,7 +120,7 @@ def compute_losses(
 
     for name, value in router.losses(output.routing, batch.get(SCENARIO)).items():
         logged[name] = value
-        total = total + getattr(weights, name, 1.0) * value  # a plugin router's own term defaults to weight 1
+        total = total + aux_loss_weight(router, name) * value  # the router's config owns the weight
 
     if output.speed is not None and SPEED in batch:
         logged["speed"] = F.l1_loss(output.speed, batch[SPEED] / weights.speed_scale)

@@ -1,8 +1,21 @@
-"""DrivingPolicy: encoders + TCP join + router + expert bank + speed head, composed from registered parts."""
+"""DrivingPolicy: encoders + (shared join) + router + expert bank + speed head, composed from registered parts.
+
+Where TCP's join MLP (F 1128 -> 512 -> 512 -> 256) lives is a matter of composition, not of a flag:
+
+- paper layout (``model/join=per_expert``, every paper experiment's default): the policy's ``join`` is empty, the
+  router reads F, and each expert owns its join (``model.experts.join: [512, 512, 256]``): an expert is a whole
+  trajectory planner (GEMINUS III.B), 1,700,355 parameters at the paper configuration;
+- shared join (``model/join=shared``): the policy's ``join`` maps F to the 256-d planner feature the router and
+  every expert read; experts are the GRU decoder and heads only (728,323 parameters each).
+
+The policy applies whatever ``join`` widths it is given (none: the identity) and hands its feature to the router
+and the bank, which applies whatever layers its config lists. Both layouts with one expert are TCP's trajectory
+branch, 23,838,124 parameters with ResNet-34.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -43,7 +56,8 @@ class DrivingPolicy(nn.Module):
         measurement_encoder: config node of a registered measurement encoder.
         router: config node of a registered router.
         experts: config node of a registered expert bank.
-        join: widths of TCP's join MLP after cat(image, measurement); the last is the planner feature size.
+        join: widths of a join MLP shared by router and experts after cat(image, measurement) (TCP's: 512, 512,
+            256); empty: the router and experts read F itself (the paper layout, each expert with its own join).
         speed_head: hidden widths of the speed head on the image feature (TCP: 256, 256 with dropout 0.5).
         speed_dropout: dropout of the speed head.
     """
@@ -68,9 +82,10 @@ class DrivingPolicy(nn.Module):
                 f"model.measurement_encoder {measurement_encoder.get('name')!r} is not a measurement encoder"
             )
         join_in = self.image_encoder.out_dim + self.measurement_encoder.out_dim
-        # TCP's join: every layer followed by ReLU, the planner feature included.
-        self.join = nn.Sequential(_mlp([join_in, *join]), nn.ReLU(inplace=True))
-        self.feature_dim = int(join[-1])
+        # TCP's join: every layer followed by ReLU, the planner feature included; no widths: the identity.
+        self.join = nn.Sequential(_mlp([join_in, *join]), nn.ReLU(inplace=True)) if join else nn.Sequential()
+        self.feature_dim = int(join[-1]) if join else int(join_in)
+        """Width of the feature the router and the expert bank read (F, or the shared join's output)."""
         self.router: Router = ROUTERS.build(router, input_dim=self.feature_dim)
         self.experts: ExpertBank = EXPERTS.build(
             experts, names=self.router.expert_names, input_dim=self.feature_dim
@@ -84,7 +99,7 @@ class DrivingPolicy(nn.Module):
         return self.router.expert_names
 
     def encode(self, batch: Batch) -> tuple[Tensor, Tensor]:
-        """(planner feature [B, D], image feature [B, F])."""
+        """(the feature router and experts read [B, D] (F or the shared join's output), image feature [B, I])."""
         image_feature = self.image_encoder(batch[IMAGE])
         measurement = self.measurement_encoder(batch[SPEED], batch[TARGET_POINT], batch[COMMAND])
         return self.join(torch.cat([image_feature, measurement], dim=1)), image_feature
@@ -128,3 +143,127 @@ class DrivingPolicy(nn.Module):
             all_experts=self.experts(feature, target_point, None) if all_experts else None,
             feature=feature,
         )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def build_policy(model_cfg: Mapping[str, Any], pretrained: bool = True) -> DrivingPolicy:
+    """A :class:`DrivingPolicy` from a model config node (``cfg.model``, or a checkpoint's ``hparams["model"]``).
+
+    ``pretrained=False`` skips the image encoder's pretrained weights (no download, no file read): use it when
+    the weights come from a checkpoint loaded right after, or only the architecture matters.
+    """
+    from moedrive.models.encoders import pretrained_weights_disabled
+
+    cfg = _plain(model_cfg)
+    if pretrained:
+        return DrivingPolicy(**cfg)
+    with pretrained_weights_disabled():
+        return DrivingPolicy(**cfg)
+
+
+def _plain(node: Mapping[str, Any]) -> dict[str, Any]:
+    try:
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(node, DictConfig):
+            return OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
+    except ImportError:  # pragma: no cover
+        pass
+    return dict(node)
+
+
+_POLICY_KEYS = {
+    "image_encoder",
+    "measurement_encoder",
+    "router",
+    "experts",
+    "join",
+    "speed_head",
+    "speed_dropout",
+}
+
+
+def validate_model_config(model_cfg: Mapping[str, Any], image_size: Sequence[int] | None = None) -> None:
+    """Check a model config without building it (no backbone weights, no memory): raise ValueError naming the key.
+
+    Covers each part's own value checks (its config dataclass: e.g. ``model.router.tau`` >= 0,
+    ``model.experts.num_waypoints`` > 0), the widths the parts must agree on (the experts' GRU hidden size vs
+    the planner feature), and, given the data's ``image_size`` ``[H, W]``, whether the image backbone takes that
+    size (its total stride; a meta-device forward for the rest). Unknown part names or options raise
+    :class:`~moedrive.registry.RegistryError`, as building would.
+    """
+    from moedrive.models.encoders import TimmImageEncoderConfig, check_image_size
+
+    cfg = _plain(model_cfg)
+    unknown = sorted(set(cfg) - _POLICY_KEYS)
+    if unknown:
+        raise ValueError(f"model: unknown key(s) {unknown}; known: {sorted(_POLICY_KEYS)}")
+    for key in ("image_encoder", "measurement_encoder", "router", "experts"):
+        if not isinstance(cfg.get(key), Mapping):
+            raise ValueError(f"model.{key}: missing or not a mapping (got {cfg.get(key)!r})")
+    join = list(cfg.get("join", (512, 512, 256)) or [])
+    if any(not isinstance(w, int) or w <= 0 for w in join):
+        raise ValueError(f"model.join={join!r}: widths must be positive integers")
+    dropout = cfg.get("speed_dropout", 0.5)
+    if not 0.0 <= float(dropout) < 1.0:
+        raise ValueError(f"model.speed_dropout={dropout!r}: must lie in [0, 1)")
+
+    _, image_config = ENCODERS.config_from(cfg["image_encoder"])
+    _, measurement_config = ENCODERS.config_from(cfg["measurement_encoder"])
+    ROUTERS.config_from(cfg["router"])  # the router's own value checks (its dataclass)
+    _, experts_config = EXPERTS.config_from(cfg["experts"])
+
+    image_dim: int | None = None
+    if isinstance(image_config, TimmImageEncoderConfig):
+        if image_size is not None:
+            image_dim = check_image_size(image_config, image_size)
+        elif image_config.num_features > 0:
+            image_dim = int(image_config.num_features)
+    measurement_dim = getattr(measurement_config, "hidden", None)
+    if join:
+        feature_dim: int | None = int(join[-1])
+    elif image_dim is not None and isinstance(measurement_dim, int):
+        feature_dim = image_dim + measurement_dim
+    else:
+        feature_dim = None  # a plugin encoder: its width is known once built
+    if feature_dim is not None and hasattr(experts_config, "hidden") and hasattr(experts_config, "join"):
+        from moedrive.models.experts.gru import check_planner_dims
+
+        check_planner_dims(experts_config, feature_dim)
+
+
+def parameter_summary(policy: DrivingPolicy) -> dict[str, Any]:
+    """Parameter counts per part, per expert, and the router's input width (``moedrive summary``).
+
+    ``parts`` sums to ``total``; ``experts`` splits the bank's count by expert name (with a ``lora`` bank the
+    base expert is the shared planner and every other expert its adapters).
+    """
+
+    def count(module: nn.Module) -> int:
+        return sum(p.numel() for p in module.parameters())
+
+    parts = {
+        "image_encoder": count(policy.image_encoder),
+        "measurement_encoder": count(policy.measurement_encoder),
+    }
+    if count(policy.join):
+        parts["join"] = count(policy.join)
+    parts["router"] = count(policy.router)
+    parts["experts"] = count(policy.experts)
+    parts["speed_head"] = count(policy.speed_head)
+    counts = getattr(policy.experts, "parameter_counts", None)
+    if callable(counts):
+        experts, shared = counts()
+        if shared:
+            parts["experts"] -= shared
+            parts["experts_shared"] = shared
+    else:  # a plugin bank without a per-expert split: the bank as one
+        experts = {"(bank)": parts["experts"]}
+    total = count(policy)
+    assert sum(parts.values()) == total, (parts, total)
+    return {
+        "total": total,
+        "parts": parts,
+        "experts": dict(experts),
+        "router_input_dim": int(policy.feature_dim),
+    }

@@ -9,12 +9,19 @@ train on every sample (``dense_experts``: GEMINUS' Global Expert), and the auxil
 ``scenario_aware``  cross-entropy to the sample's scenario subset; trains each sample on its label's expert
 ``dual_aware``      scenario-aware + uncertainty: U = H(p)/log N >= tau falls back to the Global Expert
 ==================  ==============================================================================================
+
+A router owns the weights of the auxiliary losses it produces: term ``<name>`` from :meth:`Router.losses` is
+weighted by its config's ``<name>_weight`` field (``balance_weight`` of ``topk``, ``scenario_weight`` of the
+scenario routers), so a plugin router with a term of its own needs no ``loss:`` entry. A router that decides
+with an uncertainty threshold implements :class:`ThresholdRouter` (``tau`` + ``assign_for_tau``), which the
+module's metrics and the tau sweep use.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import torch
 import torch.nn.functional as F
@@ -39,8 +46,12 @@ class Router(nn.Module):
         raise NotImplementedError
 
     def losses(self, decision: RoutingDecision, scenario: Tensor | None) -> dict[str, Tensor]:
-        """Auxiliary loss terms by name (weighted by the loss config's entry of the same name)."""
+        """Auxiliary loss terms by name, each weighted by :meth:`loss_weight`."""
         return {}
+
+    def loss_weight(self, name: str) -> float:
+        """Weight of auxiliary term ``name``: the config's ``<name>_weight`` field, 1.0 when it has none."""
+        return aux_loss_weight(self, name)
 
     def predicted_scenario(self, decision: RoutingDecision) -> Tensor | None:
         """The scenario subset id the router believes in, for router accuracy; ``None`` if it has no such notion."""
@@ -49,6 +60,49 @@ class Router(nn.Module):
     @property
     def num_experts(self) -> int:
         return len(self.expert_names)
+
+
+def aux_loss_weight(router: nn.Module, name: str) -> float:
+    """Weight of a router's auxiliary term ``name``: ``router.config.<name>_weight``, else 1.0 (documented in
+    docs/plugins.md). Works for routers that do not subclass :class:`Router` too."""
+    method = getattr(type(router), "loss_weight", None)
+    if method is not None and method is not Router.loss_weight:
+        return float(router.loss_weight(name))  # type: ignore[operator]
+    return float(getattr(getattr(router, "config", None), f"{name}_weight", 1.0))
+
+
+@runtime_checkable
+class ThresholdRouter(Protocol):
+    """A router whose inference decision is a function of its probabilities and a threshold ``tau``.
+
+    ``assign_for_tau(probs, tau)`` must reproduce the eval-mode ``assignment`` for any ``tau`` from stored
+    probabilities (the tau sweep evaluates every threshold from one pass); ``tau`` is settable at test time.
+    :class:`DualAwareRouter` is one; a plugin router is one by having both members (no subclassing needed).
+    """
+
+    tau: float
+
+    def assign_for_tau(self, probs: Tensor, tau: float, uncertainty: Tensor | None = None) -> Tensor: ...
+
+
+def router_tau(router: object) -> float | None:
+    """The threshold of a :class:`ThresholdRouter`, None for any other router."""
+    return float(router.tau) if isinstance(router, ThresholdRouter) else None
+
+
+def check_tau(tau: float) -> float:
+    tau = float(tau)
+    if not tau >= 0.0:  # NaN fails too
+        raise ValueError(
+            f"model.router.tau={tau}: must be >= 0 (U(x) >= tau picks the Global Expert: 0 always does, "
+            "a value above 1 never does)"
+        )
+    return tau
+
+
+def _check_weight(key: str, value: float) -> None:
+    if not float(value) >= 0.0:
+        raise ValueError(f"model.router.{key}={value}: a loss weight must be >= 0")
 
 
 def normalized_entropy(probs: Tensor) -> Tensor:
@@ -100,6 +154,17 @@ class TopKRouterConfig:
     gate_scaling: str = "value"
     """``value``: scale the chosen expert's output by its gate probability (Switch); ``none``: weight 1."""
     name_prefix: str = "expert_"
+    balance_weight: float = 0.01
+    """Weight of the Switch load-balancing term ``balance`` (paper: 0.01)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.num_experts, int) or self.num_experts < 1:
+            raise ValueError(f"model.router.num_experts={self.num_experts!r}: must be an integer >= 1")
+        if not 1 <= self.k <= self.num_experts:
+            raise ValueError(f"model.router.k={self.k}: must lie in [1, num_experts={self.num_experts}]")
+        if self.gate_scaling not in ("value", "none"):
+            raise ValueError(f"model.router.gate_scaling={self.gate_scaling!r}: use 'value' or 'none'")
+        _check_weight("balance_weight", self.balance_weight)
 
 
 @register_router("topk", config=TopKRouterConfig)
@@ -108,10 +173,6 @@ class TopKRouter(Router):
 
     def __init__(self, config: TopKRouterConfig, input_dim: int) -> None:
         super().__init__()
-        if not 1 <= config.k <= config.num_experts:
-            raise ValueError(f"topk router: k={config.k} must lie in [1, num_experts={config.num_experts}]")
-        if config.gate_scaling not in ("value", "none"):
-            raise ValueError(f"topk router: gate_scaling={config.gate_scaling!r}; use 'value' or 'none'")
         self.config = config
         self.expert_names = [f"{config.name_prefix}{i}" for i in range(config.num_experts)]
         self.gate = mlp(input_dim, list(config.hidden), config.num_experts)
@@ -149,6 +210,21 @@ class ScenarioAwareRouterConfig:
     hidden: list[int] = field(default_factory=lambda: [256])
     train_routing: str = "label"
     """How training samples are dispatched: ``label`` (to their subset's expert) or ``router`` (argmax)."""
+    scenario_weight: float = 1.0
+    """Weight of the scenario cross-entropy term ``scenario`` (paper: 1.0)."""
+
+    def __post_init__(self) -> None:
+        _check_scenario_config(self.scenarios, self.train_routing, self.scenario_weight)
+
+
+def _check_scenario_config(scenarios: list[str], train_routing: str, weight: float) -> None:
+    if train_routing not in ("label", "router"):
+        raise ValueError(f"model.router.train_routing={train_routing!r}: use 'label' or 'router'")
+    if len(scenarios) < 2:
+        raise ValueError(f"model.router.scenarios={list(scenarios)!r}: a scenario router needs at least two")
+    if len(set(scenarios)) != len(scenarios):
+        raise ValueError(f"model.router.scenarios={list(scenarios)!r}: names must be unique")
+    _check_weight("scenario_weight", weight)
 
 
 class _ScenarioClassifier(Router):
@@ -212,9 +288,18 @@ class DualAwareRouterConfig:
     scenarios: list[str] = field(default_factory=lambda: list(SUBSETS))
     hidden: list[int] = field(default_factory=lambda: [256])
     tau: float = 0.5
-    """Uncertainty threshold: U(x) >= tau routes to the Global Expert (inference)."""
+    """Uncertainty threshold: U(x) >= tau routes to the Global Expert (inference). Must be >= 0; 0 sends every
+    sample to the Global Expert, any value above 1 none (U lies in [0, 1])."""
     global_name: str = "global"
     train_routing: str = "label"
+    scenario_weight: float = 1.0
+    """Weight of the scenario cross-entropy term ``scenario`` (paper: 1.0)."""
+
+    def __post_init__(self) -> None:
+        check_tau(self.tau)
+        _check_scenario_config(self.scenarios, self.train_routing, self.scenario_weight)
+        if self.global_name in self.scenarios:
+            raise ValueError(f"model.router.global_name={self.global_name!r}: also a scene expert's name")
 
 
 @register_router("dual_aware", config=DualAwareRouterConfig)
@@ -232,9 +317,17 @@ class DualAwareRouter(_ScenarioClassifier):
     def __init__(self, config: DualAwareRouterConfig, input_dim: int) -> None:
         super().__init__()
         self.config = config
-        self.tau = float(config.tau)
+        self.tau = config.tau
         self.expert_names = [config.global_name, *config.scenarios]
         self._init_classifier(list(config.scenarios), list(config.hidden), input_dim, config.train_routing)
+
+    @property
+    def tau(self) -> float:
+        return self._tau
+
+    @tau.setter
+    def tau(self, value: float) -> None:  # a test-time override is checked like the config's value
+        self._tau = check_tau(value)
 
     def forward(self, feature: Tensor, scenario: Tensor | None = None) -> RoutingDecision:
         logits, probs = self._scores(feature)

@@ -14,8 +14,10 @@ import lightning as L
 import torch
 from torch import Tensor
 
+from moedrive.models.encoders import pretrained_weights_disabled
 from moedrive.models.losses import LossWeights, compute_losses
-from moedrive.models.policy import DrivingPolicy
+from moedrive.models.policy import build_policy
+from moedrive.models.routers import router_tau
 from moedrive.training.metrics import RoutingStats, WaypointL2, metrics_dict
 from moedrive.types import SCENARIO, SCENARIO_MULTI, WAYPOINTS, Batch, PolicyOutput
 
@@ -43,8 +45,10 @@ class MoEDriveModule(L.LightningModule):
 
     Args:
         model: the policy's config (``image_encoder``, ``measurement_encoder``, ``router``, ``experts`` nodes
-            with a registered ``name`` each, plus ``join``, ``speed_head``, ``speed_dropout``).
-        loss: loss weights (see :class:`~moedrive.models.losses.LossWeights`); paper values by default.
+            with a registered ``name`` each, plus ``join``, ``speed_head``, ``speed_dropout``); see
+            :func:`~moedrive.models.policy.build_policy`.
+        loss: loss weights (see :class:`~moedrive.models.losses.LossWeights`); paper values by default. The
+            router's auxiliary terms are weighted by the router's own config (``model.router.*_weight``).
         optimizer: ``lr``, ``weight_decay``, ``lr_milestones`` (epochs), ``lr_gamma``; paper values by default.
         runtime: ``channels_last``, ``bf16``, ``compile`` for the image encoder (see moedrive.models.acceleration).
     """
@@ -63,7 +67,7 @@ class MoEDriveModule(L.LightningModule):
         if unknown:
             raise ValueError(f"unknown optimizer option(s) {unknown}; known: {sorted(DEFAULT_OPTIMIZER)}")
         self.save_hyperparameters({"model": model, "loss": loss, "optimizer": optimizer, "runtime": runtime})
-        self.policy = DrivingPolicy(**model)
+        self.policy = build_policy(model)
         if any(runtime.values()):  # channels-last / bf16 autocast / torch.compile of the image encoder
             from moedrive.models.acceleration import apply_runtime
 
@@ -74,6 +78,12 @@ class MoEDriveModule(L.LightningModule):
         self.val_l2, self.test_l2 = WaypointL2(), WaypointL2()
         self.val_routing, self.test_routing = RoutingStats(len(names)), RoutingStats(len(names))
         self.last_metrics: dict[str, dict[str, Any]] = {}
+
+    @classmethod
+    def load_from_checkpoint(cls, *args: Any, **kwargs: Any) -> Any:  # type: ignore[override]
+        """Lightning's loader, without fetching the image encoder's pretrained weights (the checkpoint has them)."""
+        with pretrained_weights_disabled():
+            return super().load_from_checkpoint(*args, **kwargs)
 
     @property
     def expert_names(self) -> list[str]:
@@ -124,7 +134,7 @@ class MoEDriveModule(L.LightningModule):
             bool(routing_values["has_accuracy"]),
             num_samples=int(routing_values["num_samples"].item()),
         )
-        tau = getattr(self.policy.router, "tau", None)
+        tau = router_tau(self.policy.router)  # None unless the router is a ThresholdRouter
         result.update(
             {"stage": stage, "epoch": int(self.current_epoch), "global_step": int(self.global_step)}
         )

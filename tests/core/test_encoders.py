@@ -59,8 +59,86 @@ def test_bad_weights_give_clear_errors(tmp_path):
     torch.save({"conv.weight": torch.zeros(1)}, tmp_path / "other.pth")
     with pytest.raises(WeightsLoadError, match="do not fit timm backbone 'test_resnet'"):
         _encoder(weights_path=str(tmp_path / "other.pth"))
-    with pytest.raises(ValueError, match="unknown timm backbone 'resnet3'"):
+    with pytest.raises(ValueError, match=r"model.image_encoder.backbone='resnet3': unknown timm backbone"):
         TimmImageEncoder(TimmImageEncoderConfig(backbone="resnet3"))
+
+
+def test_a_file_of_another_architecture_is_refused_naming_the_file(tmp_path):
+    state = _encoder().backbone.state_dict()
+    key = next(k for k, v in state.items() if v.dim() == 4)
+    state[key] = torch.zeros(3, 3, 1, 1)  # a conv of another shape: the file is not this backbone's
+    path = tmp_path / "resnet_other.pth"
+    torch.save(state, path)
+    with pytest.raises(
+        WeightsLoadError, match=r"resnet_other\.pth.*do not fit timm backbone 'test_resnet'.*shapes"
+    ):
+        _encoder(weights_path=str(path), pretrained=True)
+
+
+def test_pretrained_with_a_local_file_reads_the_file_and_never_the_network(tmp_path, monkeypatch):
+    torch.manual_seed(3)
+    source = _encoder()
+    path = tmp_path / "test_resnet.safetensors"
+    save_file({k: v.contiguous() for k, v in source.backbone.state_dict().items()}, str(path))
+    monkeypatch.setattr(
+        "moedrive.models.encoders.check_pretrained_available",
+        lambda *a, **k: pytest.fail("a local weights file must not need the network"),
+    )
+    loaded = _encoder(pretrained=True, weights_path=str(path))
+    for (name, want), got in zip(source.backbone.state_dict().items(), loaded.backbone.state_dict().values()):
+        assert torch.equal(got, want), name
+
+
+def test_offline_pretrained_without_a_file_stops_with_one_line_saying_how(monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr("huggingface_hub.try_to_load_from_cache", lambda *a, **k: None)
+    with pytest.raises(WeightsLoadError) as info:
+        _encoder(pretrained=True)
+    message = str(info.value)
+    assert "\n" not in message
+    assert "model.image_encoder.weights_path=/path/test_resnet.pth" in message
+    assert "model.image_encoder.pretrained=false" in message
+    # unreachable host (no HF_HUB_OFFLINE): the same line after one quick connection attempt, not timm's retries
+    monkeypatch.delenv("HF_HUB_OFFLINE")
+    monkeypatch.setattr(
+        "socket.create_connection",
+        lambda *a, **k: (_ for _ in ()).throw(OSError("Name or service not known")),
+    )
+    with pytest.raises(WeightsLoadError, match="unreachable.*weights_path="):
+        _encoder(pretrained=True)
+
+
+def test_weights_are_skipped_when_they_come_from_elsewhere(tmp_path):
+    from moedrive.models.encoders import pretrained_weights_disabled
+
+    with pretrained_weights_disabled():  # a checkpoint will overwrite them; a parameter count needs none
+        encoder = _encoder(pretrained=True, weights_path=str(tmp_path / "not_there.pth"))
+    assert encoder.out_dim == 16
+    with pytest.raises(WeightsLoadError, match="does not exist"):  # outside the block the file is read again
+        _encoder(weights_path=str(tmp_path / "not_there.pth"))
+
+
+def test_paper_presets_ask_for_imagenet_and_the_cpu_presets_do_not():
+    from omegaconf import OmegaConf
+
+    from moedrive.cli.hydra_app import config_dir
+
+    presets = config_dir() / "model" / "image_encoder"
+    assert OmegaConf.load(presets / "resnet34.yaml").pretrained is True
+    assert OmegaConf.load(presets / "small.yaml").pretrained is False
+
+
+def test_image_size_is_checked_against_the_backbone_without_building_it():
+    from moedrive.models.encoders import backbone_min_image_size, check_image_size
+
+    cfg = TimmImageEncoderConfig(backbone="test_resnet", num_features=16)
+    assert backbone_min_image_size("test_resnet") == 32 == backbone_min_image_size("resnet34")
+    assert check_image_size(cfg, [32, 64]) == 16
+    with pytest.raises(ValueError, match=r"data.dataset.image_size=\[16, 64\].*at least 32x32"):
+        check_image_size(cfg, [16, 64])
+    fixed = TimmImageEncoderConfig(backbone="vit_tiny_patch16_224", num_features=8)
+    with pytest.raises(ValueError, match="does not take this size"):
+        check_image_size(fixed, [64, 64])
 
 
 def test_image_is_imagenet_normalised_inside_the_encoder():

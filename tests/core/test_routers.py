@@ -80,3 +80,48 @@ def test_topk_with_k2_runs_two_slots_with_renormalised_gates():
     assert torch.allclose(slots[0][1] + slots[1][1], torch.ones(5))
     with pytest.raises(ValueError, match="k=5"):
         ROUTERS.build({"name": "topk", "num_experts": 4, "k": 5}, input_dim=8)
+
+
+def test_tau_must_be_non_negative_at_build_and_at_test_time():
+    with pytest.raises(ValueError, match=r"model.router.tau=-1.0: must be >= 0"):
+        ROUTERS.build({"name": "dual_aware", "tau": -1.0}, input_dim=5)
+    router = _dual(1.5)  # > 1: never the Global Expert (documented), accepted
+    assert router.tau == 1.5
+    with pytest.raises(ValueError, match=r"model.router.tau=-0.1"):
+        router.tau = -0.1
+    assert router.tau == 1.5
+    with pytest.raises(ValueError, match=r"model.router.k=5"):
+        ROUTERS.build({"name": "topk", "num_experts": 4, "k": 5}, input_dim=8)
+    with pytest.raises(ValueError, match=r"model.router.scenario_weight=-1"):
+        ROUTERS.build({"name": "scenario_aware", "scenario_weight": -1.0}, input_dim=8)
+
+
+def test_threshold_router_protocol_names_what_the_tau_sweep_and_metrics_use():
+    from moedrive.models.routers import ThresholdRouter, router_tau
+
+    dual = _dual(0.3)
+    assert isinstance(dual, ThresholdRouter) and router_tau(dual) == 0.3
+    for name in ("scenario_aware", "topk", "single"):
+        other = ROUTERS.build({"name": name}, input_dim=8)
+        assert not isinstance(other, ThresholdRouter) and router_tau(other) is None
+    probs = torch.softmax(torch.tensor([[8.0, 0, 0, 0, 0], [0.0, 0, 0, 0, 0]]), -1)
+    assert dual.assign_for_tau(probs, 0.3).tolist() == [1, 0]
+
+    class Duck(torch.nn.Module):  # structural: no subclassing needed
+        tau = 0.7
+
+        def assign_for_tau(self, probs, tau, uncertainty=None):
+            return probs.argmax(-1)
+
+    assert isinstance(Duck(), ThresholdRouter) and router_tau(Duck()) == 0.7
+
+
+def test_routers_own_the_weights_of_their_auxiliary_losses():
+    from moedrive.models.routers import aux_loss_weight
+
+    assert aux_loss_weight(ROUTERS.build({"name": "topk"}, input_dim=8), "balance") == 0.01  # paper values
+    assert aux_loss_weight(ROUTERS.build({"name": "dual_aware"}, input_dim=8), "scenario") == 1.0
+    assert aux_loss_weight(ROUTERS.build({"name": "scenario_aware"}, input_dim=8), "scenario") == 1.0
+    heavy = ROUTERS.build({"name": "topk", "balance_weight": 0.5}, input_dim=8)
+    assert heavy.loss_weight("balance") == 0.5
+    assert aux_loss_weight(heavy, "a_term_without_a_weight_field") == 1.0

@@ -1,5 +1,6 @@
 """Expert dispatch: every scheme computes the same function (values and gradients), unchosen experts do no work at
-inference, and the runtime options (channels-last, bf16, torch.compile) keep eager fp32's outputs."""
+inference (their join layers included, in the paper layout where each expert owns its join), and the runtime
+options (channels-last, bf16, torch.compile) keep eager fp32's outputs."""
 
 from __future__ import annotations
 
@@ -29,14 +30,20 @@ from moedrive.models.policy import DrivingPolicy
 from moedrive.testing import random_batch, tiny_model
 
 NAMES = ["global", "merging", "overtaking", "emergency_brake", "give_way", "traffic_sign"]
-MODES = [m for m in DISPATCH_MODES]  # auto, gather, grouped, padded, segment
+MODES = [m for m in DISPATCH_MODES]  # auto, gather, grouped, segment
+LAYOUTS = {"shared": (256, []), "per_expert": (48, [64, 256])}
+"""layout -> (bank input width, the bank's own join widths): the shared join feeds 256-d planner features; in the
+paper layout each expert maps F (here 48-d, small for speed) through its own join to 256."""
 
 
-def _bank(kind: str, dispatch: str = "auto", names: list[str] = NAMES, dropout: float = 0.0):
+def _bank(
+    kind: str, dispatch: str = "auto", names: list[str] = NAMES, dropout: float = 0.0, layout: str = "shared"
+):
     torch.manual_seed(0)
+    width, join = LAYOUTS[layout]
     if kind == "gru":
-        return GRUExpertBank(GRUExpertConfig(dispatch=dispatch, dropout=dropout), names, 256)
-    bank = LoRAExpertBank(LoRAExpertConfig(dispatch=dispatch, dropout=dropout), names, 256)
+        return GRUExpertBank(GRUExpertConfig(join=join, dispatch=dispatch, dropout=dropout), names, width)
+    bank = LoRAExpertBank(LoRAExpertConfig(join=join, dispatch=dispatch, dropout=dropout), names, width)
     with torch.no_grad():  # adapters that differ from the shared decoder (B starts at zero)
         for module in bank.modules():
             if hasattr(module, "lora_b"):
@@ -51,9 +58,9 @@ def _with_dispatch(bank, dispatch: str):
     return other
 
 
-def _inputs(n: int, seed: int = 1):
+def _inputs(n: int, seed: int = 1, layout: str = "shared"):
     g = torch.Generator().manual_seed(seed)
-    return torch.rand(n, 256, generator=g), torch.randn(n, 2, generator=g) * 5
+    return torch.rand(n, LAYOUTS[layout][0], generator=g), torch.randn(n, 2, generator=g) * 5
 
 
 INDICES = {
@@ -64,12 +71,13 @@ INDICES = {
 
 
 # -- values ------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("layout", list(LAYOUTS))
 @pytest.mark.parametrize("kind", ["gru", "lora"])
 @pytest.mark.parametrize("case", list(INDICES))
-def test_every_dispatch_mode_equals_the_all_experts_path(kind, case):
+def test_every_dispatch_mode_equals_the_all_experts_path(kind, case, layout):
     index = INDICES[case]
-    base = _bank(kind).eval()
-    feature, target = _inputs(len(index))
+    base = _bank(kind, layout=layout).eval()
+    feature, target = _inputs(len(index), layout=layout)
     with torch.no_grad():
         every = base(feature, target, None)
         rows = torch.arange(len(index))
@@ -110,12 +118,13 @@ def _gradients(bank, feature, target, index) -> dict[str, torch.Tensor]:
     return grads
 
 
+@pytest.mark.parametrize("layout", list(LAYOUTS))
 @pytest.mark.parametrize("kind", ["gru", "lora"])
 @pytest.mark.parametrize("case", ["a subset of experts", "every expert"])
-def test_gradients_agree_between_dispatch_modes(kind, case):
+def test_gradients_agree_between_dispatch_modes(kind, case, layout):
     index = INDICES[case]
-    base = _bank(kind, dropout=0.0).train()  # dropout 0: the modes consume randomness in different orders
-    feature, target = _inputs(len(index))
+    base = _bank(kind, dropout=0.0, layout=layout).train()  # dropout 0: modes consume randomness differently
+    feature, target = _inputs(len(index), layout=layout)
     reference = _gradients(_with_dispatch(base, "gather"), feature, target, index)
     for mode in MODES:
         grads = _gradients(_with_dispatch(base, mode), feature, target, index)
@@ -125,8 +134,9 @@ def test_gradients_agree_between_dispatch_modes(kind, case):
     if kind == "gru":  # experts that no sample was routed to get exactly zero gradient
         unused = sorted(set(range(len(NAMES))) - set(index.tolist()))
         for mode in MODES:
-            grad = _gradients(_with_dispatch(base, mode), feature, target, index)["gru_hh.weight"]
-            assert all(float(grad[e].abs().max()) == 0.0 for e in unused), mode
+            grads = _gradients(_with_dispatch(base, mode), feature, target, index)
+            for name in ["gru_hh.weight", *(f"join.{i}.weight" for i in range(len(base.join)))]:
+                assert all(float(grads[name][e].abs().max()) == 0.0 for e in unused), (mode, name)
 
 
 def test_constant_expert_gradients_equal_the_routed_path():
@@ -215,13 +225,14 @@ class ExpertTouches(TorchDispatchMode):
         return set().union(*self.touched.values()) if self.touched else set()
 
 
+@pytest.mark.parametrize("layout", list(LAYOUTS))
 @pytest.mark.parametrize("kind", ["gru", "lora"])
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("case", ["one sample", "a subset of experts"])
-def test_unchosen_experts_are_not_touched_at_inference(kind, mode, case):
+def test_unchosen_experts_are_not_touched_at_inference(kind, mode, case, layout):
     index = INDICES[case]
-    bank = _bank(kind, dispatch=mode).eval()
-    feature, target = _inputs(len(index))
+    bank = _bank(kind, dispatch=mode, layout=layout).eval()
+    feature, target = _inputs(len(index), layout=layout)
     with torch.inference_mode(), ExpertTouches(bank) as touches:
         bank(feature, target, index)
     chosen = set(index.tolist())
@@ -230,6 +241,10 @@ def test_unchosen_experts_are_not_touched_at_inference(kind, mode, case):
         chosen = {slots[e] for e in chosen if slots[e] >= 0}
     assert touches.experts() <= chosen, touches.touched
     assert touches.experts() == chosen  # ... and the chosen ones are (the tracker sees them)
+    if layout == "per_expert" and chosen:  # the join layers are tracked like the decoder's
+        names = ("join.0.lora_a", "join.1.lora_b") if kind == "lora" else ("join.0.weight", "join.1.weight")
+        for name in names:
+            assert touches.touched.get(name) == chosen, (name, touches.touched)
 
 
 def test_the_tracker_sees_every_expert_on_the_all_experts_path():
@@ -245,14 +260,15 @@ def _flops(fn: Callable[[], object]) -> int:
     return counter.get_total_flops()
 
 
+@pytest.mark.parametrize("layout", list(LAYOUTS))
 @pytest.mark.parametrize("mode", ["auto", "grouped", "segment", "gather"])
 @pytest.mark.parametrize("case", list(INDICES))
-def test_routed_call_costs_exactly_one_decoder_per_sample(mode, case):
+def test_routed_call_costs_exactly_one_decoder_per_sample(mode, case, layout):
     """FLOPs of a routed call == FLOPs of a single-expert bank on the same samples (nothing else computed)."""
     index = INDICES[case]
-    feature, target = _inputs(len(index))
-    bank = _bank("gru", dispatch=mode).eval()
-    single = _bank("gru", names=["global"]).eval()
+    feature, target = _inputs(len(index), layout=layout)
+    bank = _bank("gru", dispatch=mode, layout=layout).eval()
+    single = _bank("gru", names=["global"], layout=layout).eval()
     one_decoder = _flops(lambda: single(feature, target, torch.zeros_like(index)))
     assert _flops(lambda: bank(feature, target, index)) == one_decoder
     assert (

@@ -5,3 +5,4 @@ k: 1
 hidden: []
 gate_scaling: value
 name_prefix: expert_
+balance_weight: 0.01    # weight of the Switch load-balancing loss (paper: 0.01)
