@@ -37,7 +37,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from moedrive.models.routers import normalized_entropy
+from moedrive.models.routers import ThresholdRouter, normalized_entropy
 from moedrive.scenarios import EXPERT_COLOURS as SCENE_EXPERT_COLOURS
 from moedrive.scenarios import SUBSET_TITLES
 from moedrive.training.metrics import RoutingStats, WaypointL2, metrics_dict
@@ -122,11 +122,11 @@ class RoutingRecord:
 def check_threshold_router(router: nn.Module) -> None:
     """Raise :class:`TauSweepError` unless ``router`` decides with an uncertainty threshold ``tau``.
 
-    A threshold router has a ``tau`` attribute and an ``assign_for_tau(probs, tau)`` method giving its inference
-    assignment (:class:`~moedrive.models.routers.DualAwareRouter` and its subclasses).
+    A threshold router implements :class:`~moedrive.models.routers.ThresholdRouter`: a ``tau`` attribute and an
+    ``assign_for_tau(probs, tau)`` method giving its inference assignment (``DualAwareRouter`` and its subclasses).
     """
     name = type(router).__name__
-    if not hasattr(router, "tau") or not callable(getattr(router, "assign_for_tau", None)):
+    if not isinstance(router, ThresholdRouter):
         raise TauSweepError(
             f"router {name} has no uncertainty threshold (no 'tau' attribute and 'assign_for_tau' method): "
             "the tau sweep applies only to threshold routers such as 'dual_aware' (GEMINUS, "
