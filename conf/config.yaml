@@ -4,6 +4,8 @@ defaults:
   - model: tcp
   - data: synthetic
   - trainer: cpu
+  - logger: csv           # tensorboard | wandb | mlflow | many | none (conf/logger/)
+  - callbacks: default    # conf/callbacks/; add one with +callbacks.<name>._target_=...
   - experiment: geminus
   - _self_
 
@@ -35,6 +37,9 @@ runtime:              # image-encoder speed-ups, each tested to match eager fp32
   bf16: false
   compile: false
 
+plugins:
+  disable: []         # entry-point or distribution names of plugins not to load (also MOEDRIVE_DISABLE_PLUGINS)
+
 checkpoint:
   monitor: val/l2_avg
   mode: min
@@ -47,6 +52,7 @@ hydra:
     dir: multirun/${command}/${data.dataset.name}
     subdir: ${experiment_name}
   job:
+    name: moedrive      # log file moedrive.log, --help, SLURM job names
     chdir: false
   callbacks:
     ablation_table:

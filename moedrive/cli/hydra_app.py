@@ -105,9 +105,9 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
     """Build everything from a composed config and run ``cfg.command``; returns the metrics written."""
     import lightning as L
     from hydra.core.hydra_config import HydraConfig
-    from lightning.pytorch.callbacks import ModelCheckpoint
-    from lightning.pytorch.loggers import CSVLogger
 
+    from moedrive.cli.logs import route_library_logs
+    from moedrive.cli.trainer_parts import build_callbacks, build_loggers
     from moedrive.evaluation.tables import write_tables
     from moedrive.training.datamodule import DrivingDataModule
     from moedrive.training.module import MoEDriveModule
@@ -116,6 +116,7 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
     if verb not in VERBS:
         raise ConfigSelectionError(f"command={verb!r}; use one of {VERBS}")
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    route_library_logs()  # each Lightning log line once (Hydra's console + moedrive.log), see moedrive.cli.logs
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
@@ -123,35 +124,14 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
         model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer, runtime=cfg.get("runtime")
     )
     datamodule = DrivingDataModule(**OmegaConf.to_container(cfg.data, resolve=True))
-    checkpoints = ModelCheckpoint(
-        dirpath=run_dir / "checkpoints",
-        filename="best",
-        monitor=cfg.checkpoint.monitor,
-        mode=cfg.checkpoint.mode,
-        save_last=True,
-        save_top_k=1,
-        auto_insert_metric_name=False,
-        enable_version_counter=False,
-    )
-    callbacks: list[Any] = [checkpoints]
-    every_n_steps = cfg.checkpoint.get("every_n_train_steps")
-    if every_n_steps:  # a resumable last.ckpt mid-epoch (the monitored metric only exists after validation)
-        callbacks.append(
-            ModelCheckpoint(
-                dirpath=run_dir / "checkpoints",
-                filename="last",
-                every_n_train_steps=int(every_n_steps),
-                save_top_k=1,
-                monitor=None,
-                enable_version_counter=False,
-            )
-        )
+    callbacks: list[Any] = build_callbacks(cfg, run_dir)  # conf/callbacks/, +callbacks.<name>=...
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
+    loggers = build_loggers(cfg, run_dir) if trainer_cfg.pop("logger", True) is not False else []
     trainer = L.Trainer(
         **{k: v for k, v in trainer_cfg.items() if v is not None},
         default_root_dir=str(run_dir),
         callbacks=callbacks,
-        logger=CSVLogger(str(run_dir), name="logs", version=""),
+        logger=loggers or False,  # conf/logger/: csv (default), tensorboard, wandb, mlflow, many, none
     )
     if trainer.is_global_zero:
         (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))

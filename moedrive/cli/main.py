@@ -9,6 +9,7 @@ moedrive sim record ...                                  record expert clips in 
 moedrive drive ...                                       closed-loop evaluation in the embedded simulator
 moedrive bench [--out FILE]                              performance benchmarks (ratios)
 moedrive demo                                            the main job: record, train, evaluate, report
+moedrive --version                                       the installed version
 """
 
 from __future__ import annotations
@@ -18,6 +19,18 @@ import sys
 from collections.abc import Callable
 
 from moedrive.registry import PluginLoadError, RegistryError
+
+
+def package_version() -> str:
+    """The installed distribution's version (pyproject.toml), or the source tree's when not installed."""
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("moedrive")
+    except importlib.metadata.PackageNotFoundError:
+        import moedrive
+
+        return str(getattr(moedrive, "__version__", "unknown"))
 
 
 def _tool(module: str, function: str = "main") -> Callable[[list[str]], int]:
@@ -58,6 +71,20 @@ def main(argv: list[str] | None = None) -> int:
     if not args or args[0] in ("-h", "--help", "help"):
         print(__doc__)
         return 0
+    if args[0] in ("--version", "-V"):
+        print(f"moedrive {package_version()}")
+        return 0
+    from moedrive.cli.logs import quiet_library_warnings
+
+    quiet_library_warnings()
+    from moedrive.cli.plugins import disable_from_overrides
+
+    disable_from_overrides(args)  # plugins.disable=[name]: skip a broken plugin (docs/plugins.md)
+    # `moedrive [fit] -sc install=bash`: shell completion (docs/configuration.md)
+    if {"-sc", "--shell-completion"} & set(args[:2]):
+        from moedrive.cli.completion import main as completion_main
+
+        return completion_main(args)
     verb, rest = args[0], args[1:]
     if verb.startswith("command=") and verb.split("=", 1)[1] in VERBS:  # re-invoked by a DDP launcher
         verb, rest = verb.split("=", 1)[1], rest
