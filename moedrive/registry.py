@@ -1,4 +1,4 @@
-"""Registries of the parts a driving policy is composed of: encoders, routers and experts.
+"""Registries of the parts a driving policy is composed of (encoders, routers, experts) and of datasets.
 
 A part is a class registered under a short name together with a dataclass holding its configuration. Hydra
 config nodes select a part with ``name:`` and carry the dataclass' fields beside it::
@@ -7,7 +7,13 @@ config nodes select a part with ``name:`` and carry the dataclass' fields beside
     class MyRouter(Router): ...
 
 Third-party packages register parts by exposing a module under the ``moedrive.plugins`` entry-point group;
-the group is loaded on first use of any registry, so a plugin needs no import from the user.
+the group is loaded on first use of any registry, so a plugin needs no import from the user. moedrive's own
+parts are declared the same way, in :mod:`moedrive.parts` (named here as a string only): this module imports
+nothing of ``moedrive.models`` or ``moedrive.data``, so the model modules can import it without a cycle.
+
+A plugin that fails to import is recorded, not fatal at once: ``moedrive plugins list`` still lists everything
+else and names it, and any other use of a registry fails with one message naming it and how to skip it
+(``MOEDRIVE_DISABLE_PLUGINS=name`` or the config key ``plugins.disable=[name]``).
 """
 
 from __future__ import annotations
@@ -17,13 +23,16 @@ import difflib
 import fnmatch
 import importlib.metadata
 import logging
-from collections.abc import Callable, Mapping
+import os
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 log = logging.getLogger(__name__)
 
 ENTRY_POINT_GROUP = "moedrive.plugins"
+BUILTIN_PARTS_MODULE = "moedrive.parts"
+DISABLE_ENV = "MOEDRIVE_DISABLE_PLUGINS"
 
 T = TypeVar("T")
 
@@ -55,40 +64,92 @@ class Entry(Generic[T]):
 
 _plugins_loaded = False
 _loading_plugin: str | None = None
+_disabled: set[str] = set()
+_failures: dict[str, str] = {}  # entry-point name -> why it failed to load
+_skipped: list[str] = []  # entry points not loaded because they are disabled
 
 
-def load_plugins(force: bool = False) -> list[str]:
-    """Import every module registered under the ``moedrive.plugins`` entry-point group (once).
+def disable_plugins(names: Iterable[str]) -> None:
+    """Skip these plugins (entry-point or distribution names) when plugins are loaded.
 
-    Returns the entry-point names loaded. A plugin that fails to import raises :class:`PluginLoadError`
-    naming it, rather than disappearing silently.
+    Adds to ``MOEDRIVE_DISABLE_PLUGINS``; the CLI calls it with the config key ``plugins.disable``. Takes effect
+    at the next (forced) load.
+    """
+    _disabled.update(str(n).strip() for n in names if str(n).strip())
+
+
+def disabled_plugins() -> set[str]:
+    """Names skipped at load: ``disable_plugins(...)`` plus ``MOEDRIVE_DISABLE_PLUGINS`` (comma-separated)."""
+    from_env = {n.strip() for n in os.environ.get(DISABLE_ENV, "").split(",") if n.strip()}
+    return _disabled | from_env
+
+
+def plugin_failures() -> dict[str, str]:
+    """Plugins that failed to load, by entry-point name, with the reason (empty when all loaded)."""
+    load_plugins(strict=False)
+    return dict(_failures)
+
+
+def skipped_plugins() -> list[str]:
+    """Entry points skipped because they are disabled."""
+    load_plugins(strict=False)
+    return list(_skipped)
+
+
+def _failure_error() -> PluginLoadError:
+    names = sorted(_failures)
+    lines = "; ".join(_failures[n] for n in names)
+    return PluginLoadError(
+        f"{lines}. Skip it with {DISABLE_ENV}={','.join(names)} or the override plugins.disable=[{','.join(names)}]"
+    )
+
+
+def load_plugins(force: bool = False, strict: bool = True) -> list[str]:
+    """Import moedrive's own parts, then every module under the ``moedrive.plugins`` entry-point group (once).
+
+    Returns the entry-point names loaded. A plugin that fails to import is remembered; with ``strict`` (every
+    registry lookup) it raises :class:`PluginLoadError` naming it and how to skip it, rather than disappearing
+    silently. Disabled plugins (:func:`disabled_plugins`) are not imported at all.
     """
     global _plugins_loaded, _loading_plugin
     if _plugins_loaded and not force:
+        if strict and _failures:
+            raise _failure_error()
         return []
     _plugins_loaded = True
-    _import_builtin_parts()
+    _failures.clear()
+    _skipped.clear()
+    importlib.import_module(BUILTIN_PARTS_MODULE)  # its import registers the built-in parts
+    disabled = disabled_plugins()
     loaded = []
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
         dist = ep.dist.name if ep.dist is not None else ep.name
+        if ep.name in disabled or dist in disabled:
+            log.info("moedrive plugin %r (from %s) disabled", ep.name, dist)
+            _skipped.append(ep.name)
+            continue
         _loading_plugin = dist
         try:
             ep.load()
-        except Exception as exc:  # noqa: BLE001 - re-raised with the plugin's name
-            raise PluginLoadError(
-                f"moedrive plugin {ep.name!r} (from {dist}, entry point {ep.value!r}) failed to load: {exc}"
-            ) from exc
+        except Exception as exc:  # noqa: BLE001 - reported with the plugin's name
+            _failures[ep.name] = (
+                f"moedrive plugin {ep.name!r} (from {dist}, entry point {ep.value!r}) failed to load: "
+                f"{type(exc).__name__}: {exc}"
+            )
+            continue
         finally:
             _loading_plugin = None
         loaded.append(ep.name)
+    if strict and _failures:
+        raise _failure_error()
     return loaded
 
 
-def _import_builtin_parts() -> None:
-    # Importing these modules runs their registration decorators.
-    importlib.import_module("moedrive.models.encoders")
-    importlib.import_module("moedrive.models.routers")
-    importlib.import_module("moedrive.models.experts")
+def name_matches(name: str, pattern: str) -> bool:
+    """Glob match when ``pattern`` has ``*?[``, else case-insensitive substring match."""
+    if any(c in pattern for c in "*?["):
+        return fnmatch.fnmatchcase(name, pattern)
+    return pattern.lower() in name.lower()
 
 
 class Registry(Generic[T]):
@@ -147,9 +208,10 @@ class Registry(Generic[T]):
             ) from None
 
     def list(self, pattern: str = "*") -> list[str]:
-        """Registered names matching a shell-style pattern, sorted."""
+        """Registered names matching ``pattern``, sorted: a shell-style glob (``*aware``), or a substring
+        (``rout`` matches ``random_routing``) when it has no glob characters."""
         self._ensure_loaded()
-        return sorted(n for n in self._entries if fnmatch.fnmatchcase(n, pattern))
+        return sorted(n for n in self._entries if name_matches(n, pattern))
 
     def entries(self) -> list[Entry[T]]:
         self._ensure_loaded()
@@ -187,8 +249,14 @@ def _lazy_base(kind: str) -> Registry[Any]:
 ENCODERS: Registry[Any] = _lazy_base("encoder")
 ROUTERS: Registry[Any] = _lazy_base("router")
 EXPERTS: Registry[Any] = _lazy_base("expert")
+DATASETS: Registry[Any] = _lazy_base("dataset")
 
-REGISTRIES: dict[str, Registry[Any]] = {"encoders": ENCODERS, "routers": ROUTERS, "experts": EXPERTS}
+REGISTRIES: dict[str, Registry[Any]] = {
+    "encoders": ENCODERS,
+    "routers": ROUTERS,
+    "experts": EXPERTS,
+    "datasets": DATASETS,
+}
 
 
 def register_encoder(name: str, config: type | None = None) -> Callable[[type[T]], type[T]]:
@@ -204,3 +272,12 @@ def register_router(name: str, config: type | None = None) -> Callable[[type[T]]
 def register_expert(name: str, config: type | None = None) -> Callable[[type[T]], type[T]]:
     """Register an expert bank under ``name``."""
     return EXPERTS.register(name, config)
+
+
+def register_dataset(name: str, config: type | None = None) -> Callable[[T], T]:
+    """Register a dataset under ``name``: a class or function called ``(config, split) -> Dataset``.
+
+    ``config`` is the dataclass of its options (the ``data.dataset`` node minus ``name``); ``split`` is
+    ``train``, ``val`` or ``test``. Select it with ``data=<name>`` (no YAML needed).
+    """
+    return DATASETS.register(name, config)  # type: ignore[arg-type]

@@ -1,0 +1,1 @@
+# No experiment logger (metrics.json and tables.md are still written).

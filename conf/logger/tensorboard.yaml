@@ -1,0 +1,8 @@
+# TensorBoard event files in <run dir>/tensorboard/ (pip install 'moedrive[tensorboard]');
+# view with: tensorboard --logdir outputs/
+tensorboard:
+  _target_: lightning.pytorch.loggers.TensorBoardLogger
+  save_dir: ${hydra:runtime.output_dir}
+  name: tensorboard
+  version: ""
+  default_hp_metric: false
