@@ -1,4 +1,10 @@
-"""The LightningDataModule: a dataset by name (``synthetic`` or ``bench2drive``) and its loaders."""
+"""The LightningDataModule: a dataset by name (``synthetic`` or ``bench2drive``) and its loaders.
+
+The train loader is resumable (moedrive.training.reliability): its shuffle depends on ``(seed, epoch)`` only and
+Lightning saves its position in every checkpoint, so a run resumed mid-epoch sees the same batches as an
+uninterrupted one. Evaluation loaders are sequential and carry their own generator, so iterating them never
+draws from the global RNG.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +17,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from moedrive.data import build_dataset
 from moedrive.training.module import _plain
+from moedrive.training.reliability import ResumableDataLoader, ResumableSampler
 
 
 def auto_workers() -> int:
@@ -27,6 +34,8 @@ class DrivingDataModule(L.LightningDataModule):
         eval_batch_size: batch size for validation/test/predict (default: ``batch_size``).
         num_workers: loader workers; ``-1`` picks one per spare core.
         pin_memory: pin host memory; ``None`` pins when CUDA is available.
+        seed: the training shuffle's seed (epoch ``e`` is permuted with ``seed + e``); default: the dataset's
+            ``seed`` or 0.
     """
 
     def __init__(
@@ -36,6 +45,7 @@ class DrivingDataModule(L.LightningDataModule):
         eval_batch_size: int | None = None,
         num_workers: int = -1,
         pin_memory: bool | None = None,
+        seed: int | None = None,
     ) -> None:
         super().__init__()
         dataset = _plain(dataset)
@@ -47,6 +57,7 @@ class DrivingDataModule(L.LightningDataModule):
         self.eval_batch_size = eval_batch_size or batch_size
         self.num_workers = auto_workers() if num_workers < 0 else num_workers
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
+        self.seed = int(seed if seed is not None else dataset.get("seed", 0) or 0)
         self._datasets: dict[str, Dataset] = {}
 
     def dataset(self, split: str) -> Dataset:
@@ -68,10 +79,27 @@ class DrivingDataModule(L.LightningDataModule):
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
             drop_last=False,
+            generator=torch.Generator().manual_seed(self.seed),
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", True, self.batch_size)
+        trainer = self.trainer
+        world_size = int(trainer.world_size) if trainer is not None else 1
+        rank = int(trainer.global_rank) if trainer is not None else 0
+        dataset = self.dataset("train")
+        loader = ResumableDataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            sampler=ResumableSampler(
+                dataset, num_replicas=world_size, rank=rank, shuffle=True, seed=self.seed
+            ),
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.num_workers > 0,
+            drop_last=False,
+        )
+        loader.trainer = trainer
+        return loader
 
     def val_dataloader(self) -> DataLoader:
         return self._loader("val", False, self.eval_batch_size)
