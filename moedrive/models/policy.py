@@ -73,6 +73,7 @@ class DrivingPolicy(nn.Module):
         speed_dropout: float = 0.5,
     ) -> None:
         super().__init__()
+        check_policy_values(join, speed_head, speed_dropout)
         self.image_encoder: ImageEncoder = ENCODERS.build(image_encoder)
         self.measurement_encoder: MeasurementEncoder = ENCODERS.build(measurement_encoder)
         if not isinstance(self.image_encoder, ImageEncoder):
@@ -146,6 +147,15 @@ class DrivingPolicy(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------------------------
+def check_policy_values(join: Sequence[int], speed_head: Sequence[int], speed_dropout: float) -> None:
+    """The policy's own values (its parts check theirs); errors name the key."""
+    for key, widths in (("join", join), ("speed_head", speed_head)):
+        if any(not isinstance(w, int) or isinstance(w, bool) or w <= 0 for w in widths):
+            raise ValueError(f"model.{key}={list(widths)!r}: widths must be positive integers")
+    if not 0.0 <= float(speed_dropout) < 1.0:
+        raise ValueError(f"model.speed_dropout={speed_dropout!r}: must lie in [0, 1)")
+
+
 def build_policy(model_cfg: Mapping[str, Any], pretrained: bool = True) -> DrivingPolicy:
     """A :class:`DrivingPolicy` from a model config node (``cfg.model``, or a checkpoint's ``hparams["model"]``).
 
@@ -202,11 +212,7 @@ def validate_model_config(model_cfg: Mapping[str, Any], image_size: Sequence[int
         if not isinstance(cfg.get(key), Mapping):
             raise ValueError(f"model.{key}: missing or not a mapping (got {cfg.get(key)!r})")
     join = list(cfg.get("join", (512, 512, 256)) or [])
-    if any(not isinstance(w, int) or w <= 0 for w in join):
-        raise ValueError(f"model.join={join!r}: widths must be positive integers")
-    dropout = cfg.get("speed_dropout", 0.5)
-    if not 0.0 <= float(dropout) < 1.0:
-        raise ValueError(f"model.speed_dropout={dropout!r}: must lie in [0, 1)")
+    check_policy_values(join, cfg.get("speed_head", (256, 256)), cfg.get("speed_dropout", 0.5))
 
     _, image_config = ENCODERS.config_from(cfg["image_encoder"])
     _, measurement_config = ENCODERS.config_from(cfg["measurement_encoder"])
