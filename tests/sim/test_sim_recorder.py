@@ -234,13 +234,15 @@ def _start_recording(out):
 
 
 def _wait_mid_run(proc, out, want_pids: int, want_clips: int) -> set[int]:
-    """Poll ``out`` until temp folders of ``want_pids`` worker PIDs and ``want_clips`` finished clips were seen."""
+    """Poll ``out`` until temp folders of ``want_pids`` worker PIDs were seen and, at once, a clip is being
+    written and ``want_clips`` are finished."""
     pids: set[int] = set()
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and proc.poll() is None:
         names = [p.name for p in out.iterdir()] if out.is_dir() else []
-        pids |= {parsed[1] for parsed in map(parse_partial, names) if parsed is not None}
-        if len(pids) >= want_pids and sum(n.endswith("_Weather0") for n in names) >= want_clips:
+        now = {parsed[1] for parsed in map(parse_partial, names) if parsed is not None}
+        pids |= now
+        if now and len(pids) >= want_pids and sum(n.endswith("_Weather0") for n in names) >= want_clips:
             return pids
         time.sleep(0.02)
     proc.kill()
@@ -292,7 +294,8 @@ def test_killed_mid_clip_then_rerun_completes_every_clip(tmp_path):
     assert _all_dead(workers), "the workers outlived their killed parent"
     finished = set(list_clip_dirs(out))
     partials = _dot_folders(out)
-    assert finished and all(clip_problem(out / name) is None for name in finished)
+    assert finished and partials  # killed mid-clip, after a first clip was complete
+    assert all(clip_problem(out / name) is None for name in finished)
     # what the kill left behind is hidden from the index and carries no marker
     assert not any(name.lstrip(".").split(".partial-")[0] in finished for name in partials)
     for name in partials:
