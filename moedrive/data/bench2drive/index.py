@@ -266,7 +266,8 @@ def _recorder_unfinished(
     unfinished = [
         IncompleteClipError(
             n,
-            f"not in the recorder's {' or '.join(RECORDER_LISTS)}: a clip it was writing when it stopped",
+            f"not in the recorder's {' or '.join(RECORDER_LISTS)}: a clip it was writing when it stopped "
+            "(or one left from an earlier recording)",
             path=f"../{RECORDER_LISTS[0]}",
         )
         for n in names
