@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
@@ -424,11 +425,15 @@ def routes_total_of(
     if routes_total is None:
         return None, "routes scored"
     if routes_total != ROUTES_TOTAL_FROM_FILE:
-        if isinstance(routes_total, bool) or not isinstance(routes_total, int):
+        try:
+            if isinstance(routes_total, bool | str):
+                raise TypeError
+            value = operator.index(routes_total)  # int, numpy integers
+        except TypeError:
             raise ValueError(
                 f"routes_total must be an integer, None or {ROUTES_TOTAL_FROM_FILE!r}, got {routes_total!r}"
-            )
-        return routes_total, "given"
+            ) from None
+        return value, "given"
     totals = {source: progress_total(data, source) for source, data in parts}
     known = {s: t for s, t in totals.items() if t is not None}
     if not known:
