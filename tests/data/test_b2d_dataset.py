@@ -160,6 +160,10 @@ def test_empty_split_and_config_errors_are_clear(make_clip, tmp_path):
         _dataset(make_clip.root, image_szie=[8, 8])
     with pytest.raises(ConfigError, match="nan_heading"):
         _dataset(make_clip.root, nan_heading="ignore")
+    with pytest.raises(ConfigError, match=r"data\.dataset\.max_samples=0: must be > 0"):
+        _dataset(make_clip.root, max_samples=0)
+    with pytest.raises(ConfigError, match=r"data\.dataset\.image_size=\[0, 8\]"):
+        _dataset(make_clip.root, image_size=[0, 8])
     with pytest.raises(ConfigError, match="unknown split"):
         _dataset(make_clip.root, "training")
 

@@ -115,21 +115,31 @@ class Bench2DriveConfig:
             raise ConfigError(f"bench2drive root {self.root!r} does not exist or is not a folder")
         size = list(self.image_size)
         if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
-            raise ConfigError(f"image_size must be [H, W] positive integers, got {self.image_size!r}")
+            raise ConfigError(f"data.dataset.image_size={self.image_size!r}: must be [H, W] integers > 0")
         if self.crop is not None and (len(self.crop) != 4 or not all(isinstance(v, int) for v in self.crop)):
-            raise ConfigError(f"crop must be [top, bottom, left, right] integers or null, got {self.crop!r}")
+            raise ConfigError(
+                f"data.dataset.crop={self.crop!r}: must be [top, bottom, left, right] integers or null"
+            )
         if self.scenario_table not in SCENARIO_TABLES:
             raise ConfigError(
                 f"scenario_table {self.scenario_table!r} unknown; known: {sorted(SCENARIO_TABLES)}"
             )
         if self.label_rule not in LABEL_RULES:
-            raise ConfigError(f"label_rule must be one of {LABEL_RULES}, got {self.label_rule!r}")
+            raise ConfigError(
+                f"data.dataset.label_rule={self.label_rule!r}: must be one of {', '.join(LABEL_RULES)}"
+            )
         if not isinstance(self.augment, bool):
-            raise ConfigError(f"augment must be true or false, got {self.augment!r}")
+            raise ConfigError(f"data.dataset.augment={self.augment!r}: must be true or false")
         if self.nan_heading not in NAN_HEADING_MODES:
-            raise ConfigError(f"nan_heading must be one of {NAN_HEADING_MODES}, got {self.nan_heading!r}")
-        if self.max_samples is not None and (not isinstance(self.max_samples, int) or self.max_samples < 1):
-            raise ConfigError(f"max_samples must be a positive integer or null, got {self.max_samples!r}")
+            raise ConfigError(
+                f"data.dataset.nan_heading={self.nan_heading!r}: must be one of {', '.join(NAN_HEADING_MODES)}"
+            )
+        if self.max_samples is not None and (
+            isinstance(self.max_samples, bool)
+            or not isinstance(self.max_samples, int)
+            or self.max_samples < 1
+        ):
+            raise ConfigError(f"data.dataset.max_samples={self.max_samples!r}: must be > 0 (or null: no cap)")
 
     @property
     def scan_options(self) -> ScanOptions:
