@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from moedrive.models.experts.dispatch import Apply, ExpertBank, check_dispatch
+from moedrive.models.experts.dispatch import Apply, RoutedBank, check_dispatch
 from moedrive.models.experts.layers import BankLayer, StackedLinear, WeightViews
 from moedrive.registry import register_expert
 from moedrive.types import NUM_WAYPOINTS, TEACHER_FEATURE_DIM, ExpertOutput
@@ -80,8 +80,13 @@ def check_planner_dims(cfg: GRUExpertConfig, input_dim: int) -> None:
         )
 
 
-class PlannerBank(ExpertBank):
-    """TCP trajectory planners, one per expert name, built from bank layers (:meth:`make_layer`)."""
+class ExpertBank(RoutedBank):
+    """Base of TCP-planner banks: one trajectory planner per expert name, built from bank layers.
+
+    A subclass picks the layer form with :meth:`make_layer` (``gru``: stacked, ``lora``: shared + adapters) and
+    inherits the planner and every dispatch scheme. Constructor ``(config, names, input_dim)``: the registry's
+    expert contract (docs/plugins.md).
+    """
 
     def __init__(self, config: GRUExpertConfig, names: list[str], input_dim: int) -> None:
         super().__init__(names)
@@ -175,7 +180,7 @@ class PlannerBank(ExpertBank):
 
 
 @register_expert("gru", config=GRUExpertConfig)
-class GRUExpertBank(PlannerBank):
+class GRUExpertBank(ExpertBank):
     """Independent TCP trajectory planners, one per expert (weights stacked)."""
 
     def make_layer(self, in_dim: int, out_dim: int, init_bound: float | None = None) -> StackedLinear:
