@@ -137,6 +137,7 @@ def _add_archive_commands(commands: argparse._SubParsersAction) -> None:
     )
     verify.add_argument("root", metavar="ROOT", help="folder holding the downloaded <clip>.tar.gz archives")
     verify.add_argument("--clips", required=True, metavar="CLIPLIST.json", help=clips_help)
+    verify.add_argument("--no-progress", action="store_true", help="no progress bar")
     extract = commands.add_parser(
         "extract",
         help="verify clip archives and extract the good ones",
@@ -147,13 +148,22 @@ def _add_archive_commands(commands: argparse._SubParsersAction) -> None:
     extract.add_argument("archives", metavar="ARCHIVES_DIR", help="folder holding the <clip>.tar.gz archives")
     extract.add_argument("--clips", required=True, metavar="CLIPLIST.json", help=clips_help)
     extract.add_argument("--out", required=True, metavar="ROOT", help="data root to extract the clips into")
+    extract.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _bar(total: int, desc: str, off: bool):  # noqa: ANN202 - a tqdm bar (shown on a terminal only)
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="archive", disable=True if off else None)
 
 
 def _verify(args: argparse.Namespace) -> int:
     from moedrive.data.bench2drive.archives import ClipListError, load_clip_list, verify_archives
 
     try:
-        checks = verify_archives(args.root, load_clip_list(args.clips))
+        entries = load_clip_list(args.clips)
+        with _bar(len(entries), "verifying archives", args.no_progress) as bar:
+            checks = verify_archives(args.root, entries, progress=lambda _: bar.update(1))
     except ClipListError as exc:
         print(f"moedrive data verify: error: {exc}", file=sys.stderr)
         return 2
@@ -168,7 +178,9 @@ def _extract(args: argparse.Namespace) -> int:
     from moedrive.data.bench2drive.archives import ClipListError, extract_archives, load_clip_list
 
     try:
-        results = extract_archives(args.archives, load_clip_list(args.clips), args.out)
+        entries = load_clip_list(args.clips)
+        with _bar(len(entries), "verifying and extracting", args.no_progress) as bar:
+            results = extract_archives(args.archives, entries, args.out, progress=lambda _: bar.update(1))
     except ClipListError as exc:
         print(f"moedrive data extract: error: {exc}", file=sys.stderr)
         return 2

@@ -11,8 +11,8 @@ objects (``size`` optional; ``name`` with or without ``.tar.gz``). :func:`verify
 archive found under a folder (also in sub-folders, as a Hugging Face snapshot lays them out) and reports each
 missing, wrong-size or wrong-hash archive by name. :func:`extract_archives` extracts only verified archives,
 each into a temp folder inside the output root that is renamed to the clip's name once complete (a killed
-extraction leaves no half clip under a clip's name; a re-run skips clips already there), and refuses any
-member that would land outside it (absolute paths, ``..``, links pointing out, devices).
+extraction leaves no half clip under a clip's name; a re-run skips clips already there without re-hashing),
+and refuses any member that would land outside it (absolute paths, ``..``, links pointing out, devices).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import json
 import os
 import shutil
 import tarfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -149,25 +149,31 @@ def verify_archives(
     progress: Callable[[ArchiveCheck], None] | None = None,
 ) -> list[ArchiveCheck]:
     """Check every listed archive (size first, then the sha256 of its bytes); one verdict per entry."""
-    base = Path(archives_dir)
-    if not base.is_dir():
-        raise ClipListError(f"archive folder {str(base)!r} is not a folder")
-    paths = _locate(base, [e.name for e in entries])
     checks = []
-    for entry in entries:
-        path = paths.get(entry.name)
-        if path is None:
-            check = ArchiveCheck(entry, None, "missing", f"not found under {base}")
-        elif entry.size is not None and (size := path.stat().st_size) != entry.size:
-            check = ArchiveCheck(entry, path, "size", f"{size} bytes, published {entry.size}")
-        elif (digest := sha256_of(path)) != entry.sha256:
-            check = ArchiveCheck(entry, path, "sha256", f"{digest}, published {entry.sha256}")
-        else:
-            check = ArchiveCheck(entry, path, "ok")
+    for check in _checks(archives_dir, entries):
         if progress is not None:
             progress(check)
         checks.append(check)
     return checks
+
+
+def _checks(archives_dir: str | os.PathLike[str], entries: list[ListedArchive]) -> Iterator[ArchiveCheck]:
+    base = Path(archives_dir)
+    if not base.is_dir():
+        raise ClipListError(f"archive folder {str(base)!r} is not a folder")
+    paths = _locate(base, [e.name for e in entries])
+    for entry in entries:
+        yield _check(entry, paths.get(entry.name), base)
+
+
+def _check(entry: ListedArchive, path: Path | None, base: Path) -> ArchiveCheck:
+    if path is None:
+        return ArchiveCheck(entry, None, "missing", f"not found under {base}")
+    if entry.size is not None and (size := path.stat().st_size) != entry.size:
+        return ArchiveCheck(entry, path, "size", f"{size} bytes, published {entry.size}")
+    if (digest := sha256_of(path)) != entry.sha256:
+        return ArchiveCheck(entry, path, "sha256", f"{digest}, published {entry.sha256}")
+    return ArchiveCheck(entry, path, "ok")
 
 
 def _check_members(archive: Path, members: list[tarfile.TarInfo]) -> None:
@@ -233,15 +239,19 @@ def extract_archives(
     progress: Callable[[ExtractResult], None] | None = None,
 ) -> list[ExtractResult]:
     """Verify every listed archive and extract the verified ones into ``out_root`` (one clip folder each)."""
-    out = Path(out_root)
+    base, out = Path(archives_dir), Path(out_root)
+    if not base.is_dir():
+        raise ClipListError(f"archive folder {str(base)!r} is not a folder")
     out.mkdir(parents=True, exist_ok=True)
+    paths = _locate(base, [e.name for e in entries])
     results = []
-    for check in verify_archives(archives_dir, entries):
-        clip = check.entry.clip
-        if not check.ok:
-            result = ExtractResult(check, "refused", f"{check.status}: {check.detail}")
-        elif (out / clip).exists():
+    for entry in entries:  # one archive at a time: verified, then extracted
+        clip = entry.clip
+        if (out / clip).exists():  # extracted by an earlier run (a clip folder appears only when complete)
+            check = ArchiveCheck(entry, paths.get(entry.name), "ok", "not re-verified")
             result = ExtractResult(check, "present", f"{out / clip} exists; not replaced")
+        elif not (check := _check(entry, paths.get(entry.name), base)).ok:
+            result = ExtractResult(check, "refused", f"{check.status}: {check.detail}")
         else:
             assert check.path is not None
             try:
