@@ -2,8 +2,8 @@
 
 Bench2DriveZoo's TCP (``TCP/data.py`` with ``img_aug = True`` in its config, ops in ``TCP/augment.py``, after
 COiLTRAiNE) augments every training image with eight photometric ops, each applied with probability
-``frequency``, in random order; nothing geometric, so the waypoint labels stay valid. Their strengths grow with
-``iteration = images_read / 32``, where ``images_read`` counts the images this process has read:
+``frequency``, in random order; nothing geometric, so the waypoint labels stay valid. Their strengths grow
+with ``iteration = images_read / 32``, where ``images_read`` counts the images this process has read:
 
 ==========================  ===================================================================
 frequency (each op)         ``min(0.05 + iteration / 200000, 1)``
@@ -75,7 +75,8 @@ def _to_uint8(image: torch.Tensor) -> torch.Tensor:
 
 
 class _Photometric(v2.Transform):
-    """One op on a ``uint8 [C, H, W]`` image; with probability ``per_channel`` it draws a value per channel."""
+    """One op on a ``uint8 [C, H, W]`` image; with probability ``per_channel`` it draws one value per
+    channel."""
 
     def __init__(self, per_channel: float) -> None:
         super().__init__()

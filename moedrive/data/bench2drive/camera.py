@@ -222,7 +222,8 @@ def tcp_three_columns(width: int) -> tuple[tuple[int, int], ...]:
 
 def stitch_tcp_three(left: np.ndarray, front: np.ndarray, right: np.ndarray) -> np.ndarray:
     """TCP's panorama: ``left[:, :1400]``, ``front[:, 200:1400]``, ``right[:, 200:]`` side by side (for
-    1600-px frames; other widths cut the same fractions). All three must be ``uint8 [H, W, 3]`` of one size."""
+    1600-px frames; other widths cut the same fractions). All three must be ``uint8 [H, W, 3]`` of one
+    size."""
     frames = [np.asarray(f) for f in (left, front, right)]
     shapes = {f.shape for f in frames}
     if len(shapes) != 1 or frames[0].ndim != 3 or frames[0].shape[2] != 3 or frames[0].dtype != np.uint8:

@@ -73,7 +73,8 @@ class Bench2DriveConfig:
     nan_heading: str = "zero"
     """``zero``: a NaN heading is 0, as TCP's loader (counted in the summary); ``skip``: skip the clip."""
     augment: bool = False
-    """Augment ``train`` images as Bench2DriveZoo's TCP does (:mod:`moedrive.data.augment`); never val/test."""
+    """Augment ``train`` images as Bench2DriveZoo's TCP does (:mod:`moedrive.data.augment`); never
+    val/test."""
     cache: bool = True
     """Use the resized-frame cache when ``moedrive data index --cache`` built one for this size and crop."""
     cache_dir: str | None = None
@@ -132,7 +133,8 @@ class Bench2DriveConfig:
             raise ConfigError(f"data.dataset.augment={self.augment!r}: must be true or false")
         if self.nan_heading not in NAN_HEADING_MODES:
             raise ConfigError(
-                f"data.dataset.nan_heading={self.nan_heading!r}: must be one of {', '.join(NAN_HEADING_MODES)}"
+                f"data.dataset.nan_heading={self.nan_heading!r}: "
+                f"must be one of {', '.join(NAN_HEADING_MODES)}"
             )
         if self.max_samples is not None and (
             isinstance(self.max_samples, bool)

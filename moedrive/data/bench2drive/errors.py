@@ -141,13 +141,15 @@ class InvalidCommandError(ClipError):
 
 
 class NanHeadingError(ClipError):
-    """``theta`` is NaN at a sample frame and ``nan_heading`` is ``"skip"`` (or the index is built strictly)."""
+    """``theta`` is NaN at a sample frame and ``nan_heading`` is ``"skip"`` (or the index is built
+    strictly)."""
 
     reason = "nan_heading"
 
 
 class ImplausibleValueError(ClipError):
-    """A finite value no car can have: a position jump faster than any car, a speed or coordinate out of range."""
+    """A finite value no car can have: a position jump faster than any car, a speed or coordinate out of
+    range."""
 
     reason = "implausible"
 

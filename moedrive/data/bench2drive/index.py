@@ -246,9 +246,9 @@ def _recorder_unfinished(
     """Clips of the embedded recorder that it never finished, as skips; the rest to scan.
 
     ``moedrive sim record`` writes its ``summary.json`` and clip lists (``train_clips.txt``,
-    ``val_clips.txt``) once it is done: a recording without them was interrupted, and a clip folder it does not
-    list was being written when it stopped. Bench2Drive's own clips (``scenario_table: bench2drive``) have no
-    such files and are not checked here.
+    ``val_clips.txt``) once it is done: a recording without them was interrupted, and a clip folder it does
+    not list was being written when it stopped. Bench2Drive's own clips (``scenario_table: bench2drive``)
+    have no such files and are not checked here.
     """
     if scenario_table != "embedded":
         return names, []
