@@ -1,4 +1,4 @@
-"""``moedrive bench [--out FILE] [--quick] [--full] [--suites a,b] [--threads N]``: the performance benchmarks.
+"""``moedrive bench [--out FILE] [--quick] [--full] [--suites a,b] [--threads N] [--device cuda]``: the benchmarks.
 
 Everything runs in this one process and every figure is a ratio against a baseline measured in the same run,
 interleaved with it round by round (see :mod:`moedrive.bench.timing`), so the numbers mean something on a shared
@@ -36,6 +36,8 @@ SUITE_BUDGET_S: dict[str, float] = {
     "loader": 80.0,
     "tau_sweep": 60.0,
     "dispatch": 200.0,
+    "startup": 60.0,
+    "cache": 150.0,
 }
 """Seconds after which a suite does only its minimum rounds (keeps the default run under 10 minutes on a loaded
 2-core machine; suites usually finish well before)."""
@@ -50,6 +52,8 @@ class Target:
     op: str  # "<=" or ">="
     bound: float
     title: str
+    metric: str = "ratio"
+    """The row field compared with ``bound``: ``ratio``, or ``value`` for an absolute figure (MB, a count)."""
 
     def find(self, rows: list[Row]) -> Row | None:
         for row in rows:
@@ -103,6 +107,48 @@ TARGETS: dict[str, Target] = {
         1.3,
         "tau sweep (1 pass + 11 thresholds) / one evaluation pass",
     ),
+    "startup_peak_rss_mb": Target(
+        "startup",
+        None,
+        None,
+        "max",
+        "<=",
+        150.0,
+        "largest peak RSS (MB) of --help, data index, b2d-score",
+        "value",
+    ),
+    "startup_torch_imported": Target(
+        "startup",
+        None,
+        None,
+        "torch imported",
+        "<=",
+        0.0,
+        "of those 3 commands, how many import torch",
+        "value",
+    ),
+    "cache_bytes_vs_jpeg_bytes": Target(
+        "cache", None, None, "bytes", "<=", 1.0, "frame cache bytes / source JPEG bytes, per sample"
+    ),
+    "cache_loader_vs_decode_bound": Target(
+        "cache",
+        None,
+        None,
+        "loader",
+        ">=",
+        0.85,
+        "loader from the cache / its format's decode bound, samples/s",
+    ),
+    "cache_worker_rss_mb": Target(
+        "cache",
+        None,
+        None,
+        "worker_rss",
+        "<=",
+        500.0,
+        "peak RSS (MB) of one loader worker's job, 256x900",
+        "value",
+    ),
 }
 
 
@@ -146,7 +192,7 @@ def evaluate_targets(rows: list[Row]) -> dict[str, dict[str, Any]]:
     results = {}
     for key, target in TARGETS.items():
         row = target.find(rows)
-        ratio = None if row is None else float(row.ratio)
+        ratio = None if row is None else float(getattr(row, target.metric))
         results[key] = {
             "ratio": ratio,
             "target": f"{target.op} {target.bound}",
@@ -210,6 +256,17 @@ def main(argv: list[str] | None = None) -> int:
         "shared machine); auto: cpu when the machine is already loaded at start (and --threads is not > 1), else wall",
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--device",
+        choices=("cpu", "cuda"),
+        default="cpu",
+        help="cuda: absolute images/s and latency on one GPU, paper config (moedrive.bench.gpu)",
+    )
+    args, _ = parser.parse_known_args(argv)
+    if args.device == "cuda":
+        from moedrive.bench.gpu import main as gpu_main
+
+        return gpu_main(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
 
     suites = [s.strip() for s in args.suites.split(",") if s.strip()]

@@ -51,13 +51,23 @@ EMBEDDED = Setup("embedded", "small", (64, 128))
 
 def model_configs(experiments: Iterable[str], encoder: str) -> dict[str, dict[str, Any]]:
     """``cfg.model`` of each experiment composed from ``conf/`` with ``model/image_encoder=<encoder>``."""
+    import warnings
+
     from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
-    from moedrive.cli.hydra_app import config_dir
+    from moedrive.cli.hydra_app import config_dir, register_parts_with_hydra
 
+    register_parts_with_hydra()  # the structured schemas conf/config.yaml names (schema/loss, schema/optimizer)
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
     configs = {}
-    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+    with (
+        warnings.catch_warnings(),
+        initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"),
+    ):
+        warnings.filterwarnings("ignore", message=".*validated against ConfigStore schema.*")
         for name in experiments:
             cfg = compose(
                 config_name="config", overrides=[f"experiment={name}", f"model/image_encoder={encoder}"]

@@ -2,6 +2,9 @@
 
 This is what a single-decoder planner runs (``nn.GRUCell`` + ``nn.Linear`` heads, no routing, no stacked
 weights), so "MoE head / one GRU decoder" prices everything routing adds: the router, the dispatch, the bank.
+In the paper layout (``model/join=per_expert``) each expert owns TCP's join MLP (F -> 512 -> 512 -> 256): the
+single planner it is compared with then has that join too (``join``), as TCP itself does; with a shared join the
+join runs before the head in both and the decoder takes the 256-d feature directly.
 """
 
 from __future__ import annotations
@@ -23,8 +26,16 @@ class TCPDecoder(nn.Module):
         feature_dim: int = TEACHER_FEATURE_DIM,
         num_waypoints: int = NUM_WAYPOINTS,
         dropout: float = 0.5,
+        input_dim: int | None = None,
+        join: tuple[int, ...] = (),
     ) -> None:
         super().__init__()
+        widths = [int(input_dim if input_dim is not None else hidden), *join]
+        if widths[-1] != hidden:
+            raise ValueError(f"the join must end at the GRU hidden size {hidden}, got widths {widths}")
+        self.join = nn.Sequential(
+            *(m for a, b in zip(widths[:-1], widths[1:]) for m in (nn.Linear(a, b), nn.ReLU(inplace=True)))
+        )
         self.num_waypoints = num_waypoints
         self.dropout = dropout
         self.cell = nn.GRUCell(4, hidden)
@@ -35,6 +46,7 @@ class TCPDecoder(nn.Module):
         self.feature_out = nn.Linear(hidden, feature_dim)
 
     def forward(self, feature: Tensor, target_point: Tensor) -> ExpertOutput:
+        feature = self.join(feature)
         h = feature
         x = feature.new_zeros(feature.shape[0], 2)
         waypoints = []

@@ -6,6 +6,8 @@
 ``train``      training samples/s (forward, losses, backward, Adam step) of each ablation vs SingleExpert
 ``loader``     Bench2Drive loader samples/s vs decoding + resizing the same JPEGs alone, same workers
 ``tau_sweep``  one routing pass + 11 thresholds vs one plain evaluation pass over the same loader
+``startup``    peak RSS of ``--help``, ``data index``, ``b2d-score`` in fresh processes; torch imported or not
+``cache``      frame-cache formats; the cache's bytes vs the source JPEGs; its loader vs its own decode bound
 =============  =================================================================================================
 """
 
@@ -14,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import statistics
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -91,7 +94,13 @@ class Settings:
     loader_source_size: tuple[int, int] = (900, 1600)
     loader_batch: int = 32
     loader_batches: int = 5
-    loader_rounds: int = 5
+    loader_rounds: int = 7
+    cache_clips: int = 8
+    cache_source_size: tuple[int, int] = (900, 1600)
+    cache_frames: int = 46
+    """Annotations per generated cache clip (``cache_frames - 26`` samples each)."""
+    cache_format_frames: int = 48
+    cache_rounds: int = 5
     tau_samples: int = 480
     tau_batch: int = 96
     tau_rounds: int = 3
@@ -126,6 +135,10 @@ class Settings:
             loader_batch=8,
             loader_batches=2,
             loader_rounds=1,
+            cache_clips=2,
+            cache_frames=30,
+            cache_format_frames=6,
+            cache_rounds=1,
             tau_samples=96,
             tau_batch=48,
             tau_rounds=1,
@@ -373,22 +386,28 @@ def head_suite(settings: Settings, log: Log) -> list[Row]:
     big = settings.big_batch
     policies = build_policies(EMBEDDED, settings.ablations, seed=settings.seed)
     batch = synthetic_batch(big, EMBEDDED.image_size, seed=settings.seed, teacher=False)
-    with torch.inference_mode():
-        feature = policies[BASELINE].encode(batch)[0]
-    for policy in policies.values():
-        calibrate_router(policy, feature)
+    with (
+        torch.inference_mode()
+    ):  # each policy's own router/bank input: F (per-expert join) or the join output
+        features = {name: p.encode(batch)[0] for name, p in policies.items()}
+    for name, policy in policies.items():
+        calibrate_router(policy, features[name])
+    # the baseline is one TCP planner of GEMINUS' layout: with the paper's per-expert join it has that join too
+    reference = policies.get("geminus", policies[BASELINE])
+    expert_join = tuple(int(w) for w in getattr(reference.experts.config, "join", ()) or ())
     torch.manual_seed(settings.seed)
-    gru = TCPDecoder().eval()
+    gru = TCPDecoder(input_dim=reference.feature_dim, join=expert_join).eval()
+    gru_feature = features["geminus" if "geminus" in policies else BASELINE]
     rows: list[Row] = []
     for size, rounds, inner in (
         (1, settings.head_b1_rounds, settings.head_b1_inner),
         (big, settings.head_b96_rounds, 1),
     ):
         sub = slice_batch(batch, size)
-        f, target = feature[:size], sub[TARGET_POINT]
+        f, target = gru_feature[:size], sub[TARGET_POINT]
         with contextlib.ExitStack() as stack:
-            for p in policies.values():
-                stack.enter_context(_encode_fixed(p, f))
+            for name, p in policies.items():
+                stack.enter_context(_encode_fixed(p, features[name][:size]))
             cases: dict[str, Callable[[], Any]] = {"gru_decoder": lambda f=f, t=target: gru(f, t)}
             cases.update({name: (lambda p=p, b=sub: p(b)) for name, p in policies.items()})
             notes = {name: _utilisation_note(p, sub) for name, p in policies.items()}
@@ -403,8 +422,11 @@ def head_suite(settings: Settings, log: Log) -> list[Row]:
                     clock=settings.clock,
                     deadline=settings.deadline,
                 )
+        layout = (
+            f"F {reference.feature_dim} + join {'-'.join(map(str, expert_join))}" if expert_join else "256"
+        )
         rows += _rows_vs_baseline(
-            "head", "planner feature 256", size, timings, "gru_decoder", 1, "ms/call", notes=notes
+            "head", f"planner feature {layout}", size, timings, "gru_decoder", 1, "ms/call", notes=notes
         )
     return rows
 
@@ -482,6 +504,7 @@ def loader_suite(settings: Settings, log: Log) -> list[Row]:
         samples = settings.loader_batch * settings.loader_batches
         cfg = {"cache": False, "image_size": list(PAPER.image_size)}
         timings = Timings({"loader": [], "decode_bound": []})
+        wall: dict[str, list[float]] = {"loader": [], "decode_bound": []}
         detail: dict[str, Any] = {}
         for r in range(settings.loader_rounds):
             if r >= 3 and settings.deadline is not None and time.perf_counter() > settings.deadline:
@@ -495,11 +518,17 @@ def loader_suite(settings: Settings, log: Log) -> list[Row]:
                     )
                 else:
                     result = throughput.measure_decode_bound(root, "train", workers, samples, cfg=cfg)
-                timings.seconds[case].append(1.0 / result["samples_per_s"])
+                # samples per CPU-second of every process involved (workers + this one): the work done, which
+                # the scheduler of a shared machine does not change; wall-clock rates are kept for the note
+                timings.seconds[case].append(1.0 / (result["samples_per_cpu_s"] or result["samples_per_s"]))
+                wall[case].append(result["samples_per_s"])
                 detail[case] = result
+    clock = "CPU time" if detail["loader"]["samples_per_cpu_s"] else "wall time"
+    wall_ratio = statistics.median(a / b for a, b in zip(wall["loader"], wall["decode_bound"]))
     note = (
         f"{workers} worker(s), {settings.loader_source_size[0]}x{settings.loader_source_size[1]} JPEG -> "
-        f"{PAPER.image_size[0]}x{PAPER.image_size[1]}, batch {settings.loader_batch}"
+        f"{PAPER.image_size[0]}x{PAPER.image_size[1]}, batch {settings.loader_batch}; {clock}, "
+        f"{len(wall['loader'])} interleaved rounds; wall-clock ratio {wall_ratio:.2f}"
     )
     return _rows_vs_baseline(
         "loader",
@@ -508,7 +537,7 @@ def loader_suite(settings: Settings, log: Log) -> list[Row]:
         timings,
         "decode_bound",
         1,
-        "samples/s",
+        "samples/CPU-s" if clock == "CPU time" else "samples/s",
         throughput=True,
         notes={"loader": note},
     )
@@ -704,6 +733,18 @@ def dispatch_suite(settings: Settings, log: Log) -> list[Row]:
     return rows
 
 
+def startup_suite(settings: Settings, log: Log) -> list[Row]:
+    from moedrive.bench.startup import startup_suite as run
+
+    return run(settings, log)
+
+
+def cache_suite(settings: Settings, log: Log) -> list[Row]:
+    from moedrive.bench.cache_suite import cache_suite as run
+
+    return run(settings, log)
+
+
 SUITES: dict[str, Callable[[Settings, Log], list[Row]]] = {
     "inference": inference_suite,
     "head": head_suite,
@@ -711,6 +752,8 @@ SUITES: dict[str, Callable[[Settings, Log], list[Row]]] = {
     "loader": loader_suite,
     "tau_sweep": tau_sweep_suite,
     "dispatch": dispatch_suite,
+    "startup": startup_suite,
+    "cache": cache_suite,
 }
-DEFAULT_SUITES = ("inference", "head", "train", "loader", "tau_sweep")
+DEFAULT_SUITES = ("startup", "inference", "head", "train", "loader", "cache", "tau_sweep")
 """What ``moedrive bench`` runs unless ``--suites`` says otherwise (``dispatch`` is the scheme comparison)."""

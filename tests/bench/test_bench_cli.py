@@ -19,27 +19,37 @@ TARGET_KEYS = {
     "geminus_vs_single_train_throughput",
     "loader_vs_decode_bound",
     "tau_sweep_vs_one_pass",
+    "startup_peak_rss_mb",
+    "startup_torch_imported",
+    "cache_bytes_vs_jpeg_bytes",
+    "cache_loader_vs_decode_bound",
+    "cache_worker_rss_mb",
 }
+ABSOLUTE = {"startup_torch_imported"}  # a count: 0 is the goal
 
 
 def test_bench_quick_writes_every_target_ratio(tmp_path):
     out = tmp_path / "bench.json"
     start = time.perf_counter()
-    result = run_moedrive("bench", "--quick", "--clock", "cpu", "--out", str(out), timeout=60)
+    result = run_moedrive("bench", "--quick", "--clock", "cpu", "--out", str(out), timeout=180)
     elapsed = time.perf_counter() - start
-    assert elapsed < 60
+    assert elapsed < 180  # ~40 s on two loaded cores
     report = json.loads(out.read_text())
     assert set(TARGETS) == TARGET_KEYS
     for key in TARGET_KEYS:
         value = report[key]
-        assert isinstance(value, float) and math.isfinite(value) and value > 0, (key, value)
+        assert isinstance(value, float) and math.isfinite(value), (key, value)
+        assert value > 0 or (key in ABSOLUTE and value == 0), (key, value)
         assert report["targets"][key]["ratio"] == value
         assert isinstance(report["targets"][key]["pass"], bool)
     assert report["failures"] == {}
     assert {"cpu", "usable_cores", "torch", "torch_threads", "clock"} <= set(report["machine"])
     suites = {row["suite"] for row in report["table"]}
-    assert {"inference", "head", "train", "loader", "tau_sweep"} <= suites
-    assert all(row["ratio"] > 0 for row in report["table"])
+    assert {"inference", "head", "train", "loader", "tau_sweep", "startup", "cache", "cache-format"} <= suites
+    assert all(row["ratio"] > 0 for row in report["table"] if row["case"] != "torch imported")
+    assert report["startup_torch_imported"] == 0.0  # --help, data index, b2d-score stay torch-free
+    assert report["startup_peak_rss_mb"] < 150
+    assert report["cache_bytes_vs_jpeg_bytes"] < 1.0  # JPEG at 256x900 vs the 1600x900 source
     assert "PASS" in result.stdout or "MISS" in result.stdout
     assert "Machine:" in result.stdout
 
