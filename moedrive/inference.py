@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from moedrive.errors import UserError
 from moedrive.types import COMMAND, IMAGE, NUM_COMMANDS, SPEED, TARGET_POINT, Batch
 
 if TYPE_CHECKING:
@@ -205,8 +206,9 @@ class BatchPlan:
 # --- checkpoints -------------------------------------------------------------------------------------------------
 
 
-class CheckpointError(ValueError):
-    """A checkpoint moedrive cannot use; the message names the file."""
+class CheckpointError(UserError):
+    """A checkpoint moedrive cannot use; the message (one line) names the file. The CLI prints it as
+    ``moedrive: error: ...`` with exit status 2."""
 
 
 class CheckpointRefusedError(CheckpointError):
@@ -323,11 +325,11 @@ def convert_checkpoint(src: str | Path, dst: str | Path) -> Path:
 
 
 def _build_policy(model_cfg: dict[str, Any]) -> torch.nn.Module:
-    """The policy from its saved config, with the builder training uses (no Lightning)."""
-    from moedrive.models import policy as policy_module
+    """The policy from its saved config, with the builder training uses (no Lightning); the backbone's
+    pretrained weights are not fetched, since the checkpoint's weights replace them right after."""
+    from moedrive.models.policy import build_policy
 
-    build = getattr(policy_module, "build_policy", None)
-    return build(model_cfg) if build is not None else policy_module.DrivingPolicy(**model_cfg)
+    return build_policy(model_cfg, pretrained=False)
 
 
 def policy_state_dict(checkpoint: Mapping[str, Any], path: str | Path = "checkpoint") -> dict[str, Tensor]:

@@ -8,6 +8,7 @@ moedrive b2d-score RESULTS.json [--json OUT]            Bench2Drive DS / SR / ab
 moedrive sim record ...                                  record expert clips in the embedded simulator
 moedrive drive ...                                       closed-loop evaluation in the embedded simulator
 moedrive bench [--out FILE]                              performance benchmarks (ratios)
+moedrive export --ckpt CKPT --expert NAME|routed --out F  the policy as a torch.export program (deployment)
 moedrive demo                                            the main job: record, train, evaluate, report
 moedrive --version                                       the installed version
 """
@@ -60,6 +61,7 @@ TOOLS: dict[str, Callable[[list[str]], int]] = {
     "bench": _tool("moedrive.bench.cli"),
     "demo": _tool("moedrive.demo"),
     "tau-sweep": _tool("moedrive.cli.tau_sweep"),
+    "export": _tool("moedrive.export"),
 }
 
 
