@@ -20,7 +20,8 @@ which gives the eager outputs at the cost of E small GRU decoders instead of one
 ``torch.export`` (a ``.pt2`` ExportedProgram, loadable with ``torch.export.load`` in any Python with torch) is the
 default; ``--method torchscript`` (or ``auto`` when ``torch.export`` fails) writes a traced TorchScript module
 instead (``torch.jit.load``; also loadable from C++ libtorch). Each export is checked against the eager policy
-on random inputs at batch 1 and 4 before it is written; a mismatch above ``--atol`` ends with exit status 1.
+on random inputs at batch 1 and 4 before it is written; a mismatch above ``--atol`` writes nothing and ends with
+one line and exit status 2.
 The file carries its metadata (expert names, image size, crop, chosen path) as ``metadata.json``:
 :func:`load_exported` returns it with the callable.
 """

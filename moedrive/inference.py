@@ -19,6 +19,7 @@ A checkpoint that holds pickled Python objects (a class, a function) is refused:
 
 from __future__ import annotations
 
+import json
 import pickle
 import re
 import shlex
@@ -219,9 +220,9 @@ def conversion_command(path: str | Path, out: str | Path | None = None) -> str:
     """The one-line shell command that re-saves ``path`` with plain types (see :func:`convert_checkpoint`)."""
     path = Path(path)
     out = Path(out) if out is not None else path.with_name(f"{path.stem}.plain{path.suffix or '.ckpt'}")
-    code = (
-        f"from moedrive.inference import convert_checkpoint; convert_checkpoint({str(path)!r}, {str(out)!r})"
-    )
+    # double-quoted Python literals inside a single-quoted shell word: readable for ordinary paths, exact for any
+    src, dst = json.dumps(str(path)), json.dumps(str(out))
+    code = f"from moedrive.inference import convert_checkpoint; convert_checkpoint({src}, {dst})"
     return f"python -c {shlex.quote(code)}"
 
 

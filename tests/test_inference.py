@@ -157,7 +157,7 @@ def test_a_pickled_class_is_refused_with_a_working_conversion_command(
 ) -> None:
     checkpoint = torch.load(tiny_ckpt, weights_only=True)
     checkpoint["note"] = TrainingNote("me", 1e-4)
-    path = tmp_path / "with code.ckpt"  # a space: the command must quote it
+    path = tmp_path / "it's with code.ckpt"  # a quote and spaces: the command must quote them
     torch.save(checkpoint, path)
     with pytest.raises(CheckpointRefusedError) as info:
         Planner.from_checkpoint(path)
@@ -175,7 +175,7 @@ def test_a_pickled_class_is_refused_with_a_working_conversion_command(
         env={"PATH": str(Path(sys.executable).parent) + ":/usr/bin:/bin", "PYTHONPATH": env_path},
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
-    converted = tmp_path / "with code.plain.ckpt"
+    converted = tmp_path / "it's with code.plain.ckpt"
     loaded = read_checkpoint(converted)
     assert loaded["note"] == {"author": "me", "lr": 1e-4}
     planner = Planner.from_checkpoint(converted)
