@@ -18,6 +18,7 @@ import timm
 import torch
 from torch import Tensor, nn
 
+from moedrive.errors import UserError
 from moedrive.registry import register_encoder
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -36,8 +37,9 @@ class MeasurementEncoder(nn.Module):
     out_dim: int
 
 
-class WeightsLoadError(RuntimeError):
-    """Pretrained weights cannot be had (offline without a file, a file that does not fit); one line, for the user."""
+class WeightsLoadError(UserError):
+    """Pretrained weights cannot be had (offline without a file, a file that does not fit); one line, for the user
+    (a :class:`~moedrive.errors.UserError`: the CLI prints it as one ``moedrive: error:`` line)."""
 
 
 _load_pretrained = True
@@ -155,6 +157,20 @@ def check_pretrained_available(backbone: nn.Module, name: str, timeout: float = 
         socket.create_connection((host, 443), timeout=timeout).close()
     except OSError as exc:
         raise WeightsLoadError(_no_weights_message(name, f"offline: {host} is unreachable ({exc})")) from None
+
+
+def check_weights_source(config: TimmImageEncoderConfig) -> None:
+    """Before anything is built: the weights file exists, or timm can get the pretrained weights (see
+    :func:`check_pretrained_available`). Nothing to check when the encoder starts from scratch."""
+    if config.weights_path:
+        path = Path(config.weights_path).expanduser()
+        if not path.is_file():
+            raise WeightsLoadError(f"model.image_encoder.weights_path={str(path)!r}: no such file")
+        return
+    if config.pretrained and _load_pretrained:
+        with torch.device("meta"):
+            backbone = create_backbone(config)
+        check_pretrained_available(backbone, config.backbone)
 
 
 def backbone_min_image_size(backbone: str) -> int:

@@ -199,10 +199,11 @@ def validate_model_config(model_cfg: Mapping[str, Any], image_size: Sequence[int
     Covers each part's own value checks (its config dataclass: e.g. ``model.router.tau`` >= 0,
     ``model.experts.num_waypoints`` > 0), the widths the parts must agree on (the experts' GRU hidden size vs
     the planner feature), and, given the data's ``image_size`` ``[H, W]``, whether the image backbone takes that
-    size (its total stride; a meta-device forward for the rest). Unknown part names or options raise
+    size (its total stride; a meta-device forward for the rest), and that pretrained weights can be had (the
+    ``weights_path`` file exists, or timm's cache / hub is reachable). Unknown part names or options raise
     :class:`~moedrive.registry.RegistryError`, as building would.
     """
-    from moedrive.models.encoders import TimmImageEncoderConfig, check_image_size
+    from moedrive.models.encoders import TimmImageEncoderConfig, check_image_size, check_weights_source
 
     cfg = _plain(model_cfg)
     unknown = sorted(set(cfg) - _POLICY_KEYS)
@@ -221,6 +222,7 @@ def validate_model_config(model_cfg: Mapping[str, Any], image_size: Sequence[int
 
     image_dim: int | None = None
     if isinstance(image_config, TimmImageEncoderConfig):
+        check_weights_source(image_config)  # offline without a weights file: one line now, not at the Trainer
         if image_size is not None:
             image_dim = check_image_size(image_config, image_size)
         elif image_config.num_features > 0:

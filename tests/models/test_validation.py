@@ -98,3 +98,22 @@ def test_loading_a_checkpoint_does_not_fetch_pretrained_weights(tmp_path):
     loaded = MoEDriveModule.load_from_checkpoint(path, weights_only=True)  # neither the file nor the hub
     for (name, want), got in zip(module.state_dict().items(), loaded.state_dict().values()):
         assert torch.equal(got, want), name
+
+
+def test_weights_that_cannot_be_had_fail_before_anything_is_built(tmp_path, monkeypatch):
+    from moedrive.errors import UserError
+
+    missing = tiny_model({"name": "single"})
+    missing["image_encoder"]["weights_path"] = str(tmp_path / "resnet34.pth")
+    with pytest.raises(UserError, match=r"model.image_encoder.weights_path=.*resnet34.pth'?: no such file"):
+        validate_model_config(missing)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr("huggingface_hub.try_to_load_from_cache", lambda *a, **k: None)
+    offline = tiny_model({"name": "single"})
+    offline["image_encoder"]["pretrained"] = True
+    with pytest.raises(
+        UserError,
+        match=r"weights_path=/path/test_resnet.pth .* or train from scratch with model.image_encoder.pretrained=false",
+    ) as info:
+        validate_model_config(offline)
+    assert "\n" not in str(info.value)
