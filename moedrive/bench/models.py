@@ -72,7 +72,10 @@ def model_configs(experiments: Iterable[str], encoder: str) -> dict[str, dict[st
             cfg = compose(
                 config_name="config", overrides=[f"experiment={name}", f"model/image_encoder={encoder}"]
             )
-            configs[name] = OmegaConf.to_container(cfg.model, resolve=True)
+            model = OmegaConf.to_container(cfg.model, resolve=True)
+            if model["image_encoder"].get("pretrained"):  # speed only: random weights, nothing to download
+                model["image_encoder"]["pretrained"] = False
+            configs[name] = model
     return configs  # type: ignore[return-value]
 
 

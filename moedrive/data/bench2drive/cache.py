@@ -18,8 +18,8 @@ in ``meta.json`` (rebuilding with another format replaces the variant instead of
 
 Formats (measured in docs/performance.md): ``jpeg`` (default; quality :data:`DEFAULT_QUALITY` at the training
 size: about a fifth of the source JPEG's bytes for a 256x900 frame from a 1600x900 one, and decoding it costs a
-sixth of decoding the source), ``raw`` (planar ``uint8``, no decode at all but 691 kB a 256x900 sample, several
-times the source JPEG), ``png`` and ``webp`` (lossless; larger than the source or slow to decode).
+fourteenth of decoding + resizing the source), ``raw`` (planar ``uint8``: no decode at all, but 691 kB a 256x900
+sample, twice the source JPEG), ``png`` and ``webp`` (lossless: larger than the source and slow to decode).
 
 Memory: a scan worker holds one frame at a time; a reader holds a file descriptor and the (memory-mapped) entry
 table, and reads one entry per sample with ``os.pread`` -- nothing per clip.
@@ -61,8 +61,9 @@ log = logging.getLogger(__name__)
 CACHE_FORMATS = ("jpeg", "raw", "png", "webp")
 DEFAULT_FORMAT = "jpeg"
 DEFAULT_QUALITY = 90
-"""JPEG quality of the cache: at 90 the re-encoded 256x900 frame differs from the decoded source by about 1 grey
-level RMS (docs/performance.md), well below the camera's own noise, at a fifth of the source's bytes."""
+"""JPEG quality of the cache. On the benchmark's photo-like 1600x900 frames the re-encoded 256x900 frame is a fifth
+of the source JPEG's bytes and differs from the decoded source by 5.4 grey levels RMS (4.4 at quality 95, for 45 %
+more bytes): the fine texture and sensor noise are what JPEG drops (docs/performance.md, "Frame cache")."""
 CACHE_VERSION = 2
 ENTRY_COLUMNS = ("clip", "offset", "length", "crc32", "frame", "source_bytes")
 
