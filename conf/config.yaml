@@ -1,6 +1,8 @@
 # moedrive's primary config. Compose with e.g.
 #   moedrive fit experiment=geminus data=synthetic trainer.max_epochs=3
 defaults:
+  - schema/loss@loss            # LossWeights (moedrive/models/losses.py): the paper's weights, typed
+  - schema/optimizer@optimizer  # OptimizerConfig (moedrive/cli/schema.py); before data=, which may set lr
   - model: tcp
   - data: synthetic
   - trainer: cpu
@@ -16,21 +18,10 @@ run_name: ${experiment_name}_${data.dataset.name}
 ckpt_path: null       # test/validate/predict: the checkpoint to evaluate; fit: resume from it
 resume: true          # fit: resume from <run dir>/checkpoints/last.ckpt when it exists
 
-loss:                 # paper weights (Section IV.A)
-  traj: 1.0
-  feature: 0.05
-  value: 0.001
-  global_expert: 1.0
-  adaptive: 1.0
-  scenario: 1.0
-  speed: 0.05
-  balance: 0.01
-
-optimizer:            # paper: Adam 1e-4, weight decay 1e-7, lr halved after epoch 30
-  lr: 1.0e-4
-  weight_decay: 1.0e-7
-  lr_milestones: [30]
-  lr_gamma: 0.5
+# loss: the paper's weights (Section IV.A), from the schema LossWeights: loss.traj=1.0, loss.feature=0.05, ...
+#   (the router's own terms are weighted in its config: model.router.scenario_weight, balance_weight)
+# optimizer: Adam 1e-4, weight decay 1e-7, lr halved after epoch 30 (OptimizerConfig); data=synthetic sets lr
+# Print them with: moedrive fit --cfg job
 
 runtime:              # image-encoder speed-ups, each tested to match eager fp32 (docs/performance.md)
   channels_last: false

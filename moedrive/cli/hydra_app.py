@@ -55,26 +55,35 @@ def _group_parts(group: str) -> dict[str, dict[str, Any]]:
 
 
 def register_parts_with_hydra() -> None:
-    """Make every registered part (plugins included) selectable as ``model/<group>=<name>``.
+    """Make every registered part (plugins included) selectable as ``model/<group>=<name>``, typed.
 
-    Built-in parts also have YAML files in ``conf/`` (which take precedence: they carry the paper defaults);
-    a plugin's part gets a node built from its config dataclass, so it needs no search-path edits.
+    Each part's config dataclass becomes the structured schema of its node (moedrive.cli.schema): the option
+    itself when no YAML of the same name exists (a YAML of the same name would be "schema-matched" by Hydra,
+    a deprecated path), and ``schema/<kind>/<name>`` for YAML presets to extend. Plugin datasets become
+    ``data=<name>``; ``schema/loss`` and ``schema/optimizer`` type the loss weights and the optimiser.
     """
     from hydra.core.config_store import ConfigStore
 
+    from moedrive.cli.schema import store_datasets, store_part, store_training_schemas
+
     load_plugins()
     store = ConfigStore.instance()
-    for group in PART_GROUPS:
+    for group, (registry, _) in PART_GROUPS.items():
         yaml_options = {p.stem for p in (config_dir() / group).glob("*.yaml")}
-        for name, node in _group_parts(group).items():
-            if name not in yaml_options:  # a YAML of the same name would be "schema-matched" by Hydra
-                store.store(group=group, name=name, node=node, provider="moedrive")
+        for name in _group_parts(group):
+            store_part(store, group, group.rsplit("/", 1)[-1], registry.get(name), name not in yaml_options)
+    store_datasets(store, {p.stem for p in (config_dir() / "data").glob("*.yaml")})
+    store_training_schemas(store)
 
 
 def group_options(group: str) -> list[str]:
     yaml_options = {p.stem for p in (config_dir() / group).glob("*.yaml")}
     if group in PART_GROUPS:
         yaml_options |= set(_group_parts(group))
+    if group == "data":  # registered datasets are options without a YAML (moedrive.cli.schema)
+        from moedrive.registry import DATASETS
+
+        yaml_options |= set(DATASETS.list())
     return sorted(yaml_options)
 
 

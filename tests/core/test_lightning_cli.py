@@ -1,44 +1,89 @@
-"""The LightningModule and DataModule also run under Lightning's own LightningCLI (typed constructor args)."""
+"""``moedrive-lightning``: Lightning's own CLI over moedrive's module and datamodule, typed, via the console script."""
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
 import sys
+from pathlib import Path
 
+import torch
 import yaml
-from lightning.pytorch.cli import LightningCLI
-
-from moedrive.testing import tiny_model
-from moedrive.training.datamodule import DrivingDataModule
-from moedrive.training.module import MoEDriveModule
 
 
-def test_fit_through_lightning_cli(tmp_path, monkeypatch):
+def _moedrive_lightning(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    script = Path(sys.executable).with_name("moedrive-lightning")
+    command = (
+        [str(script)] if script.exists() else [shutil.which("moedrive-lightning") or "moedrive-lightning"]
+    )
+    result = subprocess.run(
+        [*command, *args], cwd=cwd, capture_output=True, text=True, timeout=600, env={**os.environ}
+    )
+    assert result.returncode == 0, (
+        f"moedrive-lightning {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}"
+    )
+    return result
+
+
+def test_fit_with_a_config_file_through_the_console_script(tmp_path):
     config = {
         "trainer": {
-            "accelerator": "cpu",
             "max_epochs": 1,
             "limit_train_batches": 2,
             "limit_val_batches": 1,
-            "logger": False,
-            "enable_checkpointing": False,
             "enable_progress_bar": False,
-            "default_root_dir": str(tmp_path),
+            "enable_model_summary": False,
+            "default_root_dir": str(tmp_path / "run"),
         },
         "model": {
-            "model": tiny_model({"name": "dual_aware", "tau": 0.4}),
+            "image_encoder": {"name": "timm", "backbone": "test_resnet", "num_features": 64},
+            "router": {"name": "dual_aware", "tau": 0.3},
+            "experts": {"name": "gru", "hidden": 64, "join": [64]},
             "optimizer": {"lr": 1e-3},
         },
         "data": {
             "dataset": {"name": "synthetic", "num_samples": {"train": 32, "val": 16, "test": 16}},
             "batch_size": 8,
-            "num_workers": 0,
         },
     }
-    path = tmp_path / "cli.yaml"
+    path = tmp_path / "run.yaml"
     path.write_text(yaml.safe_dump(config))
-    monkeypatch.setattr(sys, "argv", ["lightning", "fit", "--config", str(path)])
-    cli = LightningCLI(MoEDriveModule, DrivingDataModule, save_config_callback=None, run=True)
-    assert cli.trainer.global_step == 2
-    metrics = cli.model.last_metrics["val"]
-    assert metrics["num_samples"] == 16 and metrics["tau"] == 0.4
-    assert abs(sum(metrics["expert_utilization"].values()) - 1.0) < 1e-9
+    _moedrive_lightning("fit", "--config", str(path), cwd=tmp_path)
+
+    checkpoints = sorted((tmp_path / "run").rglob("*.ckpt"))
+    assert [c.name for c in checkpoints] == ["epoch=0-step=2.ckpt"]
+    checkpoint = torch.load(checkpoints[0], weights_only=True, map_location="cpu")
+    assert checkpoint["global_step"] == 2
+    model = checkpoint["hyper_parameters"][
+        "model"
+    ]  # the plain dicts MoEDriveModule takes, as with `moedrive fit`
+    assert type(model["router"]) is dict and model["router"]["tau"] == 0.3
+    assert model["router"]["scenario_weight"] == 1.0  # the dataclass default filled in
+    assert model["experts"]["hidden"] == 64 and checkpoint["hyper_parameters"]["optimizer"]["lr"] == 1e-3
+    from moedrive.training.module import MoEDriveModule
+
+    module = MoEDriveModule.load_from_checkpoint(checkpoints[0], weights_only=True, map_location="cpu")
+    assert module.expert_names == [
+        "global",
+        "merging",
+        "overtaking",
+        "emergency_brake",
+        "give_way",
+        "traffic_sign",
+    ]
+
+
+def test_print_config_and_help_show_the_typed_router(tmp_path):
+    printed = yaml.safe_load(_moedrive_lightning("fit", "--print_config", cwd=tmp_path).stdout)
+    router = printed["model"]["router"]
+    assert router["name"] == "dual_aware" and router["tau"] == 0.5 and router["scenario_weight"] == 1.0
+    assert printed["model"]["experts"]["name"] == "gru" and printed["data"]["dataset"]["name"] == "synthetic"
+
+    top = _moedrive_lightning("fit", "--help", cwd=tmp_path).stdout
+    assert "DualAwareConfig" in top and "TopkConfig" in top and "RandomRoutingConfig" in top  # plugins too
+    router_help = " ".join(
+        _moedrive_lightning("fit", "--model.router.help", "DualAwareConfig", cwd=tmp_path).stdout.split()
+    )
+    assert "--model.router.tau TAU (type: float, default: 0.5)" in router_help
+    assert "--model.router.scenario_weight SCENARIO_WEIGHT (type: float, default: 1.0)" in router_help
