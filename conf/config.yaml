@@ -16,7 +16,7 @@ seed: 0
 experiment_name: ${hydra:runtime.choices.experiment}
 run_name: ${experiment_name}_${data.dataset.name}
 ckpt_path: null       # test/validate/predict: the checkpoint to evaluate; fit: resume from it
-resume: true          # fit: resume from <run dir>/checkpoints/last.ckpt when it exists
+resume: true          # fit: resume from <run dir>/checkpoints/last.ckpt when its config.yaml equals this run's
 
 # loss: the paper's weights (Section IV.A), from the schema LossWeights: loss.traj=1.0, loss.feature=0.05, ...
 #   (the router's own terms are weighted in its config: model.router.scenario_weight, balance_weight)
@@ -37,11 +37,13 @@ checkpoint:
   every_n_train_steps: null   # also save last.ckpt every N steps (resumable mid-epoch)
 
 hydra:
+  # Folders named from the overrides (moedrive/cli/run_config.py): a single run adds the overrides that can
+  # change results to <experiment>_<dataset>; each sweep job is named by the experiment and the swept keys.
   run:
-    dir: outputs/${command}/${run_name}
+    dir: outputs/${command}/${moedrive_dirname:${run_name},${hydra.job.override_dirname}}
   sweep:
     dir: multirun/${command}/${data.dataset.name}
-    subdir: ${experiment_name}
+    subdir: ${moedrive_dirname:'experiment=${experiment_name}',${hydra.job.override_dirname}}
   job:
     name: moedrive      # log file moedrive.log, --help, SLURM job names
     chdir: false

@@ -123,7 +123,7 @@ def _positive(value: Any, key: str, allow_none: bool = True) -> None:
 def check_data(data: DictConfig) -> None:
     dataset = data.dataset
     name = dataset.get("name")
-    if "root" in dataset:
+    if "root" in list(dataset.keys()):  # `in` on the node is False for a missing (???) value
         if OmegaConf.is_missing(dataset, "root") or str(dataset.root) in ("???", "", "None"):
             raise UsageError(
                 f"data.dataset.root is not set: pass data.dataset.root=/path/to/Bench2Drive-base "

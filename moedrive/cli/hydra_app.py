@@ -10,18 +10,22 @@ from __future__ import annotations
 import difflib
 import json
 import logging
+import os
 import sys
+import traceback
+import uuid
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from moedrive.cli import VERBS
+from moedrive.errors import UserError
 from moedrive.registry import ENCODERS, EXPERTS, ROUTERS, Registry, load_plugins
 
 log = logging.getLogger("moedrive")
 
-VERBS = ("fit", "validate", "test", "predict")
 CONFIG_PACKAGE = "moedrive.conf"
 
 # Hydra group -> (registry, base class the part must subclass, or None)
@@ -33,7 +37,7 @@ PART_GROUPS: dict[str, tuple[Registry[Any], str | None]] = {
 }
 
 
-class ConfigSelectionError(ValueError):
+class ConfigSelectionError(UserError):
     pass
 
 
@@ -110,30 +114,106 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
 
 
+def prepare_run(cfg: DictConfig, verb: str, run_dir: Path) -> tuple[DictConfig, Path | None]:
+    """Checks, the checkpoint's own config for evaluations, and fit's resume decision -- before any work."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from moedrive.cli.checks import check_config
+    from moedrive.cli.run_config import (
+        apply_checkpoint_config,
+        plain,
+        read_checkpoint_record,
+        resume_decision,
+    )
+
+    task = list(HydraConfig.get().overrides.task)
+    if verb in EVAL_VERBS:
+        if cfg.ckpt_path is None:
+            raise ConfigSelectionError(f"moedrive {verb} needs ckpt_path=<run dir>/checkpoints/last.ckpt")
+        if not Path(str(cfg.ckpt_path)).expanduser().is_file():
+            raise ConfigSelectionError(f"ckpt_path={cfg.ckpt_path}: no such file")
+        user = [o for o in task if not o.startswith(("run_name=", "++command="))]
+        cfg = apply_checkpoint_config(cfg, read_checkpoint_record(cfg.ckpt_path), user, str(cfg.ckpt_path))
+    check_config(cfg)
+    resume_from = None
+    if verb == "fit":
+        resume_from = resume_decision(run_dir, plain(cfg), bool(cfg.resume))
+    return cfg, resume_from
+
+
+def job_identity() -> dict[str, Any]:
+    """Which sweep (if any) this job belongs to, and its own command-line overrides: the ablation table's keys."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from moedrive.cli.run_config import SWEEP_ID_ENV, override_key
+
+    overrides = {}
+    for override in HydraConfig.get().overrides.task:
+        key = override_key(override)
+        if not key.startswith(("hydra", "command")):
+            overrides[key] = override.partition("=")[2]
+    return {"sweep_id": os.environ.get(SWEEP_ID_ENV), "overrides": overrides}
+
+
 def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
+    """Run ``cfg.command`` owning its run folder (lock, attempt record; moedrive.runs); returns the metrics.
+
+    A :class:`moedrive.runs.RunError` (divergence, preemption, a damaged checkpoint, a locked folder) ends the
+    run with one ``moedrive: error:`` line and its exit status (1; 128+signal for a preemption). In a
+    multirun a diverged job fails alone (the sweep goes on); a preemption stops the whole process.
+    """
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    from moedrive.runs import RunError, run_guard
+
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        with run_guard(run_dir, str(cfg.command)):
+            return _run_verb_in_folder(cfg)
+    except RunError as exc:
+        print(f"moedrive: error: {exc}", file=sys.stderr, flush=True)
+        if HydraConfig.get().mode == RunMode.MULTIRUN and exc.exit_code == 1:
+            raise
+        raise SystemExit(exc.exit_code) from None
+
+
+def _run_verb_in_folder(cfg: DictConfig) -> dict[str, Any] | None:
     """Build everything from a composed config and run ``cfg.command``; returns the metrics written."""
     import lightning as L
     from hydra.core.hydra_config import HydraConfig
 
     from moedrive.cli.logs import route_library_logs
+    from moedrive.cli.run_config import checkpoint_record, config_callback
     from moedrive.cli.trainer_parts import build_callbacks, build_loggers
     from moedrive.evaluation.tables import write_tables
+    from moedrive.runs import atomic_write_text, metrics_path, note_attempt, write_json
     from moedrive.training.datamodule import DrivingDataModule
     from moedrive.training.module import MoEDriveModule
+    from moedrive.training.reliability import (
+        AtomicCheckpointIO,
+        inspect_checkpoint,
+        reliability_callbacks,
+        resume_checkpoint,
+    )
 
     verb = str(cfg.command)
     if verb not in VERBS:
         raise ConfigSelectionError(f"command={verb!r}; use one of {VERBS}")
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     route_library_logs()  # each Lightning log line once (Hydra's console + moedrive.log), see moedrive.cli.logs
+    cfg, resume_from = prepare_run(cfg, verb, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
     module = MoEDriveModule(
         model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer, runtime=cfg.get("runtime")
     )
-    datamodule = DrivingDataModule(**OmegaConf.to_container(cfg.data, resolve=True))
+    datamodule = DrivingDataModule(**OmegaConf.to_container(cfg.data, resolve=True), seed=int(cfg.seed))
     callbacks: list[Any] = build_callbacks(cfg, run_dir)  # conf/callbacks/, +callbacks.<name>=...
+    callbacks.append(config_callback(checkpoint_record(cfg, HydraConfig.get().runtime.choices)))
+    if verb == "fit":  # RNG states in checkpoints, divergence guard, SIGTERM/SIGUSR1 -> last.ckpt
+        callbacks += reliability_callbacks(run_dir / "checkpoints" / "last.ckpt")
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     loggers = build_loggers(cfg, run_dir) if trainer_cfg.pop("logger", True) is not False else []
     trainer = L.Trainer(
@@ -141,16 +221,22 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
         default_root_dir=str(run_dir),
         callbacks=callbacks,
         logger=loggers or False,  # conf/logger/: csv (default), tensorboard, wandb, mlflow, many, none
+        plugins=[AtomicCheckpointIO()],  # temp file + fsync + rename; last-prev.ckpt; no non-finite weights
     )
     if trainer.is_global_zero:
-        (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
     ckpt_path = cfg.ckpt_path
     if verb == "fit":
-        last = run_dir / "checkpoints" / "last.ckpt"
-        if ckpt_path is None and cfg.resume and last.exists():
-            log.info("resuming from %s", last)
-            ckpt_path = str(last)
+        if ckpt_path is None and resume_from is not None:  # last.ckpt, else the newest intact one
+            chosen = resume_checkpoint(run_dir / "checkpoints", resume_from)
+            if chosen is not None:
+                log.info("resuming from %s", chosen.path)
+                print(f"[moedrive] resuming from {chosen.path} (step {chosen.global_step})", flush=True)
+                ckpt_path = str(chosen.path)
+                note_attempt(resumed_from=ckpt_path, resumed_step=chosen.global_step)
+        elif ckpt_path is not None:
+            inspect_checkpoint(ckpt_path, for_resume=True)
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
         if "val" not in module.last_metrics:  # a resumed run that had already finished: measure again
             trainer.validate(module, datamodule=datamodule, verbose=False)
@@ -158,9 +244,12 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
     elif verb in ("validate", "test"):
         if ckpt_path is None:
             raise ConfigSelectionError(f"moedrive {verb} needs ckpt_path=<run dir>/checkpoints/last.ckpt")
+        measured = inspect_checkpoint(ckpt_path)
         run = trainer.validate if verb == "validate" else trainer.test
         run(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True, verbose=False)
         metrics = module.last_metrics["val" if verb == "validate" else "test"]
+        metrics = {**metrics, "ckpt_path": str(measured.path), "ckpt_global_step": measured.global_step}
+        metrics["ckpt_epoch"] = measured.epoch
     else:
         if ckpt_path is None:
             raise ConfigSelectionError("moedrive predict needs ckpt_path=<run dir>/checkpoints/last.ckpt")
@@ -173,11 +262,14 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
 
     if trainer.is_global_zero and metrics is not None:
         metrics = {**metrics, "experiment": str(cfg.experiment_name), "run_dir": str(run_dir)}
-        _write_json(run_dir / "metrics.json", metrics)
+        metrics.update(job_identity())
+        metrics["command"] = verb
+        out = metrics_path(run_dir, verb)  # validate/test/predict never overwrite a fit's metrics.json
+        write_json(out, metrics)  # strict JSON (null for a non-finite figure), written atomically
         if verb != "predict":
-            write_tables(metrics, run_dir / "tables.md")
+            write_tables(metrics, out.with_name(out.stem.replace("metrics", "tables") + ".md"))
         print(f"[moedrive] {verb} done. Run folder: {run_dir}")
-        print(f"[moedrive] metrics: {run_dir / 'metrics.json'} (l2_avg={metrics.get('l2_avg')})")
+        print(f"[moedrive] metrics: {out} (l2_avg={metrics.get('l2_avg')})")
     return metrics
 
 
@@ -239,19 +331,183 @@ def split_hydra_flags(args: list[str]) -> tuple[list[str], list[str]]:
     return flags, positional
 
 
-def main(verb: str, overrides: list[str]) -> int:
-    """Run a Lightning verb through Hydra with command-line overrides (``-m`` for multirun)."""
+def debug_mode(flags: list[str]) -> bool:
+    """``--debug`` or ``HYDRA_FULL_ERROR=1``: show full tracebacks instead of one-line errors."""
+    return "--debug" in flags or os.environ.get("HYDRA_FULL_ERROR") == "1"
+
+
+def known_groups() -> list[str]:
+    groups = {p.relative_to(config_dir()).as_posix() for p in config_dir().rglob("*") if p.is_dir()}
+    return sorted((groups | set(PART_GROUPS)) - {"__pycache__"})
+
+
+def _first_of_sweeps(overrides: list[str]) -> list[str]:
+    """Each sweep override replaced by its first value: one concrete job to validate before launching."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    out = []
+    for override in overrides:
+        parsed = parser.parse_overrides([override])[0]
+        if parsed.is_sweep_override():
+            first = next(iter(parsed.sweep_string_iterator()), None)
+            if first is None:
+                continue
+            out.append(f"{override.partition('=')[0]}={first}")
+        else:
+            out.append(override)
+    return out
+
+
+def compose(overrides: list[str], verb: str = "fit") -> DictConfig:
+    """The config ``moedrive <verb>`` would run with (Hydra node included), composed in this process."""
+    import warnings
+
+    import hydra
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():  # e.g. after an in-process `moedrive fit`
+        GlobalHydra.instance().clear()
+    with warnings.catch_warnings(), hydra.initialize_config_module(CONFIG_PACKAGE, version_base="1.3"):
+        warnings.filterwarnings("ignore", message=".*validated against ConfigStore schema.*")
+        return hydra.compose("config", overrides=[*overrides, f"++command={verb}"], return_hydra_config=True)
+
+
+def composition_error(exc: BaseException) -> str:
+    """Hydra's / OmegaConf's composition errors as one line naming the key."""
+    text = " ".join(str(exc).split("\n")[0].split())
+    full_key = getattr(exc, "full_key", None)
+    cause = exc.__cause__ or exc.__context__
+    if full_key is None and cause is not None:
+        full_key = getattr(cause, "full_key", None)
+        cause_text = " ".join(str(cause).split("\n")[0].split())
+        text = f"{text} {cause_text}" if cause_text and cause_text not in text else text
+    return f"{full_key}: {text}" if full_key and str(full_key) not in text else text
+
+
+_GRAMMAR_CHARS = set("=,[]{}()'\" \\$:")
+
+
+def quote_paths(overrides: list[str]) -> list[str]:
+    """Quote values that are existing paths with characters Hydra's override grammar would split on.
+
+    Run folders are named like ``experiment=geminus,seed=1``, so ``ckpt_path=<that>/checkpoints/last.ckpt``
+    must reach Hydra as one quoted string.
+    """
+    out = []
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        quoted = value[:1] in ("'", '"')
+        if sep and value and not quoted and _GRAMMAR_CHARS & set(value) and os.path.exists(value):
+            value = "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+        out.append(f"{key}{sep}{value}")
+    return out
+
+
+def _unknown_key_hint(message: str, positional: list[str], verb: str) -> str:
+    """For "Could not override 'a.b'": a did-you-mean from the keys that node has (``trainer``: Lightning's)."""
+    import re
+
+    found = re.search(r"Could not override '([^']+)'", message)
+    if not found or "not in struct" not in message:
+        return ""
+    key = found.group(1)
+    parent, _, leaf = key.rpartition(".")
+    try:
+        base = compose([o for o in positional if o.partition("=")[0].lstrip("+~") != key], verb)
+        node = OmegaConf.select(base, parent) if parent else base
+        options = [str(k) for k in node] if isinstance(node, DictConfig) else []
+    except Exception:  # noqa: BLE001 - a hint only
+        options = []
+    if parent == "trainer":
+        import inspect
+
+        from lightning.pytorch import Trainer
+
+        options += list(inspect.signature(Trainer.__init__).parameters)
+    close = difflib.get_close_matches(leaf, options, n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    return f"{hint} (a new key needs a leading +: +{key}=...)"
+
+
+def preflight(verb: str, positional: list[str], multirun: bool) -> list[str]:
+    """Check the command line and the composed config; returns overrides to add (an evaluation's run name)."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from moedrive.cli.checks import check_command_line, check_config, unquote
+    from moedrive.cli.run_config import checkpoint_run_name, override_key, read_checkpoint_record
+
+    check_command_line(verb, positional, known_groups(), multirun)
+    check_group_overrides(positional)
+    extra: list[str] = []
+    given = {override_key(o): unquote(o.partition("=")[2]) for o in positional if "=" in o}
+    ckpt = given.get("ckpt_path")
+    if verb in EVAL_VERBS and ckpt and not multirun and "${" not in ckpt:
+        # the evaluation's folder is named after the run the checkpoint comes from, not the default experiment
+        name = checkpoint_run_name(read_checkpoint_record(ckpt))
+        if name and "experiment" not in given and "run_name" not in given:
+            extra.append(f"run_name={name}")
+    try:
+        cfg = compose(_first_of_sweeps([*positional, *extra]), verb)
+    except (HydraException, OmegaConfBaseException) as exc:
+        message = composition_error(exc)
+        raise ConfigSelectionError(message + _unknown_key_hint(message, positional, verb)) from exc
+    if verb not in EVAL_VERBS:  # an evaluation's model and data come from its checkpoint: checked in the job
+        check_config(cfg)
+    return extra
+
+
+def naming_overrides(positional: list[str], multirun: bool) -> list[str]:
+    """Hydra overrides that name the run folder(s) from this command line (see moedrive.cli.run_config)."""
+    from moedrive.cli.run_config import SWEEP_ID_ENV, name_excluded_keys
+
+    excluded = ",".join(f'"{k}"' for k in name_excluded_keys(positional, multirun))
+    out = [f"hydra.job.config.override_dirname.exclude_keys=[{excluded}]"]
+    if multirun:
+        sweep_id = uuid.uuid4().hex[:12]
+        os.environ[SWEEP_ID_ENV] = sweep_id
+        out.append(f"++hydra.job.env_set.{SWEEP_ID_ENV}={sweep_id}")
+    return out
+
+
+EVAL_VERBS = ("validate", "test", "predict")
+
+
+def main(verb: str, overrides: list[str], reinvoked: bool = False) -> int:
+    """Run a Lightning verb through Hydra with command-line overrides (``-m`` for multirun).
+
+    Mistakes end in one line on stderr and exit status 2 (``--debug`` or ``HYDRA_FULL_ERROR=1`` show the
+    traceback). ``reinvoked`` is a DDP launcher re-running this command line: it is passed through untouched.
+    """
     import hydra
 
+    from moedrive.cli.run_config import register_resolvers
+
+    flags, positional = split_hydra_flags(overrides)
+    positional = quote_paths(positional)
+    debug = debug_mode(flags)
+    flags = [f for f in flags if f != "--debug"]
+    multirun = "-m" in flags or "--multirun" in flags
     register_parts_with_hydra()
-    check_group_overrides(split_hydra_flags(overrides)[1])
+    register_resolvers()
+    if not reinvoked and not {"--help", "-h", "--hydra-help", "--info", "-i", "--cfg", "-c"} & set(flags):
+        positional = [*positional, *preflight(verb, positional, multirun)]
+    extra = [] if reinvoked else naming_overrides(positional, multirun)
 
     @hydra.main(config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config", version_base="1.3")
     def _app(cfg: DictConfig) -> None:
-        run_verb(cfg)
+        try:
+            run_verb(cfg)
+        except UserError as exc:
+            if debug:
+                traceback.print_exc()
+            print(f"moedrive: error: {exc}", file=sys.stderr, flush=True)
+            raise SystemExit(2) from None
 
-    flags, positional = split_hydra_flags(overrides)
-    sys.argv = [sys.argv[0], *flags, f"command={verb}", *positional]
+    command = [] if reinvoked else [f"++command={verb}"]
+    # flags last: `--info` with no argument must not swallow the first override
+    sys.argv = [sys.argv[0], *command, *positional, *extra, *flags]
     try:
         _app()
     except SystemExit as exc:  # Hydra exits on its own errors; pass the code through

@@ -2,6 +2,7 @@
 
 moedrive fit|validate|test|predict [hydra overrides]   train / evaluate (see docs/configuration.md)
 moedrive tau-sweep [hydra overrides] ckpt_path=...      open-loop figures for tau = 0.0 ... 1.0 in one pass
+moedrive summary [hydra overrides] [--json FILE]        parameter counts per part of the composed policy
 moedrive plugins list [PATTERN]                         registered encoders, routers, experts
 moedrive data index ROOT [--out DIR] [--strict]         index Bench2Drive clips
 moedrive b2d-score RESULTS.json [--json OUT]            Bench2Drive DS / SR / abilities
@@ -16,9 +17,13 @@ moedrive --version                                       the installed version
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+import traceback
 from collections.abc import Callable
 
+from moedrive.cli import VERBS
+from moedrive.errors import UserError
 from moedrive.registry import PluginLoadError, RegistryError
 
 
@@ -61,14 +66,12 @@ TOOLS: dict[str, Callable[[list[str]], int]] = {
     "bench": _tool("moedrive.bench.cli"),
     "demo": _tool("moedrive.demo"),
     "tau-sweep": _tool("moedrive.cli.tau_sweep"),
+    "summary": _tool("moedrive.cli.summary"),
     "export": _tool("moedrive.export"),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
-    from moedrive.cli.hydra_app import VERBS, ConfigSelectionError
-    from moedrive.cli.hydra_app import main as hydra_main
-
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help", "help"):
         print(__doc__)
@@ -88,14 +91,19 @@ def main(argv: list[str] | None = None) -> int:
 
         return completion_main(args)
     verb, rest = args[0], args[1:]
-    if verb.startswith("command=") and verb.split("=", 1)[1] in VERBS:  # re-invoked by a DDP launcher
-        verb, rest = verb.split("=", 1)[1], rest
+    reinvoked = verb.lstrip("+").startswith("command=") and verb.split("=", 1)[1] in VERBS
+    if reinvoked:  # a DDP launcher re-running the rewritten command line in each process
+        verb, rest = verb.split("=", 1)[1], args
     try:
         if verb in VERBS:
-            return hydra_main(verb, rest)
+            from moedrive.cli.hydra_app import main as hydra_main
+
+            return hydra_main(verb, rest, reinvoked=reinvoked)
         if verb in TOOLS:
             return TOOLS[verb](rest)
-    except (ConfigSelectionError, RegistryError, PluginLoadError) as exc:
+    except (UserError, RegistryError, PluginLoadError) as exc:
+        if "--debug" in args or os.environ.get("HYDRA_FULL_ERROR") == "1":
+            traceback.print_exc()
         print(f"moedrive: error: {exc}", file=sys.stderr)
         return 2
     known = [*VERBS, *TOOLS]

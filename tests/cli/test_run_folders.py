@@ -1,0 +1,163 @@
+"""Run folders of single runs and sweeps, resume only of the same run, evaluation from a checkpoint's own
+config: run as a user runs them (subprocesses), plus the naming rules as units."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from moedrive.cli.run_config import (
+    MAX_NAME,
+    RunConfigError,
+    apply_checkpoint_config,
+    config_differences,
+    folder_name,
+    name_excluded_keys,
+    resume_decision,
+    swept_keys,
+)
+from moedrive.testing import QUIET, read_metrics, run_moedrive
+
+TINY = [
+    "data=synthetic",
+    "data.dataset.num_samples={train:64,val:32,test:32}",
+    "trainer.max_epochs=1",
+    *QUIET,
+]
+
+
+# -- naming rules -----------------------------------------------------------------------------------------
+def test_swept_keys_are_the_overrides_with_several_values():
+    overrides = ["experiment=geminus", "seed=0,1", "optimizer.lr=range(1,3)", "data=synthetic", "hydra.x=1,2"]
+    assert swept_keys(overrides) == ["seed", "optimizer.lr"]
+
+
+def test_single_run_names_leave_out_base_and_result_neutral_keys():
+    overrides = ["experiment=geminus", "data=synthetic", "seed=1", "trainer.max_epochs=9", "resume=false"]
+    excluded = name_excluded_keys(overrides, multirun=False)
+    assert {"experiment", "data", "trainer.max_epochs", "resume", "command"} <= set(excluded)
+    assert "seed" not in excluded  # a seed makes another run
+    assert "data.dataset.num_samples" not in name_excluded_keys(["data.dataset.num_samples=3"], False)
+
+
+def test_multirun_jobs_are_named_by_the_swept_keys_only():
+    excluded = name_excluded_keys(["experiment=geminus", "seed=0,1", "optimizer.lr=0.1"], multirun=True)
+    assert "optimizer.lr" in excluded and "experiment" in excluded and "seed" not in excluded
+
+
+def test_folder_names_are_flat_and_long_ones_get_a_hash():
+    assert folder_name("experiment=geminus", "model/router=topk,seed=1") == (
+        "experiment=geminus,model.router=topk,seed=1"
+    )
+    long_a = folder_name(
+        "experiment=geminus", "data.dataset.num_samples={train:64,val:32,test:32}," + "x" * 80
+    )
+    long_b = folder_name(
+        "experiment=geminus", "data.dataset.num_samples={train:64,val:32,test:32}," + "y" * 80
+    )
+    assert len(long_a) <= MAX_NAME and long_a != long_b and long_a.startswith("experiment=geminus,data")
+    assert ":" not in long_a and "/" not in long_a
+
+
+def test_config_differences_ignore_result_neutral_keys():
+    old = {"seed": 0, "trainer": {"max_epochs": 1, "precision": 32}, "model": {"router": {"tau": 0.5}}}
+    new = {"seed": 0, "trainer": {"max_epochs": 5, "precision": 32}, "model": {"router": {"tau": 0.3}}}
+    assert config_differences(old, new) == [("model.router.tau", 0.5, 0.3)]
+
+
+def test_resume_decision(tmp_path):
+    (tmp_path / "checkpoints").mkdir()
+    assert resume_decision(tmp_path, {"seed": 0}, resume=True) is None  # nothing to resume
+    (tmp_path / "checkpoints" / "last.ckpt").write_bytes(b"x")
+    with pytest.raises(RunConfigError, match="no config.yaml"):
+        resume_decision(tmp_path, {"seed": 0}, resume=True)
+    (tmp_path / "config.yaml").write_text("seed: 0\ntrainer:\n  max_epochs: 1\n")
+    assert resume_decision(tmp_path, {"seed": 0, "trainer": {"max_epochs": 3}}, True) == (
+        tmp_path / "checkpoints" / "last.ckpt"
+    )
+    with pytest.raises(RunConfigError, match=r"seed: 0 -> 1.*resume=false"):
+        resume_decision(tmp_path, {"seed": 1, "trainer": {"max_epochs": 1}}, True)
+    assert resume_decision(tmp_path, {"seed": 1}, resume=False) is None
+
+
+def test_checkpoint_config_is_the_base_and_dotted_overrides_apply_on_top():
+    from omegaconf import OmegaConf
+
+    saved = {"model": {"router": {"name": "dual_aware", "tau": 0.5}}, "seed": 7, "experiment_name": "geminus"}
+    composed = OmegaConf.create(
+        {"model": {"router": {"name": "single"}}, "seed": 0, "experiment_name": "x", "trainer": {"a": 1}}
+    )
+    out = apply_checkpoint_config(composed, {"config": saved}, ["model.router.tau=0.3"], "c.ckpt")
+    assert out.model.router.name == "dual_aware" and out.model.router.tau == 0.3
+    assert out.seed == 7 and out.experiment_name == "geminus" and out.trainer.a == 1
+    with pytest.raises(RunConfigError, match=r"model.router.name: 'dual_aware' -> 'single'"):
+        apply_checkpoint_config(composed, {"config": saved}, ["model/router=single"], "c.ckpt")
+
+
+# -- as a user runs them ----------------------------------------------------------------------------------
+def test_two_sweeps_into_one_folder_train_their_own_runs(tmp_path):
+    sweep = tmp_path / "sweep"
+    run_moedrive("fit", "-m", "experiment=geminus", "seed=0,1", *TINY, f"hydra.sweep.dir={sweep}")
+    seeds = [read_metrics(sweep / f"experiment=geminus,seed={s}") for s in (0, 1)]
+    assert seeds[0]["l2_avg"] != seeds[1]["l2_avg"]  # two trained runs, not one resumed twice
+    first = json.loads((sweep / "ablation.json").read_text())
+    assert first["swept_keys"] == ["seed"] and len(first["runs"]) == 2
+    assert [g["n"] for g in first["seed_groups"]] == [2]
+    mean = first["seed_groups"][0]["l2_avg"]["mean"]
+    assert mean == pytest.approx((seeds[0]["l2_avg"] + seeds[1]["l2_avg"]) / 2)
+
+    result = run_moedrive(
+        "fit", "-m", "experiment=single_expert", "optimizer.lr=0.001,0.003", *TINY, f"hydra.sweep.dir={sweep}"
+    )
+    assert "resuming" not in result.stdout + result.stderr
+    second = json.loads((sweep / "ablation.json").read_text())
+    assert second["swept_keys"] == ["optimizer.lr"]
+    assert sorted(r["_dir"] for r in second["runs"]) == [
+        "experiment=single_expert,optimizer.lr=0.001",
+        "experiment=single_expert,optimizer.lr=0.003",
+    ]
+    assert second["sweep_id"] != first["sweep_id"]
+    assert {r["overrides"]["optimizer.lr"] for r in second["runs"]} == {"0.001", "0.003"}
+    for row in second["runs"]:
+        assert row["global_step"] == 2  # 64 samples / batch 32: a full epoch trained, nothing resumed
+    assert "| optimizer.lr |" in (sweep / "ablation.md").read_text().replace(" | L2", " |")
+
+
+def test_resume_refuses_another_config_and_evaluation_uses_the_checkpoints(tmp_path):
+    run_dir = tmp_path / "run"
+    run_moedrive("fit", "experiment=single_expert", *TINY, f"hydra.run.dir={run_dir}")
+    saved_config = (run_dir / "config.yaml").read_text()
+    refused = run_moedrive(
+        "fit", "experiment=single_expert", *TINY, "seed=5", f"hydra.run.dir={run_dir}", check=False
+    )
+    assert refused.returncode == 2 and "seed: 0 -> 5" in refused.stderr and "resume=false" in refused.stderr
+    assert (run_dir / "config.yaml").read_text() == saved_config  # left as it was
+
+    checkpoint = torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
+    assert checkpoint["moedrive"]["config"]["experiment_name"] == "single_expert"
+
+    # no experiment=: the checkpoint's own config (SingleExpert, its data sizes) is the base
+    out = run_moedrive(
+        "test", f"ckpt_path={run_dir}/checkpoints/last.ckpt", *QUIET, cwd=tmp_path
+    )  # fmt: skip
+    test_dir = tmp_path / "outputs" / "test" / "single_expert_synthetic"
+    assert str(test_dir) in out.stdout
+    metrics = json.loads(next(test_dir.glob("metrics*.json")).read_text())
+    assert metrics["experiment"] == "single_expert" and list(metrics["expert_utilization"]) == ["global"]
+    assert metrics["num_samples"] == 32  # the checkpoint's data.dataset.num_samples.test
+
+    mismatch = run_moedrive(
+        "test", "experiment=geminus", f"ckpt_path={run_dir}/checkpoints/last.ckpt", cwd=tmp_path, check=False
+    )
+    assert mismatch.returncode == 2 and "model.router.name: 'single' -> 'dual_aware'" in mismatch.stderr
+
+
+def test_paths_with_run_folder_characters_reach_hydra_quoted(tmp_path):
+    sweep = tmp_path / "s"
+    run_moedrive("fit", "-m", "experiment=single_expert", "seed=3,4", *TINY, f"hydra.sweep.dir={sweep}")
+    ckpt = sweep / "experiment=single_expert,seed=3" / "checkpoints" / "last.ckpt"
+    assert ckpt.is_file()
+    out = run_moedrive("test", "data=synthetic", f"ckpt_path={ckpt}", *QUIET, cwd=tmp_path)
+    assert "test done" in out.stdout
