@@ -8,7 +8,7 @@ import json
 import pytest
 
 from moedrive.cli.data import main
-from moedrive.data.bench2drive.generator import break_clip
+from moedrive.data.bench2drive.generator import break_clip, write_clip
 
 GOOD = "Accident_Town01_Route1_Weather1"
 BAD = "HighwayExit_Town06_Route7_Weather3"
@@ -142,30 +142,49 @@ def test_zeroed_heading_gives_world_axis_waypoints(make_clip):
     assert right == pytest.approx(anno[1]["x"] - anno[0]["x"], abs=1e-4)
 
 
-def test_unfinished_recording_is_an_incomplete_clip(make_clip, capsys):
-    # clips of the embedded recorder (scenario_table embedded) count only once the recorder listed them
-    done, unfinished = "SimCutIn_Town01_Route1_Weather0", "SimCutIn_Town01_Route2_Weather0"
-    make_clip(done, teacher=False)
-    make_clip(unfinished, teacher=False)
-    args = ["--no-teacher", "--scenario-table", "embedded", "--val-clips"]
+def _mark_finished(clip) -> None:
+    """The embedded recorder's completion marker for a generated clip (what ``moedrive sim record`` writes)."""
+    from moedrive.sim.recorder import CLIP_MARKER, MARKER_FORMAT
+
+    annos, jpegs = sorted((clip / "anno").iterdir()), sorted((clip / "camera/rgb_front").iterdir())
+    marker = {
+        "format": MARKER_FORMAT,
+        "frames": len(annos),
+        "anno_bytes": [p.stat().st_size for p in annos],
+        "jpeg_bytes": [p.stat().st_size for p in jpegs],
+    }
+    (clip / CLIP_MARKER).write_text(json.dumps(marker))
+
+
+def test_unfinished_recording_is_an_incomplete_clip(make_clip, tmp_path, capsys):
+    # clips of the embedded recorder count only with their recording.json marker, matching every file
+    done, unfinished, truncated = (f"SimCutIn_Town01_Route{k}_Weather0" for k in (1, 2, 3))
+    _mark_finished(make_clip(done, teacher=False))
+    make_clip(unfinished, teacher=False)  # killed before the marker
+    clip = make_clip(truncated, teacher=False)
+    _mark_finished(clip)
+    break_clip(clip, "truncated_jpeg", frame=28)  # a frame no sample reads: only the marker sees it
     val = make_clip.root / "val_clips.txt"
     val.write_text("")
-    assert _index(make_clip.root, *args, str(val)) == 0  # no summary.json: the recording never finished
-    skipped = _summary(make_clip.root)["skipped"]
-    assert [(s["clip"], s["reason"]) for s in skipped] == [
-        (done, "incomplete_clip"),
-        (unfinished, "incomplete_clip"),
-    ]
-    assert "summary.json is missing" in skipped[0]["detail"]
-    (make_clip.root / "summary.json").write_text("{}")
-    (make_clip.root / "train_clips.txt").write_text(f"{done}\n")
-    assert _index(make_clip.root, *args, str(val)) == 0
+    args = ["--no-teacher", "--scenario-table", "embedded", "--val-clips", str(val)]
+    assert _index(make_clip.root, *args) == 0
     summary = _summary(make_clip.root)
-    assert [(s["clip"], s["reason"]) for s in summary["skipped"]] == [(unfinished, "incomplete_clip")]
-    assert summary["totals"]["train"]["clips"] == 1
+    skipped = {s["clip"]: s for s in summary["skipped"]}
+    assert sorted(skipped) == [unfinished, truncated] and summary["totals"]["train"]["clips"] == 1
+    assert {s["reason"] for s in skipped.values()} == {"incomplete_clip"}
+    assert "no recording.json" in skipped[unfinished]["detail"]
+    assert "camera/rgb_front/00028.jpg has" in skipped[truncated]["detail"]
     capsys.readouterr()
-    assert _index(make_clip.root, *args, str(val), "--strict") == 1
+    assert _index(make_clip.root, *args, "--strict") == 1
     assert f"clip {unfinished}: incomplete_clip" in capsys.readouterr().err
+    # a Bench2Drive clip has no marker and needs none; one that has a marker must match it
+    other = tmp_path / "bench2drive"
+    bench = write_clip(other, GOOD, n_frames=30, image_size=(18, 32))
+    assert _index(other, "--strict") == 0
+    _mark_finished(bench)
+    break_clip(bench, "truncated_jpeg", frame=28)
+    assert _index(other) == 0
+    assert [s["reason"] for s in _summary(other)["skipped"]] == ["incomplete_clip"]
 
 
 def test_no_teacher_accepts_clips_without_expert_assessment(make_clip):

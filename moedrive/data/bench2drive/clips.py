@@ -36,10 +36,6 @@ ANNO_DIR = "anno"
 CAMERA_DIR = "camera"
 TEACHER_DIR = "expert_assessment"
 OFFICIAL_VAL_LIST = "bench2drive_val_clips.txt"
-RECORDER_SUMMARY = "summary.json"
-"""Written by ``moedrive sim record`` into its output folder once the recording is complete."""
-RECORDER_LISTS = ("train_clips.txt", "val_clips.txt")
-"""The recorder's lists of the clips it completed (written with its summary)."""
 
 
 def anno_file(frame: int) -> str:

@@ -34,8 +34,6 @@ from moedrive.data.bench2drive.cache import DEFAULT_FORMAT, DEFAULT_QUALITY, pre
 from moedrive.data.bench2drive.camera import camera_folders
 from moedrive.data.bench2drive.clips import (
     INDEX_DIRNAME,
-    RECORDER_LISTS,
-    RECORDER_SUMMARY,
     SUMMARY_FILENAME,
     anno_file,
     list_clip_dirs,
@@ -45,7 +43,6 @@ from moedrive.data.bench2drive.clips import (
 from moedrive.data.bench2drive.errors import (
     ClipError,
     ConfigError,
-    IncompleteClipError,
     IndexFormatError,
     NanHeadingError,
 )
@@ -240,42 +237,6 @@ def _scan_all(
     return good, bad
 
 
-def _recorder_unfinished(
-    root: Path, names: list[str], scenario_table: str
-) -> tuple[list[str], list[ClipError]]:
-    """Clips of the embedded recorder that it never finished, as skips; the rest to scan.
-
-    ``moedrive sim record`` writes its ``summary.json`` and clip lists (``train_clips.txt``,
-    ``val_clips.txt``) once it is done: a recording without them was interrupted, and a clip folder it does
-    not list was being written when it stopped. Bench2Drive's own clips (``scenario_table: bench2drive``)
-    have no such files and are not checked here.
-    """
-    if scenario_table != "embedded":
-        return names, []
-    if not (root / RECORDER_SUMMARY).is_file():
-        detail = (
-            f"the recorder's {RECORDER_SUMMARY} is missing from the data folder: the recording did not "
-            "finish (re-run `moedrive sim record`)"
-        )
-        return [], [IncompleteClipError(n, detail, path=f"../{RECORDER_SUMMARY}") for n in names]
-    listed: set[str] = set()
-    for list_name in RECORDER_LISTS:
-        path = root / list_name
-        if path.is_file():
-            listed.update(line.strip() for line in path.read_text(encoding="utf-8").splitlines())
-    unfinished = [
-        IncompleteClipError(
-            n,
-            f"not in the recorder's {' or '.join(RECORDER_LISTS)}: a clip it was writing when it stopped "
-            "(or one left from an earlier recording)",
-            path=f"../{RECORDER_LISTS[0]}",
-        )
-        for n in names
-        if n not in listed
-    ]
-    return [n for n in names if n in listed], unfinished
-
-
 def _write_index(directory: Path, meta: dict[str, Any], scans: list[ClipScan], teacher: bool) -> None:
     """Write arrays, then meta.json, into a fresh folder and swap it in: no reader sees half an index."""
     tmp = directory.with_name(f"{directory.name}.tmp-{os.getpid()}")
@@ -354,11 +315,7 @@ def _build(
             fmt=cache_format,
             quality=cache_quality,
         )
-    to_scan, unfinished = _recorder_unfinished(root, names, options.scenario_table)
-    if strict and unfinished:
-        raise unfinished[0]
-    good, bad = _scan_all(root, to_scan, options, cache, workers, strict, progress)
-    bad = sorted(unfinished + bad, key=lambda e: e.clip)
+    good, bad = _scan_all(root, names, options, cache, workers, strict, progress)
     clips, start = [], 0
     for scan in good:
         n = len(scan.samples.frames)

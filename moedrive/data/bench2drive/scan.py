@@ -254,6 +254,19 @@ def check_images(
     return stats
 
 
+def check_recording(clip: str, clip_dir: Path, scenario_table: str) -> None:
+    """A clip of the embedded recorder (``scenario_table: embedded``, or any folder holding its marker) must be
+    a finished recording: ``recording.json`` present and matching every file's size (the recorder writes it
+    last, see :func:`moedrive.sim.recorder.clip_problem`). Bench2Drive's own clips carry no marker."""
+    from moedrive.sim.recorder import CLIP_MARKER, clip_problem  # light: no simulator import
+
+    if scenario_table != "embedded" and not (clip_dir / CLIP_MARKER).exists():
+        return
+    problem = clip_problem(clip_dir)
+    if problem is not None:
+        raise IncompleteClipError(clip, f"not a finished recording: {problem}", path=CLIP_MARKER)
+
+
 def scan_clip(clip_dir: Path, options: ScanOptions, cache: CacheSpec | None = None) -> ClipScan:
     """Check one clip and compute its samples.
 
@@ -262,6 +275,7 @@ def scan_clip(clip_dir: Path, options: ScanOptions, cache: CacheSpec | None = No
     """
     clip = clip_dir.name
     scenario_type, subsets = clip_subsets(clip, options.scenario_table)
+    check_recording(clip, clip_dir, options.scenario_table)
     n_annotations = count_annotations(clip, clip_dir)
     length = clip_length(n_annotations)
     if length < MIN_LENGTH:
