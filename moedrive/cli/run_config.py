@@ -16,6 +16,7 @@ Three rules keep a study's runs apart and its numbers attributable:
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import re
 from collections.abc import Iterable, Iterator, Mapping
@@ -232,7 +233,8 @@ def apply_checkpoint_config(
     """
     saved = record.get("config") or {}
     keys = [override_key(o) for o in task_overrides if "=" in o]
-    out = OmegaConf.create(plain(cfg))
+    out = copy.deepcopy(cfg)
+    OmegaConf.set_struct(out, False)
     for section in CHECKPOINT_SECTIONS:
         if section not in saved:
             continue
@@ -240,7 +242,9 @@ def apply_checkpoint_config(
         if section == "model":  # an experiment selects model groups
             group_selected = group_selected or "experiment" in keys
         if section == "model" and group_selected:
-            diffs = config_differences(saved["model"], plain(cfg)["model"], ignore=())
+            diffs = config_differences(
+                saved["model"], OmegaConf.to_container(cfg.model, resolve=True), ignore=()
+            )
             dotted = {k for k in keys if k.startswith("model.")}
             diffs = [d for d in diffs if f"model.{d[0]}" not in dotted]
             if diffs:

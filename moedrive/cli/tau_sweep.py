@@ -119,12 +119,17 @@ def run(argv: list[str]) -> dict[str, Path]:
 
     extra, overrides = split_extra(argv)
     taus = parse_taus(extra["taus"]) if "taus" in extra else list(DEFAULT_TAUS)
+    from moedrive.cli.checks import check_command_line, check_config, unquote
+    from moedrive.cli.hydra_app import known_groups, quote_paths
+    from moedrive.cli.run_config import apply_checkpoint_config, read_checkpoint_record
+
+    overrides = quote_paths(overrides)
+    check_command_line("test", overrides, known_groups(), multirun=False)
     cfg = compose_config(overrides)
-    if cfg.ckpt_path is None:
-        raise ConfigSelectionError("moedrive tau-sweep needs ckpt_path=<run dir>/checkpoints/last.ckpt")
-    ckpt_path = Path(str(cfg.ckpt_path)).expanduser()
-    if not ckpt_path.is_file():
-        raise ConfigSelectionError(f"ckpt_path={str(ckpt_path)!r} does not exist")
+    ckpt_path = Path(unquote(str(cfg.ckpt_path))).expanduser()
+    # the checkpoint's own config is the base; the command line applies on top (as for `moedrive test`)
+    cfg = apply_checkpoint_config(cfg, read_checkpoint_record(ckpt_path), overrides, str(ckpt_path))
+    check_config(cfg)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
     module = MoEDriveModule(model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer)
@@ -173,7 +178,7 @@ def main(argv: list[str]) -> int:
     """Entry point of ``moedrive tau-sweep``; returns the exit status."""
     from hydra.errors import HydraException
 
-    from moedrive.cli.hydra_app import ConfigSelectionError
+    from moedrive.errors import UserError
     from moedrive.evaluation.tau_sweep import TauSweepError
     from moedrive.registry import PluginLoadError, RegistryError
 
@@ -182,7 +187,7 @@ def main(argv: list[str]) -> int:
         return 0
     try:
         run(list(argv))
-    except (ConfigSelectionError, TauSweepError, RegistryError, PluginLoadError, HydraException) as exc:
+    except (UserError, TauSweepError, RegistryError, PluginLoadError, HydraException) as exc:
         print(f"moedrive tau-sweep: error: {exc}", file=sys.stderr)
         return 2
     return 0

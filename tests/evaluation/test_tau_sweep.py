@@ -263,8 +263,13 @@ def test_cli_sweep_of_a_fitted_checkpoint(tmp_path, monkeypatch, capsys):
     assert max(d for _, d in routing) <= 1e-9
     assert results["0.5"]["l2_avg"] == pytest.approx(tested["l2_avg"], abs=1e-6)
 
+    # no experiment=: the checkpoint's own config is the base, the command line's tau on top
+    assert main(["tau-sweep", f"ckpt_path={ckpt}", "taus=[0.5]", "out_dir=own"]) == 0
+    own = json.loads((tmp_path / "own" / "tau_sweep.json").read_text())
+    assert own["0.5"]["l2_avg"] == pytest.approx(results["0.5"]["l2_avg"], abs=1e-9)
+
     assert main(["tau-sweep", *common, "out_dir=elsewhere"]) == 2  # no checkpoint
     assert "ckpt_path" in capsys.readouterr().err
     scenario_moe = ["experiment=scenario_moe", *common[1:]]
     assert main(["tau-sweep", *scenario_moe, f"ckpt_path={ckpt}", "out_dir=elsewhere"]) == 2
-    assert "ScenarioAwareRouter has no uncertainty threshold" in capsys.readouterr().err
+    assert "model.router.name: 'dual_aware' -> 'scenario_aware'" in capsys.readouterr().err
