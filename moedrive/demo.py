@@ -154,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         qualitative_grid,
         write_report,
     )
+    from moedrive.runs import metrics_path
     from moedrive.sim.closed_loop import EpisodeConfig
     from moedrive.sim.recorder import record_dataset
     from moedrive.sim.render import render_route_gif
@@ -199,11 +200,16 @@ def main(argv: list[str] | None = None) -> int:
               f"hydra.sweep.dir={runs_dir}", "resume=false")  # fmt: skip
     timings["train 4 variants"] = time.perf_counter() - t
 
+    def ckpt_of(variant: str) -> Path:  # one folder per sweep job, named by the swept key
+        return runs_dir / f"experiment={variant}" / "checkpoints" / "last.ckpt"
+
     # 3. open loop -------------------------------------------------------------------------------------------
     t = time.perf_counter()
-    _moedrive("test", "-m", f"experiment={','.join(VARIANTS)}", *common, f"hydra.sweep.dir={test_dir}",
-              f"ckpt_path={runs_dir}/${{experiment_name}}/checkpoints/last.ckpt")  # fmt: skip
-    open_loop = {v: json.loads((test_dir / v / "metrics.json").read_text()) for v in VARIANTS}
+    open_loop = {}
+    for v in VARIANTS:  # each checkpoint evaluates with its own saved config
+        _moedrive("test", "trainer.enable_progress_bar=false", f"ckpt_path={ckpt_of(v)}",
+                  f"hydra.run.dir={test_dir / v}")  # fmt: skip
+        open_loop[v] = json.loads(metrics_path(test_dir / v, "test").read_text())
     timings["open-loop test"] = time.perf_counter() - t
 
     # 4. closed loop -----------------------------------------------------------------------------------------
@@ -212,12 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     route_dicts = [{"sim_type": r.sim_type, "seed": r.seed, "route_id": r.route_id} for r in routes]
     taus = [float(x) for x in args.taus.split(",") if x.strip()]
     tasks = [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
+    tasks += [{"label": v, "kind": "planner", "ckpt": str(ckpt_of(v))} for v in VARIANTS]
     tasks += [
-        {"label": v, "kind": "planner", "ckpt": str(runs_dir / v / "checkpoints" / "last.ckpt")}
-        for v in VARIANTS
-    ]
-    tasks += [
-        {"label": f"geminus_tau{tau}", "kind": "planner", "tau": tau, "ckpt": str(runs_dir / "geminus" / "checkpoints" / "last.ckpt")}
+        {"label": f"geminus_tau{tau}", "kind": "planner", "tau": tau, "ckpt": str(ckpt_of("geminus"))}
         for tau in taus
     ]  # fmt: skip
     for task in tasks:
@@ -248,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     geminus_experts = list(open_loop["geminus"]["expert_utilization"])
     utilization = closed_loop_utilization(results["geminus"]["records"])
     plot_utilization_per_ability(utilization, geminus_experts, out / "utilization_per_ability.png")
-    geminus_ckpt = runs_dir / "geminus" / "checkpoints" / "last.ckpt"
+    geminus_ckpt = ckpt_of("geminus")
     qualitative_grid(_qualitative(geminus_ckpt, routes, out), geminus_experts, out / "qualitative.png")
     from moedrive.sim.policies import PlannerPolicy
 
