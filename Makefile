@@ -8,11 +8,12 @@ STAMP := $(VENV)/.moedrive-installed
 
 .PHONY: install test lint format demo bench clean
 
-$(STAMP): pyproject.toml setup.py plugins/moedrive-example-plugin/pyproject.toml
+$(STAMP): pyproject.toml setup.py plugins/moedrive-example-plugin/pyproject.toml plugins/moedrive-test-plugin/pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade --quiet pip
 	$(PY) -m pip install --quiet -e ".[dev,sim,launchers]"
 	$(PY) -m pip install --quiet -e plugins/moedrive-example-plugin
+	$(PY) -m pip install --quiet -e plugins/moedrive-test-plugin
 	touch $(STAMP)
 
 install: $(STAMP)

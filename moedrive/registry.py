@@ -84,6 +84,15 @@ def disabled_plugins() -> set[str]:
     return _disabled | from_env
 
 
+_tolerate = False
+
+
+def tolerate_plugin_failures(tolerate: bool = True) -> None:
+    """Let registry lookups go on past plugins that failed to load (``moedrive plugins list`` reports them)."""
+    global _tolerate
+    _tolerate = tolerate
+
+
 def plugin_failures() -> dict[str, str]:
     """Plugins that failed to load, by entry-point name, with the reason (empty when all loaded)."""
     load_plugins(strict=False)
@@ -193,7 +202,7 @@ class Registry(Generic[T]):
 
     # -- lookup ---------------------------------------------------------------------------------------------
     def _ensure_loaded(self) -> None:
-        load_plugins()
+        load_plugins(strict=not _tolerate)
 
     def get(self, name: str) -> Entry[T]:
         self._ensure_loaded()

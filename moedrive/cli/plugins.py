@@ -18,6 +18,7 @@ from moedrive.registry import (
     name_matches,
     plugin_failures,
     skipped_plugins,
+    tolerate_plugin_failures,
 )
 
 HEADER = ("GROUP", "NAME", "SOURCE", "CLASS")
@@ -46,6 +47,7 @@ def main(argv: list[str]) -> int:
     listing.add_argument("pattern", nargs="?", default="*")
     args = parser.parse_args([a for a in argv if a.lstrip("+").partition("=")[0] != DISABLE_KEY])
 
+    tolerate_plugin_failures()  # list what loaded; the broken ones are reported below
     load_plugins(strict=False)
     rows = _rows(args.pattern)
     width = [max(len(r[i]) for r in [*rows, HEADER]) for i in range(4)]
