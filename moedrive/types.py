@@ -97,7 +97,7 @@ class PolicyOutput:
     speed: Tensor | None = None  # [B] predicted speed / 12
     dense: dict[int, ExpertOutput] = field(default_factory=dict)  # experts run on every sample (training)
     all_experts: ExpertOutput | None = None  # [E, B, ...] when every expert was asked for (analysis)
-    feature: Tensor | None = None  # [B, D] the planner feature the router saw
+    feature: Tensor | None = None  # [B, D] what the router and experts read: F, or the shared join's output
 
 
 def to_device(batch: Batch, device: torch.device | str) -> Batch:
