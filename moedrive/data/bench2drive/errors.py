@@ -9,9 +9,11 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
+from moedrive.errors import UserError
 
-class Bench2DriveError(Exception):
-    """Base class of every error raised by :mod:`moedrive.data.bench2drive`."""
+
+class Bench2DriveError(UserError):
+    """Base class of every error raised by :mod:`moedrive.data.bench2drive` (one CLI line, exit status 2)."""
 
 
 class ConfigError(Bench2DriveError, ValueError):
