@@ -1,0 +1,78 @@
+"""What a user sees from the ``moedrive`` command: each line once, the app's own name, its version, completion."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import shutil
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from moedrive.testing import run_moedrive
+
+BIN = Path(sys.executable).parent
+
+
+def _is_progress(line: str) -> bool:
+    return (
+        "\r" in line
+        or "it/s]" in line
+        or "s/it]" in line
+        or line.startswith(("Epoch ", "Validation", "Sanity"))
+    )
+
+
+def test_no_output_line_of_a_fit_appears_twice(tmp_path):
+    result = run_moedrive(
+        "fit", "experiment=geminus", "data=synthetic", "data.dataset.num_samples={train:32,val:16,test:16}",
+        "data.batch_size=16", "trainer.max_epochs=1", f"hydra.run.dir={tmp_path}",
+    )  # fmt: skip
+    lines = [
+        line.strip()
+        for line in (result.stdout + "\n" + result.stderr).split("\n")
+        if line.strip() and not _is_progress(line)
+    ]
+    repeated = {line: n for line, n in Counter(lines).items() if n > 1}
+    assert repeated == {}
+    assert any("GPU available" in line for line in lines)  # Lightning's lines are shown, once
+    assert sum("Total params" in line for line in lines) == 1  # the model summary once
+    assert not any(
+        "Tip:" in line or "DeprecationWarning" in line or "is deprecated" in line for line in lines
+    )
+    log = (tmp_path / "moedrive.log").read_text()  # the log file is named after the app and has them too
+    assert log.count("GPU available") == 1
+
+
+def test_version_and_help_name_moedrive():
+    version = importlib.metadata.version("moedrive")
+    assert run_moedrive("--version").stdout.strip() == f"moedrive {version}"
+    help_text = run_moedrive("fit", "--help").stdout
+    assert help_text.startswith("moedrive is powered by Hydra.")
+    assert "hydra_app" not in help_text and "logger: csv, many, mlflow, none, tensorboard, wandb" in help_text
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+@pytest.mark.parametrize(
+    ("line", "word", "expected"),
+    [
+        ("moedrive f", 1, "fit"),
+        ("moedrive fit model/router=dual", 2, "model/router=dual_aware"),
+        ("moedrive fit experiment=geminus logger=tens", 3, "logger=tensorboard"),
+        ("moedrive test model.router.ta", 2, "model.router.tau="),
+    ],
+)
+def test_bash_completion_of_a_verb_first_command_line(line, word, expected):
+    if not (BIN / "moedrive").exists():
+        pytest.skip("needs the installed moedrive console script")
+    script = (
+        f'eval "$(moedrive -sc install=bash)"\nCOMP_LINE="{line}" COMP_CWORD={word} hydra_bash_completion\n'
+    )
+    script += 'printf "%s\\n" "${COMPREPLY[@]}"'
+    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
+    env.pop("HYDRA_FULL_ERROR", None)
+    result = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert expected in result.stdout.split("\n"), result.stdout + result.stderr
