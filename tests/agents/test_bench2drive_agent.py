@@ -649,3 +649,51 @@ def test_a_changed_checkpoint_is_reloaded_and_a_failed_setup_still_destroys(
     agent.destroy()
     agent.destroy()
     agent_module.release_planner_cache()
+
+
+def test_a_real_checkpoint_over_two_routes_loads_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch
+
+    from moedrive.testing import tiny_model
+    from moedrive.training.module import MoEDriveModule
+
+    monkeypatch.delenv("SAVE_PATH", raising=False)
+    agent_module.release_planner_cache()
+    torch.manual_seed(0)
+    module = MoEDriveModule(model=tiny_model({"name": "dual_aware", "tau": 0.5}))
+    torch.save(
+        {
+            "hyper_parameters": dict(module.hparams),
+            "state_dict": module.state_dict(),
+            "datamodule_hyper_parameters": {"dataset": {"image_size": [32, 64], "crop": [0, 900, 200, 1400]}},
+        },
+        tmp_path / "tiny.ckpt",
+    )
+    planners = []
+    real_load = agent_module.load_planner
+    monkeypatch.setattr(
+        agent_module, "load_planner", lambda *a: planners.append(real_load(*a)) or planners[-1]
+    )
+    cfg = tmp_path / "agent.yaml"
+    cfg.write_text("checkpoint: tiny.ckpt\ndevice: cpu\nlog_dir: logs\n")
+    routes = dict(list(ROUTES.items())[:2])
+    runs = _replay_evaluator(cfg, routes)
+    assert len(planners) == 1
+    assert len(agent_module._PLANNER_CACHE) == 1  # kept for the next route; destroy() did not free it
+    for run in runs:
+        assert len(run["controls"]) == 8
+        for control in run["controls"][1:]:
+            assert all(math.isfinite(v) for v in (control.throttle, control.steer, control.brake))
+            assert (
+                0.0 <= control.throttle <= 0.5
+                and -1.0 <= control.steer <= 1.0
+                and control.brake in (0.0, 1.0)
+            )
+        rows = [
+            json.loads(line) for line in (tmp_path / "logs" / f"{run['name']}.jsonl").read_text().splitlines()
+        ]
+        assert rows[0]["expert"] is None and all(r["expert"] in planners[0].expert_names for r in rows[1:])
+    agent_module.release_planner_cache()
+    assert agent_module._PLANNER_CACHE == {}
