@@ -6,7 +6,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.moedrive-installed
 
-.PHONY: install test lint format demo bench clean
+.PHONY: install test lint format demo study bench clean
 
 $(STAMP): pyproject.toml setup.py plugins/moedrive-example-plugin/pyproject.toml plugins/moedrive-test-plugin/pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,9 @@ test: lint
 
 demo: $(STAMP)
 	SDL_VIDEODRIVER=offscreen $(VENV)/bin/moedrive demo
+
+study: $(STAMP)
+	SDL_VIDEODRIVER=offscreen $(VENV)/bin/moedrive study
 
 bench: $(STAMP)
 	$(VENV)/bin/moedrive bench --out outputs/bench/bench.json

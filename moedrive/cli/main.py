@@ -11,6 +11,7 @@ moedrive drive ...                                       closed-loop evaluation 
 moedrive bench [--out FILE]                              performance benchmarks (ratios)
 moedrive export --ckpt CKPT --expert NAME|routed --out F  the policy as a torch.export program (deployment)
 moedrive demo                                            the main job: record, train, evaluate, report
+moedrive study [--seeds 0,1,2] [--variants ...]          seeds x variants with 95% intervals (docs/study.md)
 moedrive --version                                       the installed version
 """
 
@@ -65,6 +66,7 @@ TOOLS: dict[str, Callable[[list[str]], int]] = {
     "drive": _tool("moedrive.cli.sim", "drive_main"),
     "bench": _tool("moedrive.bench.cli"),
     "demo": _tool("moedrive.demo"),
+    "study": _tool("moedrive.study.cli"),
     "tau-sweep": _tool("moedrive.cli.tau_sweep"),
     "summary": _tool("moedrive.cli.summary"),
     "export": _tool("moedrive.export"),

@@ -1,0 +1,455 @@
+"""``moedrive study`` (``make study``): seeds x variants, driven closed loop on the same held-out routes, with intervals.
+
+1. record expert demonstrations in the embedded simulator (resumes: complete clips are kept);
+2. train every variant with every seed in ONE Hydra multirun
+   (``moedrive fit -m experiment=a,b,... seed=0,1,2 data=embedded ... hydra.sweep.dir=<out>/runs``);
+   a run folder that already holds the finished run with the same settings is reused (no multirun at all when
+   every one does; otherwise the run-folder rules resume equal configs);
+3. drive every trained model, GEMINUS also at several thresholds tau, the privileged expert and a zero policy
+   over the same held-out routes (``suite(first_index=...)``, disjoint from the recorded ones), in parallel
+   processes; one results file per (model, scenario type), reused when it is complete for the same checkpoint;
+4. U(x) against each expert's L2 on the validation clips (every GEMINUS seed);
+5. statistics (``moedrive.study.stats``) and ``<out>/report.md`` / ``report.json`` / plots
+   (``moedrive.study.report``).
+
+See docs/study.md for the method, the defaults and their cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+PAPER_VARIANTS = ("single_expert", "vanilla_moe", "scenario_moe", "geminus")
+OPTIONAL_VARIANTS = ("geminus_lora",)
+LAUNCHERS = ("basic", "joblib", "slurm")
+HELD_OUT_FIRST_INDEX = 2000
+"""Study routes start at index 2000 of each type: recording uses 0.., ``moedrive drive`` 500.., the demo 1000.."""
+
+
+def _csv(text: str, cast, what: str) -> list:
+    try:
+        values = [cast(x.strip()) for x in str(text).split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(
+            f"moedrive study: error: --{what} {text!r}: expected comma-separated values"
+        ) from None
+    if len(set(values)) != len(values):
+        raise SystemExit(f"moedrive study: error: --{what} {text!r}: a value is repeated")
+    return values
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="moedrive study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--out", default="outputs/study", help="output folder (default: outputs/study)")
+    parser.add_argument("--seeds", default="0,1,2", help="training seeds (default: 0,1,2)")
+    parser.add_argument(
+        "--variants",
+        default=",".join(PAPER_VARIANTS),
+        help=f"experiments to train (default: the paper's four; also: {', '.join(OPTIONAL_VARIANTS)})",
+    )
+    parser.add_argument("--routes-per-type", type=int, default=10, help="held-out routes per scenario type")
+    parser.add_argument("--first-index", type=int, default=HELD_OUT_FIRST_INDEX, help="held-out route index")
+    parser.add_argument("--epochs", type=int, default=5)
+    parser.add_argument("--train-routes-per-type", type=int, default=6, help="recorded expert clips per type")
+    parser.add_argument("--val-routes-per-type", type=int, default=1)
+    parser.add_argument("--data-seed", type=int, default=0, help="seed of the recorded routes")
+    parser.add_argument("--max-samples", type=int, default=4000, help="samples per split, evenly spread")
+    parser.add_argument(
+        "--taus",
+        default="0.0,0.25,0.75,1.01",
+        help="extra GEMINUS thresholds driven closed loop ('' for none)",
+    )
+    parser.add_argument("--launcher", choices=LAUNCHERS, default="joblib", help="Hydra launcher of the fits")
+    parser.add_argument(
+        "--workers", type=int, default=2, help="parallel processes (recording, fits, driving)"
+    )
+    parser.add_argument("--no-references", action="store_true", help="skip the expert / zero-policy rows")
+    parser.add_argument("--bins", type=int, default=10, help="U(x) bins of the reliability analysis")
+    parser.add_argument("--resamples", type=int, default=4999, help="bootstrap / permutation resamples")
+    parser.add_argument(
+        "--fit-override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra Hydra override for every fit (repeatable), e.g. model/image_encoder=test_resnet",
+    )
+    args = parser.parse_args(argv)
+    args.seed_list = _csv(args.seeds, int, "seeds")
+    args.variant_list = _csv(args.variants, str, "variants")
+    args.tau_list = _csv(args.taus, float, "taus")
+    known = _known_experiments()
+    for v in args.variant_list:
+        if v not in known:
+            parser.error(f"--variants: unknown experiment {v!r}; known: {', '.join(sorted(known))}")
+    if not args.seed_list or not args.variant_list:
+        parser.error("--seeds and --variants need at least one value each")
+    if args.taus.strip() and "geminus" not in args.variant_list:
+        parser.error("--taus needs geminus among --variants (pass --taus '' otherwise)")
+    for tau in args.tau_list:
+        if not tau >= 0.0:
+            parser.error(f"--taus: {tau} must be >= 0")
+    for key in ("routes_per_type", "epochs", "train_routes_per_type", "max_samples", "workers", "bins"):
+        if getattr(args, key) < 1:
+            parser.error(f"--{key.replace('_', '-')} must be >= 1, got {getattr(args, key)}")
+    if args.first_index < args.train_routes_per_type * 2 + args.val_routes_per_type * 2:
+        parser.error(
+            "--first-index overlaps the recorded routes (recording may use indices up to 2 x per type)"
+        )
+    return args
+
+
+def _known_experiments() -> set[str]:
+    import moedrive.conf as conf
+
+    folder = Path(conf.__file__).parent / "experiment"
+    return {p.stem for p in folder.glob("*.yaml")}
+
+
+# -- training -------------------------------------------------------------------------------------------------
+def fit_overrides(args: argparse.Namespace, data_dir: Path) -> list[str]:
+    """The overrides every fit job shares (the sweep adds ``experiment=`` and ``seed=``)."""
+    return [
+        "data=embedded",
+        f"data.dataset.root={data_dir}",
+        f"data.dataset.max_samples={args.max_samples}",
+        f"trainer.max_epochs={args.epochs}",
+        "trainer.deterministic=true",
+        "trainer.enable_progress_bar=false",
+        *args.fit_override,
+    ]
+
+
+def find_runs(runs_dir: Path) -> dict[tuple[str, int], Path]:
+    """(experiment, seed) -> run folder, for every folder under ``runs_dir`` holding a finished fit."""
+    import yaml
+
+    found: dict[tuple[str, int], Path] = {}
+    for metrics_file in sorted(runs_dir.glob("*/metrics.json")):
+        folder = metrics_file.parent
+        try:
+            metrics = json.loads(metrics_file.read_text())
+            config = yaml.safe_load((folder / "config.yaml").read_text())
+        except (OSError, ValueError, yaml.YAMLError):
+            continue
+        if not (folder / "checkpoints" / "last.ckpt").exists() or metrics.get("stage") not in (None, "fit"):
+            continue
+        found[(str(metrics.get("experiment")), int(config.get("seed", -1)))] = folder
+    return found
+
+
+def run_is_complete(folder: Path, args: argparse.Namespace, data_dir: Path) -> bool:
+    """A finished fit of this study's settings: every epoch done, same data and sample cap."""
+    import yaml
+
+    try:
+        metrics = json.loads((folder / "metrics.json").read_text())
+        config = yaml.safe_load((folder / "config.yaml").read_text())
+    except (OSError, ValueError, yaml.YAMLError):
+        return False
+    dataset = (config.get("data") or {}).get("dataset") or {}
+    return (
+        int(metrics.get("epoch", -1)) + 1 >= args.epochs
+        and int((config.get("trainer") or {}).get("max_epochs", -1)) == args.epochs
+        and Path(str(dataset.get("root"))).resolve() == data_dir.resolve()
+        and dataset.get("max_samples") == args.max_samples
+    )
+
+
+def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tuple[str, int], Path]:
+    """One Hydra multirun over variants x seeds (skipped when every run is already complete)."""
+    from moedrive.demo import _moedrive
+
+    wanted = [(v, s) for v in args.variant_list for s in args.seed_list]
+    found = find_runs(runs_dir) if runs_dir.exists() else {}
+    missing = [key for key in wanted if key not in found or not run_is_complete(found[key], args, data_dir)]
+    if not missing:
+        print(f"[study] all {len(wanted)} trained runs are complete in {runs_dir}: reused", flush=True)
+        return {key: found[key] for key in wanted}
+    print(
+        f"[study] training {len(missing)} of {len(wanted)} runs (the rest resume or are reused)", flush=True
+    )
+    launcher: list[str] = []
+    if args.launcher == "joblib":
+        launcher = ["+launcher=joblib", f"hydra.launcher.n_jobs={args.workers}"]
+        # each job gets its share of the cores (torch would otherwise start one thread per core in each job)
+        os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // args.workers))
+    elif args.launcher == "slurm":
+        launcher = ["+launcher=slurm"]
+    try:
+        _moedrive(
+            "fit", "-m", f"experiment={','.join(args.variant_list)}", f"seed={','.join(map(str, args.seed_list))}",
+            *fit_overrides(args, data_dir), f"hydra.sweep.dir={runs_dir}", *launcher,
+        )  # fmt: skip
+    finally:
+        os.environ.pop("OMP_NUM_THREADS", None)
+    found = find_runs(runs_dir)
+    bad = [key for key in wanted if key not in found or not run_is_complete(found[key], args, data_dir)]
+    if bad:
+        names = ", ".join(f"{v} seed {s}" for v, s in bad)
+        raise SystemExit(
+            f"moedrive study: error: the multirun left no finished run for: {names} (in {runs_dir})"
+        )
+    return {key: found[key] for key in wanted}
+
+
+# -- closed loop ----------------------------------------------------------------------------------------------
+def _fingerprint(task: dict[str, Any]) -> dict[str, Any]:
+    """What a results file must have been driven with to be reused (the checkpoint file, tau, the routes)."""
+    fp: dict[str, Any] = {
+        "kind": task["kind"],
+        "tau": task.get("tau"),
+        "routes": [r["route_id"] for r in task["routes"]],
+    }
+    if task.get("ckpt"):
+        stat = Path(task["ckpt"]).stat()
+        fp.update(ckpt=str(task["ckpt"]), ckpt_size=stat.st_size, ckpt_mtime_ns=stat.st_mtime_ns)
+    return fp
+
+
+def reusable(path: Path, fingerprint: dict[str, Any]) -> dict[str, Any] | None:
+    """The results file at ``path`` when it is complete and was driven as ``fingerprint`` says, else ``None``."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    checkpoint = data.get("_checkpoint") or {}
+    records = checkpoint.get("records") or []
+    n = len(fingerprint["routes"])
+    if data.get("study") != fingerprint or checkpoint.get("progress") != [n, n] or len(records) != n:
+        return None
+    ids = [r.get("route_id") for r in records]
+    if ids != [f"RouteScenario_{i}_rep0" for i in fingerprint["routes"]]:
+        return None
+    return data
+
+
+def drive_task(task: dict[str, Any]) -> dict[str, Any]:
+    """One (model, route chunk) closed-loop evaluation in a worker process; writes its results file."""
+    import torch
+
+    torch.set_num_threads(1)
+    from moedrive.runs import write_json
+    from moedrive.sim.closed_loop import evaluate_suite
+    from moedrive.sim.policies import ExpertPolicy, PlannerPolicy, ZeroPolicy
+    from moedrive.sim.scenarios import RouteSpec
+
+    routes = [RouteSpec(**r) for r in task["routes"]]
+    if task["kind"] == "expert":
+        factory = ExpertPolicy
+    elif task["kind"] == "zero":
+        factory = ZeroPolicy
+    else:
+        overrides = {"tau": task["tau"]} if task.get("tau") is not None else None
+        factory = lambda: PlannerPolicy.from_checkpoint(task["ckpt"], overrides=overrides)  # noqa: E731
+    start = time.perf_counter()
+    data = evaluate_suite(factory, routes, progress=False)
+    data["study"] = task["fingerprint"]
+    data["study_wall_s"] = time.perf_counter() - start
+    write_json(task["out_json"], data)
+    return {"key": task["key"], "data": data}
+
+
+def drive(tasks: list[dict[str, Any]], workers: int) -> dict[tuple[str, str], dict[str, Any]]:
+    """Run (or reuse) every chunk; a progress bar over routes with the time left."""
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    results: dict[tuple[str, str], dict[str, Any]] = {}
+    todo = []
+    for task in tasks:
+        task["fingerprint"] = _fingerprint(task)
+        data = reusable(Path(task["out_json"]), task["fingerprint"])
+        if data is None:
+            todo.append(task)
+        else:
+            results[task["key"]] = data
+    total = sum(len(t["routes"]) for t in tasks)
+    done = total - sum(len(t["routes"]) for t in todo)
+    print(f"[study] closed loop: {len(tasks)} chunks, {len(tasks) - len(todo)} reused", flush=True)
+    bar = tqdm(total=total, initial=done, desc="closed loop", unit="route", smoothing=0.1)
+    try:
+        if todo:
+            with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+                for out in pool.imap_unordered(drive_task, todo):
+                    results[out["key"]] = out["data"]
+                    bar.update(len(out["data"]["_checkpoint"]["records"]))
+    finally:
+        bar.close()
+    return results
+
+
+def closed_loop_tasks(
+    args: argparse.Namespace,
+    runs: dict[tuple[str, int], Path],
+    loop_dir: Path,
+    taus_default: dict[int, float],
+) -> tuple[list[dict[str, Any]], list, list[str]]:
+    """(chunk tasks, routes, model labels): one chunk per (model, scenario type)."""
+    from moedrive.sim.scenarios import suite
+
+    routes = suite(args.routes_per_type, base_seed=args.data_seed, first_index=args.first_index)
+    by_type: dict[str, list[dict[str, Any]]] = {}
+    for r in routes:
+        by_type.setdefault(r.sim_type, []).append(
+            {"sim_type": r.sim_type, "seed": r.seed, "route_id": r.route_id}
+        )
+    models: list[dict[str, Any]] = []
+    if not args.no_references:
+        models += [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
+    for (variant, seed), folder in runs.items():
+        ckpt = str(folder / "checkpoints" / "last.ckpt")
+        models.append({"label": model_label(variant, seed), "kind": "planner", "ckpt": ckpt})
+        if variant == "geminus":
+            for tau in args.tau_list:
+                if math.isclose(tau, taus_default.get(seed, float("nan"))):
+                    continue  # the default-tau run above is that point
+                models.append(
+                    {"label": model_label(variant, seed, tau), "kind": "planner", "ckpt": ckpt, "tau": tau}
+                )
+    tasks = []
+    for model in models:
+        for sim_type, chunk in by_type.items():
+            tasks.append(
+                {
+                    **model,
+                    "key": (model["label"], sim_type),
+                    "routes": chunk,
+                    "out_json": str(loop_dir / model["label"] / f"{sim_type}.json"),
+                }
+            )
+    return tasks, routes, [m["label"] for m in models]
+
+
+def model_label(variant: str, seed: int | None = None, tau: float | None = None) -> str:
+    label = variant if seed is None else f"{variant},seed={seed}"
+    return label if tau is None else f"{label},tau={tau:g}"
+
+
+def merged_records(results: dict[tuple[str, str], dict[str, Any]], label: str, routes: list) -> list[dict]:
+    """One model's records in the suite's route order (the chunks put back together)."""
+    by_id = {}
+    for (lab, _), data in results.items():
+        if lab == label:
+            for record in data["_checkpoint"]["records"]:
+                by_id[record["route_id"]] = record
+    return [by_id[f"RouteScenario_{r.route_id}_rep0"] for r in routes]
+
+
+# -- main -----------------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+    from moedrive.demo import _moedrive
+    from moedrive.sim.recorder import record_dataset
+    from moedrive.study import report as study_report
+    from moedrive.study.uncertainty import reliability
+
+    out = Path(args.out).resolve()
+    data_dir, runs_dir, loop_dir = out / "data", out / "runs", out / "closed_loop"
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    n_runs = len(args.variant_list) * len(args.seed_list)
+    print(
+        f"[study] {len(args.variant_list)} variants x {len(args.seed_list)} seeds = {n_runs} trained models, "
+        f"{10 * args.routes_per_type} held-out routes, taus {args.tau_list or '-'}; output {out}",
+        flush=True,
+    )
+
+    # 1. demonstrations ---------------------------------------------------------------------------------------
+    t = time.perf_counter()
+    summary = record_dataset(
+        data_dir, args.train_routes_per_type, seed=args.data_seed, val_routes_per_type=args.val_routes_per_type,
+        workers=args.workers,
+    )  # fmt: skip
+    _moedrive(
+        "data", "index", str(data_dir), "--val-clips", str(data_dir / "val_clips.txt"), "--scenario-table",
+        "embedded", "--no-teacher", "--cache", "--image-size", "64", "128",
+    )  # fmt: skip
+    timings["record + index"] = time.perf_counter() - t
+
+    # 2. train ------------------------------------------------------------------------------------------------
+    t = time.perf_counter()
+    runs = train(args, data_dir, runs_dir)
+    timings["train"] = time.perf_counter() - t
+    open_loop = {key: json.loads((folder / "metrics.json").read_text()) for key, folder in runs.items()}
+    taus_default = {
+        s: float(m.get("tau"))
+        for (v, s), m in open_loop.items()
+        if v == "geminus" and m.get("tau") is not None
+    }
+
+    # 3. closed loop ------------------------------------------------------------------------------------------
+    t = time.perf_counter()
+    tasks, routes, labels = closed_loop_tasks(args, runs, loop_dir, taus_default)
+    results = drive(tasks, args.workers)
+    records = {label: merged_records(results, label, routes) for label in labels}
+    timings["closed loop"] = time.perf_counter() - t
+
+    # 4. U(x) against each expert's L2 ------------------------------------------------------------------------
+    t = time.perf_counter()
+    geminus_runs = {s: folder for (v, s), folder in runs.items() if v == "geminus"}
+    uncertainty = None
+    if geminus_runs:
+        uncertainty = reliability(
+            [folder / "checkpoints" / "last.ckpt" for folder in geminus_runs.values()], bins=args.bins
+        )
+    timings["U(x) analysis"] = time.perf_counter() - t
+
+    # 5. statistics and report --------------------------------------------------------------------------------
+    t = time.perf_counter()
+    settings = {
+        "variants": args.variant_list,
+        "seeds": args.seed_list,
+        "routes_per_type": args.routes_per_type,
+        "routes": len(routes),
+        "first_index": args.first_index,
+        "epochs": args.epochs,
+        "max_samples": args.max_samples,
+        "train_routes_per_type": args.train_routes_per_type,
+        "val_routes_per_type": args.val_routes_per_type,
+        "train_clips": summary.get("train_clips"),
+        "val_clips": summary.get("val_clips"),
+        "taus": args.tau_list,
+        "default_tau": sorted(set(taus_default.values())),
+        "launcher": args.launcher,
+        "workers": args.workers,
+        "fit_overrides": fit_overrides(args, data_dir),
+        "resamples": args.resamples,
+        "out": str(out),
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}",
+    }
+    report = study_report.build_report(
+        records=records,
+        routes=routes,
+        runs={f"{v},seed={s}": str(folder) for (v, s), folder in runs.items()},
+        open_loop={model_label(v, s): m for (v, s), m in open_loop.items()},
+        variants=args.variant_list,
+        seeds=args.seed_list,
+        taus=args.tau_list,
+        taus_default=taus_default,
+        uncertainty=uncertainty,
+        settings=settings,
+        resamples=args.resamples,
+    )
+    timings["statistics"] = time.perf_counter() - t
+    report["settings"]["timings_s"] = {**timings, "total": time.perf_counter() - start}
+    path = study_report.write(out, report)
+    print(f"\n[moedrive] study report: {path}  ({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""Is U(x) a good signal? The router's uncertainty against every expert's L2 on the same validation frames.
+
+For each GEMINUS checkpoint the validation clips it was trained with (its own saved data config) are decoded by
+*every* expert (``DrivingPolicy.forward(batch, all_experts=True)``), and each frame keeps ``U(x)``
+(``routing.uncertainty``, the normalised entropy of the scene router), the L2 of each expert's waypoints against
+the expert driver's (mean over the K waypoints, metres), the scene expert the router ranks first, and the
+scene expert of the frame's own subset (its label). Frames of all seeds are pooled and binned by U(x).
+
+A good signal shows the chosen scene expert's L2 rising with U(x) past the Global Expert's: then the frames the
+router is unsure of are the ones where scene experts err, and handing them to the Global Expert (U >= tau) pays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
+    """Per validation frame of one checkpoint: U(x), each expert's L2, the router's top scene expert, the label."""
+    import torch
+
+    from moedrive.data import build_dataset
+    from moedrive.inference import load_policy
+    from moedrive.types import SCENARIO, WAYPOINTS
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    policy, checkpoint = load_policy(ckpt)
+    names = list(policy.expert_names)
+    if "global" not in names or len(names) < 2:
+        raise ValueError(f"{ckpt}: the U(x) analysis needs a Global Expert and scene experts (has {names})")
+    dataset_cfg = (checkpoint.get("datamodule_hyper_parameters") or {}).get("dataset")
+    if not dataset_cfg:
+        raise ValueError(f"{ckpt}: records no data.dataset config to find its validation clips")
+    dataset = build_dataset(dict(dataset_cfg), "val")
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
+    offset = names.index("global") + 1 if names[0] == "global" else 0
+    u_all, l2_all, top_all, label_all = [], [], [], []
+    with torch.inference_mode():
+        for batch in loader:
+            out = policy(batch, all_experts=True)
+            if out.routing.uncertainty is None or out.routing.probs is None:
+                raise ValueError(f"{ckpt}: its router gives no uncertainty U(x)")
+            every = out.all_experts.waypoints.float()  # [E, B, K, 2]
+            target = batch[WAYPOINTS].float()[None]  # [1, B, K, 2]
+            l2_all.append(torch.linalg.vector_norm(every - target, dim=-1).mean(-1).T.numpy())  # [B, E]
+            u_all.append(out.routing.uncertainty.float().numpy())
+            top_all.append(out.routing.probs.argmax(-1).numpy() + offset)
+            label_all.append(batch[SCENARIO].long().numpy() + offset if SCENARIO in batch else None)
+    labels = None if any(x is None for x in label_all) else np.concatenate(label_all)
+    return {
+        "experts": names,
+        "uncertainty": np.concatenate(u_all),
+        "l2": np.concatenate(l2_all),
+        "top": np.concatenate(top_all),
+        "label": labels,
+    }
+
+
+def bin_errors(frames: Sequence[dict[str, Any]], bins: int = 10) -> dict[str, Any]:
+    """Pool per-frame errors of several checkpoints and bin them by U(x) on [0, 1] (normalised entropy)."""
+    names = frames[0]["experts"]
+    if any(f["experts"] != names for f in frames):
+        raise ValueError("the checkpoints of a U(x) analysis must have the same experts")
+    u = np.concatenate([f["uncertainty"] for f in frames])
+    l2 = np.concatenate([f["l2"] for f in frames])
+    top = np.concatenate([f["top"] for f in frames])
+    labels = None if any(f["label"] is None for f in frames) else np.concatenate([f["label"] for f in frames])
+    rows = np.arange(len(u))
+    top_l2 = l2[rows, top]
+    label_l2 = None if labels is None else l2[rows, labels]
+    global_index = names.index("global")
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(u, edges[1:-1]), 0, bins - 1)
+    table = []
+    for b in range(bins):
+        mask = which == b
+        n = int(mask.sum())
+        entry: dict[str, Any] = {"lo": float(edges[b]), "hi": float(edges[b + 1]), "frames": n}
+        if n:
+            entry["l2"] = {name: float(l2[mask, i].mean()) for i, name in enumerate(names)}
+            entry["l2_router_choice"] = float(top_l2[mask].mean())
+            entry["l2_global"] = float(l2[mask, global_index].mean())
+            if label_l2 is not None:
+                entry["l2_label_expert"] = float(label_l2[mask].mean())
+                entry["router_accuracy"] = float((top[mask] == labels[mask]).mean())
+            entry["global_better_share"] = float((l2[mask, global_index] < top_l2[mask]).mean())
+        table.append(entry)
+    corr = None
+    if len(u) > 2 and np.ptp(u) > 0:
+        from scipy.stats import spearmanr
+
+        gap = top_l2 - l2[:, global_index]
+        corr = spearmanr(u, gap)
+        corr = {"rho": float(corr.statistic), "p_value": float(corr.pvalue)}
+    return {
+        "experts": names,
+        "frames": int(len(u)),
+        "checkpoints": len(frames),
+        "bins": table,
+        "spearman_u_vs_gap": corr,
+        "mean_l2": {name: float(l2[:, i].mean()) for i, name in enumerate(names)},
+        "mean_l2_router_choice": float(top_l2.mean()),
+    }
+
+
+def reliability(ckpts: Sequence[str | Path], bins: int = 10) -> dict[str, Any]:
+    """:func:`bin_errors` over the validation frames of every checkpoint in ``ckpts``."""
+    return bin_errors([frame_errors(c) for c in ckpts], bins=bins)
