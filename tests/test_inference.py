@@ -236,6 +236,7 @@ def test_inference_agent_and_simulator_without_lightning(tmp_path: Path, tiny_ck
         usage = record["meta"]["expert_usage"]
 
         import moedrive.cli.sim  # noqa: F401  (``moedrive drive``: PlannerPolicy.from_checkpoint + run_route)
+        import moedrive.export  # noqa: F401  (``moedrive export`` loads through moedrive.inference)
 
         import moedrive.agents.bench2drive_agent as agent_module
         sys.path.insert(0, {str(Path(__file__).parent / "agents")!r})
