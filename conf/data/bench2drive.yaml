@@ -12,6 +12,8 @@ data:
     nan_heading: zero            # a NaN heading is 0, as TCP's loader (counted in index_summary.json)
     augment: true                # TCP's training-time image augmentation (train split only)
     max_samples: null
+    cache: true                  # read the frame cache when `moedrive data index --cache` built one
+    cache_dir: null              # its base folder (--cache-dir); null: $XDG_CACHE_HOME/moedrive or ~/.cache/moedrive
   batch_size: 96
   eval_batch_size: 96
   num_workers: -1

@@ -35,7 +35,10 @@ import torch
 from torch import Tensor
 
 JPEG = "image_jpeg"
-"""Batch key of the compact frames: a list of ``uint8 [n]`` JPEG byte tensors (decoded on the device)."""
+"""Sample key of a compact frame (``uint8 [n]`` JPEG bytes); in a batch, the batch's JPEGs back to back."""
+JPEG_LENGTHS = "image_jpeg_lengths"
+"""Batch key: ``int64 [B]`` byte length of each JPEG in ``JPEG`` (one tensor, so one shared-memory segment per
+batch crosses from a loader worker instead of one per sample)."""
 
 
 # --- the GPU-decoding loader (CPU-testable) ---------------------------------------------------------------------
@@ -77,13 +80,19 @@ class CacheBytesDataset(torch.utils.data.Dataset):
 
 
 def collate_jpeg(samples: list[dict[str, Tensor]]) -> dict[str, Any]:
-    """Default collate for the numeric fields; the JPEG byte tensors stay a list (they differ in length)."""
+    """Default collate for the numeric fields; the JPEGs (of different lengths) concatenated, with their lengths."""
     from torch.utils.data import default_collate
 
     jpegs = [s.pop(JPEG) for s in samples]
     batch = default_collate(samples)
-    batch[JPEG] = jpegs
+    batch[JPEG] = torch.cat(jpegs)
+    batch[JPEG_LENGTHS] = torch.tensor([t.numel() for t in jpegs], dtype=torch.int64)
     return batch
+
+
+def split_jpegs(batch: dict[str, Any]) -> list[Tensor]:
+    """The batch's JPEG byte tensors (views of ``batch[JPEG]``)."""
+    return list(torch.split(batch[JPEG], batch[JPEG_LENGTHS].tolist()))
 
 
 def decode_jpeg_batch(jpegs: list[Tensor], device: str | torch.device) -> Tensor:
@@ -99,8 +108,8 @@ def gpu_batch(batch: dict[str, Any], device: torch.device) -> dict[str, Tensor]:
     """A ``collate_jpeg`` batch on ``device`` with ``image`` decoded there."""
     from moedrive.types import IMAGE
 
-    out = {k: v.to(device, non_blocking=True) for k, v in batch.items() if k != JPEG}
-    out[IMAGE] = decode_jpeg_batch(batch[JPEG], device)
+    out = {k: v.to(device, non_blocking=True) for k, v in batch.items() if k not in (JPEG, JPEG_LENGTHS)}
+    out[IMAGE] = decode_jpeg_batch(split_jpegs(batch), device)
     return out
 
 

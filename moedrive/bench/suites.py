@@ -245,6 +245,7 @@ def inference_suite(settings: Settings, log: Log) -> list[Row]:
         policies = build_policies(setup, settings.ablations, seed=settings.seed)
         batch = synthetic_batch(big, setup.image_size, seed=settings.seed, teacher=False)
         image_feature = None
+        features: dict[str, Tensor] = {}
         with torch.inference_mode():
             if (
                 setup.name == PAPER.name
@@ -252,12 +253,16 @@ def inference_suite(settings: Settings, log: Log) -> list[Row]:
                 k = max(settings.paper_b96_backbone_batch, 2)
                 real = policies[BASELINE].image_encoder(batch["image"][:k])
                 image_feature = _jitter_rows(real, big, settings.seed, nonnegative=False)
-                with _image_feature_fixed(policies[BASELINE], image_feature):
-                    feature = policies[BASELINE].encode(batch)[0]
-            else:
-                feature = policies[BASELINE].encode(batch)[0]
-        for policy in policies.values():
-            calibrate_router(policy, feature)
+            for (
+                name,
+                p,
+            ) in policies.items():  # each policy's own router input (F, or its shared join's output)
+                with contextlib.ExitStack() as stack:
+                    if image_feature is not None:
+                        stack.enter_context(_image_feature_fixed(p, image_feature))
+                    features[name] = p.encode(batch)[0]
+        for name, policy in policies.items():
+            calibrate_router(policy, features[name])
         one = slice_batch(batch, 1)
 
         # batch 1: the closed-loop case, end to end

@@ -10,7 +10,14 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from moedrive.bench.gpu import JPEG, CacheBytesDataset, collate_jpeg, decode_jpeg_batch, gpu_batch
+from moedrive.bench.gpu import (
+    JPEG,
+    CacheBytesDataset,
+    collate_jpeg,
+    decode_jpeg_batch,
+    gpu_batch,
+    split_jpegs,
+)
 from moedrive.data.bench2drive.dataset import Bench2DriveConfig, build_bench2drive_dataset
 from moedrive.data.bench2drive.generator import write_clip
 from moedrive.data.bench2drive.index import build_index
@@ -46,8 +53,10 @@ def test_bytes_dataset_decodes_on_the_device_like_the_cpu_loader(cached) -> None
     loader = DataLoader(data, batch_size=4, collate_fn=collate_jpeg, num_workers=0)
     reference = DataLoader(cached, batch_size=4, num_workers=0)
     for batch, ref in zip(loader, reference):
-        assert isinstance(batch[JPEG], list) and all(t.dtype == torch.uint8 for t in batch[JPEG])
-        assert sum(t.numel() for t in batch[JPEG]) < ref[IMAGE].numel()  # compact on the wire
+        jpegs = split_jpegs(batch)
+        assert batch[JPEG].dtype == torch.uint8 and len(jpegs) == ref[IMAGE].shape[0]
+        assert all(bytes(t.numpy()[:2]) == b"\xff\xd8" for t in jpegs)  # each piece is one whole JPEG
+        assert batch[JPEG].numel() < ref[IMAGE].numel() / 3  # compact on the wire
         moved = gpu_batch(batch, torch.device("cpu"))
         assert moved[IMAGE].shape == ref[IMAGE].shape and moved[IMAGE].dtype == torch.uint8
         diff = (moved[IMAGE].int() - ref[IMAGE].int()).abs().float()
