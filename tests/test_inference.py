@@ -187,6 +187,27 @@ def test_a_pickled_class_is_refused_with_a_working_conversion_command(
     )
 
 
+def test_the_cli_refuses_a_pickled_checkpoint_in_one_line(
+    tmp_path: Path, tiny_ckpt: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from moedrive.cli.main import main
+
+    checkpoint = torch.load(tiny_ckpt, weights_only=True)
+    checkpoint["note"] = TrainingNote("me", 1e-4)
+    path = tmp_path / "code.ckpt"
+    torch.save(checkpoint, path)
+    for argv in (
+        ["drive", "--ckpt", str(path), "--types", "SimSpeedLimit", "--routes-per-type", "1", "--no-progress"],
+        ["export", "--ckpt", str(path), "--out", str(tmp_path / "p.pt2")],
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        assert "code.ckpt: refused: it contains pickled Python objects" in err
+        assert "convert_checkpoint(" in err and "Traceback" not in err
+    assert not (tmp_path / "p.pt2").exists()
+
+
 def test_convert_names_what_it_cannot_convert(tmp_path: Path) -> None:
     path = tmp_path / "fn.ckpt"
     torch.save({"state_dict": {}, "callbacks": {"hook": len}}, path)  # a builtin function: not data
