@@ -201,13 +201,14 @@ def config_callback(record: dict[str, Any]) -> Any:
 
 def read_checkpoint_record(path: str | Path) -> dict[str, Any]:
     """The saved config of a checkpoint (empty for checkpoints written before moedrive stored it)."""
-    import torch
+    from moedrive.inference import read_checkpoint
 
     try:
-        checkpoint = torch.load(Path(path), map_location="cpu", weights_only=True, mmap=True)
-    except Exception as exc:  # noqa: BLE001 - one line for the user, whatever torch raised
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise RunConfigError(f"ckpt_path={path}: cannot be read as a checkpoint ({first})") from exc
+        checkpoint = read_checkpoint(path)
+    except FileNotFoundError as exc:
+        raise RunConfigError(f"ckpt_path={path}: no such file") from exc
+    except UserError as exc:  # refused (pickled code) or unreadable: the reader's one line, with its remedy
+        raise RunConfigError(f"ckpt_path={exc}") from exc
     record = checkpoint.get(CHECKPOINT_KEY) or {}
     if not record and "hyper_parameters" in checkpoint:  # older checkpoints: the module's own hparams
         record = {"config": dict(checkpoint["hyper_parameters"]), "choices": {}}
