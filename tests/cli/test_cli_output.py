@@ -11,6 +11,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 from moedrive.testing import run_moedrive
 
@@ -76,3 +77,14 @@ def test_bash_completion_of_a_verb_first_command_line(line, word, expected):
     env.pop("HYDRA_FULL_ERROR", None)
     result = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert expected in result.stdout.split("\n"), result.stdout + result.stderr
+
+
+def test_slurm_job_names_and_the_log_file_are_named_moedrive():
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    from moedrive.cli.hydra_app import compose, register_parts_with_hydra
+
+    register_parts_with_hydra()
+    cfg = compose(["+launcher=slurm"])
+    assert cfg.hydra.job.name == "moedrive" and cfg.hydra.launcher.name == "moedrive"
+    filename = OmegaConf.to_container(cfg.hydra.job_logging.handlers.file)["filename"]  # unresolved
+    assert filename == "${hydra.runtime.output_dir}/${hydra.job.name}.log"
