@@ -48,7 +48,10 @@ def _typed_node(entry: Entry[Any], overrides: dict[str, Any] | None = None) -> t
         else:
             fields.append((f.name, hints[f.name], field(default=dataclasses.MISSING)))
     cls = dataclasses.make_dataclass(_class_name(entry), fields)
-    cls.__doc__ = (entry.config_cls.__doc__ or "").strip() or f"The {entry.name!r} part's options."
+    doc = (entry.config_cls.__doc__ or "").strip()
+    if not doc or doc.startswith(f"{entry.config_cls.__name__}("):  # the dataclass' generated signature
+        doc = f"Options of {entry.name!r} ({entry.module}.{entry.cls.__qualname__})"
+    cls.__doc__ = doc
     cls.__module__ = __name__
     setattr(sys.modules[__name__], cls.__name__, cls)  # picklable and printable by its path
     return cls
