@@ -125,16 +125,15 @@ def test_gradients_agree_between_dispatch_modes(kind, case, layout):
     index = INDICES[case]
     base = _bank(kind, dropout=0.0, layout=layout).train()  # dropout 0: modes consume randomness differently
     feature, target = _inputs(len(index), layout=layout)
-    reference = _gradients(_with_dispatch(base, "gather"), feature, target, index)
-    for mode in MODES:
-        grads = _gradients(_with_dispatch(base, mode), feature, target, index)
+    per_mode = {mode: _gradients(_with_dispatch(base, mode), feature, target, index) for mode in MODES}
+    reference = per_mode["gather"]
+    for mode, grads in per_mode.items():
         assert grads.keys() == reference.keys(), mode
         for name, want in reference.items():
             torch.testing.assert_close(grads[name], want, atol=1e-5, rtol=1e-4, msg=f"{mode} {name}")
     if kind == "gru":  # experts that no sample was routed to get exactly zero gradient
         unused = sorted(set(range(len(NAMES))) - set(index.tolist()))
-        for mode in MODES:
-            grads = _gradients(_with_dispatch(base, mode), feature, target, index)
+        for mode, grads in per_mode.items():
             for name in ["gru_hh.weight", *(f"join.{i}.weight" for i in range(len(base.join)))]:
                 assert all(float(grads[name][e].abs().max()) == 0.0 for e in unused), (mode, name)
 

@@ -137,21 +137,26 @@ class RoutedBank(nn.Module):
 
         return self.decode(feature, target_point, apply)
 
-    def _sorted(self, index: Tensor) -> tuple[list[int], list[int], Tensor, Tensor]:
-        """(rows per expert, present experts, sorting order, its inverse); one host sync (the counts)."""
+    def _counts(self, index: Tensor) -> tuple[list[int], list[int]]:
+        """(rows per expert, present experts): the one host sync of the sorting schemes."""
         counts = torch.bincount(index, minlength=self.num_experts).tolist()
-        present = [e for e, count in enumerate(counts) if count]
+        return counts, [e for e, count in enumerate(counts) if count]
+
+    @staticmethod
+    def _order(index: Tensor) -> tuple[Tensor, Tensor]:
+        """(stable order sorting samples by expert, its inverse)."""
         order = torch.argsort(index, stable=True)
         inverse = torch.empty_like(order)
         inverse[order] = torch.arange(order.numel(), device=order.device)
-        return counts, present, order, inverse
+        return order, inverse
 
     def _grouped(self, feature: Tensor, target_point: Tensor, index: Tensor) -> ExpertOutput:
         """Sort samples by expert and run each present expert once on its contiguous rows (one host sync)."""
-        counts, present, order, inverse = self._sorted(index)
+        counts, present = self._counts(index)
         views = WeightViews()
         if len(present) == 1:  # every sample on one expert: no reordering at all
             return self.decode_expert(feature, target_point, present[0], views)
+        order, inverse = self._order(index)
         feature, target_point = feature[order], target_point[order]
         parts: list[ExpertOutput] = []
         start = 0
@@ -174,9 +179,10 @@ class RoutedBank(nn.Module):
     def _segment(self, feature: Tensor, target_point: Tensor, index: Tensor) -> ExpertOutput:
         """Sort samples by expert once; each layer is one segmented matmul, the elementwise maths runs on the
         whole sorted batch (one host sync: the segment bounds)."""
-        counts, present, order, inverse = self._sorted(index)
+        counts, present = self._counts(index)
         if len(present) == 1:
             return self.decode_expert(feature, target_point, present[0], WeightViews())
+        order, inverse = self._order(index)
         segments, start = [], 0
         for e in present:
             segments.append((e, start, start + counts[e]))
