@@ -13,8 +13,14 @@ DATA = ["data=synthetic", "data.dataset.num_samples={train:640,val:200,test:400}
 @pytest.fixture(scope="module")
 def geminus_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("geminus")
-    run_moedrive(
-        "fit", "experiment=geminus", *DATA, "trainer.max_epochs=6", f"hydra.run.dir={run_dir}", *QUIET
+    run_moedrive(  # the paper layout (each expert owns its join); on a loaded 2-core machine this takes minutes
+        "fit",
+        "experiment=geminus",
+        *DATA,
+        "trainer.max_epochs=6",
+        f"hydra.run.dir={run_dir}",
+        *QUIET,
+        timeout=1500,
     )
     return run_dir
 
