@@ -115,6 +115,20 @@ def _known_experiments() -> set[str]:
     return {p.stem for p in folder.glob("*.yaml")}
 
 
+def _moedrive(*verb_args: str) -> None:
+    """Run a moedrive verb in a subprocess (the command a user would type); a failure ends the study."""
+    import subprocess
+
+    print(f"$ moedrive {' '.join(verb_args)}", flush=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "moedrive.cli.main", *verb_args], env={**os.environ, "PYTHONUNBUFFERED": "1"}
+    )
+    if result.returncode != 0:
+        raise SystemExit(
+            f"moedrive study: error: moedrive {' '.join(verb_args)} failed (exit {result.returncode})"
+        )
+
+
 # -- training -------------------------------------------------------------------------------------------------
 def fit_overrides(args: argparse.Namespace, data_dir: Path) -> list[str]:
     """The overrides every fit job shares (the sweep adds ``experiment=`` and ``seed=``)."""
@@ -125,6 +139,9 @@ def fit_overrides(args: argparse.Namespace, data_dir: Path) -> list[str]:
         f"trainer.max_epochs={args.epochs}",
         "trainer.deterministic=true",
         "trainer.enable_progress_bar=false",
+        # no loader worker processes: the launcher's jobs already share the cores, and joblib's loky workers
+        # cannot start a DataLoader worker (one value for every launcher, so a run resumes under any of them)
+        "data.num_workers=0",
         *args.fit_override,
     ]
 
@@ -141,7 +158,7 @@ def find_runs(runs_dir: Path) -> dict[tuple[str, int], Path]:
             config = yaml.safe_load((folder / "config.yaml").read_text())
         except (OSError, ValueError, yaml.YAMLError):
             continue
-        if not (folder / "checkpoints" / "last.ckpt").exists() or metrics.get("stage") not in (None, "fit"):
+        if not (folder / "checkpoints" / "last.ckpt").exists() or metrics.get("command") != "fit":
             continue
         found[(str(metrics.get("experiment")), int(config.get("seed", -1)))] = folder
     return found
@@ -165,10 +182,47 @@ def run_is_complete(folder: Path, args: argparse.Namespace, data_dir: Path) -> b
     )
 
 
+def _finished_since(runs_dir: Path, wanted, missing, args, data_dir: Path) -> int:
+    found = find_runs(runs_dir) if runs_dir.exists() else {}
+    return sum(1 for key in missing if key in found and run_is_complete(found[key], args, data_dir))
+
+
+def run_watched(verb_args: list[str], log: Path, count_done, total: int, poll_s: float = 5.0) -> None:
+    """Run ``moedrive <verb_args>`` in a subprocess, its output to ``log``, with a progress bar over finished
+    runs (``count_done()``) and the time left; a failure ends the study with the log's last lines."""
+    import subprocess
+
+    from tqdm import tqdm
+
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"$ moedrive {' '.join(verb_args)}\n  (output: {log})", flush=True)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with open(log, "ab") as handle, tqdm(total=total, desc="train", unit="run") as bar:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "moedrive.cli.main", *verb_args],
+            stdout=handle,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+        try:
+            while proc.poll() is None:
+                time.sleep(poll_s)
+                bar.update(max(0, count_done() - bar.n))
+        except BaseException:
+            proc.terminate()
+            proc.wait()
+            raise
+        bar.update(max(0, count_done() - bar.n))
+    if proc.returncode != 0:
+        tail = log.read_text(errors="replace").splitlines()[-15:]
+        print("\n".join(tail), file=sys.stderr)
+        raise SystemExit(
+            f"moedrive study: error: moedrive {verb_args[0]} failed (exit {proc.returncode}); log: {log}"
+        )
+
+
 def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tuple[str, int], Path]:
     """One Hydra multirun over variants x seeds (skipped when every run is already complete)."""
-    from moedrive.demo import _moedrive
-
     wanted = [(v, s) for v in args.variant_list for s in args.seed_list]
     found = find_runs(runs_dir) if runs_dir.exists() else {}
     missing = [key for key in wanted if key not in found or not run_is_complete(found[key], args, data_dir)]
@@ -186,9 +240,14 @@ def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tupl
     elif args.launcher == "slurm":
         launcher = ["+launcher=slurm"]
     try:
-        _moedrive(
-            "fit", "-m", f"experiment={','.join(args.variant_list)}", f"seed={','.join(map(str, args.seed_list))}",
-            *fit_overrides(args, data_dir), f"hydra.sweep.dir={runs_dir}", *launcher,
+        run_watched(
+            [
+                "fit", "-m", f"experiment={','.join(args.variant_list)}", f"seed={','.join(map(str, args.seed_list))}",
+                *fit_overrides(args, data_dir), f"hydra.sweep.dir={runs_dir}", *launcher,
+            ],
+            log=runs_dir / "fit.log",
+            count_done=lambda: _finished_since(runs_dir, wanted, missing, args, data_dir),
+            total=len(missing),
         )  # fmt: skip
     finally:
         os.environ.pop("OMP_NUM_THREADS", None)
@@ -350,7 +409,6 @@ def merged_records(results: dict[tuple[str, str], dict[str, Any]], label: str, r
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
-    from moedrive.demo import _moedrive
     from moedrive.sim.recorder import record_dataset
     from moedrive.study import report as study_report
     from moedrive.study.uncertainty import reliability

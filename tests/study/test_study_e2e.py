@@ -1,0 +1,110 @@
+"""One tiny ``moedrive study``: 2 variants x 2 seeds, 1 epoch, 1 route per type, 1 extra tau.
+
+Asserts the report's structure and that its numbers are the runs' numbers (the closed-loop results files, the run
+folders' metrics.json), then re-runs it to check that every piece is reused.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import pytest
+
+from moedrive.evaluation.b2d_score import score_results
+
+pytestmark = pytest.mark.slow
+
+ARGS = [
+    "--seeds", "0,1", "--variants", "single_expert,geminus", "--epochs", "1", "--max-samples", "200",
+    "--train-routes-per-type", "2", "--val-routes-per-type", "1", "--routes-per-type", "1", "--taus", "0.0",
+    "--workers", "2", "--resamples", "199", "--no-references", "--bins", "5",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    from moedrive.study.cli import main
+
+    out = tmp_path_factory.mktemp("study")
+    assert main(["--out", str(out), *ARGS]) == 0
+    return out
+
+
+def test_report_structure_and_numbers_from_the_runs(study):
+    report = json.loads((study / "report.json").read_text())
+    assert set(report) >= {"variants", "pairs", "tau_curve", "settings"}
+    assert set(report["variants"]) == {"single_expert", "geminus"}
+    for variant, row in report["variants"].items():
+        assert row["seeds"] == 2 and row["routes"] == 10
+        for key in ("driving_score", "success_rate"):
+            assert set(row[key]) == {"mean", "lo", "hi"}
+            assert row[key]["lo"] <= row[key]["mean"] <= row[key]["hi"]
+        assert set(row["abilities"]) == {
+            "merging",
+            "overtaking",
+            "emergency_brake",
+            "give_way",
+            "traffic_sign",
+        }
+        # the numbers are the closed-loop results files' numbers (mean over the seeds of the scorer's DS)
+        per_seed = []
+        for seed in (0, 1):
+            folder = study / "closed_loop" / f"{variant},seed={seed}"
+            records = [
+                r
+                for f in sorted(folder.glob("*.json"))
+                for r in json.loads(f.read_text())["_checkpoint"]["records"]
+            ]
+            assert len(records) == 10
+            per_seed.append(score_results({"_checkpoint": {"records": records}}, 10, abilities="embedded"))
+        ds = sum(s["driving_score"] for s in per_seed) / 2
+        assert math.isclose(row["driving_score"]["mean"], ds, abs_tol=1e-6)
+        assert math.isclose(
+            row["success_rate"]["mean"], sum(s["success_rate"] for s in per_seed) / 2, abs_tol=1e-6
+        )
+    pair = report["pairs"]["geminus-single_expert"]
+    assert set(pair["ds_diff"]) == {"mean", "lo", "hi"} and 0.0 <= pair["p_value"] <= 1.0
+    diff = (
+        report["variants"]["geminus"]["driving_score"]["mean"]
+        - report["variants"]["single_expert"]["driving_score"]["mean"]
+    )
+    assert math.isclose(pair["ds_diff"]["mean"], diff, abs_tol=1e-6)
+    assert [p["tau"] for p in report["tau_curve"]] == [0.0, 0.5]
+    assert report["tau_curve"][1]["driving_score"]["mean"] == pytest.approx(
+        report["variants"]["geminus"]["driving_score"]["mean"]
+    )
+    # open loop: the run folders' metrics.json, averaged over seeds
+    runs = {
+        k: json.loads((study / "runs" / v.split("/")[-1] / "metrics.json").read_text())
+        for k, v in report["runs"].items()
+    }
+    l2 = [runs[f"geminus,seed={s}"]["l2_avg"] for s in (0, 1)]
+    assert report["open_loop"]["geminus"]["l2_avg"]["mean"] == pytest.approx(sum(l2) / 2)
+    u = report["uncertainty"]
+    assert u["checkpoints"] == 2 and sum(b["frames"] for b in u["bins"]) == u["frames"] > 0
+    assert report["settings"]["seeds"] == [0, 1] and report["settings"]["routes"] == 10
+    text = (study / "report.md").read_text()
+    assert "Pairwise comparisons" in text and "65.39" in text and "Ordering" in text
+    for png in (
+        "ds_per_variant.png",
+        "ds_vs_tau.png",
+        "utilization_per_ability.png",
+        "uncertainty_reliability.png",
+    ):
+        assert (study / png).stat().st_size > 1000
+
+
+def test_rerun_reuses_every_piece(study, capsys):
+    from moedrive.study.cli import main
+
+    before = {p: p.stat().st_mtime_ns for p in (study / "closed_loop").rglob("*.json")}
+    ckpts = {p: p.stat().st_mtime_ns for p in (study / "runs").rglob("last.ckpt")}
+    start = time.perf_counter()
+    assert main(["--out", str(study), *ARGS]) == 0
+    out = capsys.readouterr().out
+    assert "complete" in out and "reused" in out
+    assert {p: p.stat().st_mtime_ns for p in (study / "closed_loop").rglob("*.json")} == before
+    assert {p: p.stat().st_mtime_ns for p in (study / "runs").rglob("last.ckpt")} == ckpts
+    assert time.perf_counter() - start < 120
