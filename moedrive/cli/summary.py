@@ -19,25 +19,29 @@ import sys
 from pathlib import Path
 from typing import Any
 
-CONFIG_MODULE = "moedrive.conf"
-
 
 def compose_config(overrides: list[str]) -> Any:
-    """The composed config of ``moedrive fit <overrides>`` (same package config, same registered parts)."""
-    import warnings
+    """The composed config of ``moedrive fit <overrides>``: the CLI's own composition (same package config, same
+    typed parts and plugins, same override checks); a composition error is one line naming the key."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
 
-    import hydra
-    from hydra.core.global_hydra import GlobalHydra
-
-    from moedrive.cli.hydra_app import check_group_overrides, register_parts_with_hydra
+    from moedrive.cli.hydra_app import (
+        ConfigSelectionError,
+        check_group_overrides,
+        compose,
+        composition_error,
+        register_parts_with_hydra,
+    )
+    from moedrive.cli.run_config import register_resolvers
 
     register_parts_with_hydra()
+    register_resolvers()
     check_group_overrides(overrides)
-    if GlobalHydra.instance().is_initialized():
-        GlobalHydra.instance().clear()
-    with warnings.catch_warnings(), hydra.initialize_config_module(CONFIG_MODULE, version_base="1.3"):
-        warnings.filterwarnings("ignore", message=".*validated against ConfigStore schema.*")
-        return hydra.compose("config", overrides=[*overrides, "++command=fit"])
+    try:
+        return compose(overrides, "fit")
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigSelectionError(composition_error(exc)) from exc
 
 
 def summarize(overrides: list[str]) -> dict[str, Any]:
@@ -80,12 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         "--json", type=Path, default=None, metavar="FILE", help="also write the counts as JSON"
     )
     args = parser.parse_args(argv)
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
     try:
         summary = summarize(list(args.overrides))
-    except (HydraException, OmegaConfBaseException, ValueError) as exc:
+    except ValueError as exc:  # composition errors, the parts' value checks, weights that cannot be had
         print(f"moedrive summary: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     print(format_table(summary))
