@@ -107,3 +107,15 @@ def test_summary_of_the_composed_paper_configs(tmp_path):
         lora["experts"] == {"global": DECODER, **{name: adapter for name in SCENE[1:]}} and adapter == 41_016
     )
     assert lora["total"] == 24_110_281
+
+
+def test_summary_is_a_moedrive_command(tmp_path):
+    from moedrive.testing import run_moedrive
+
+    path = tmp_path / "counts.json"
+    result = run_moedrive("summary", "experiment=scenario_moe", "model/join=shared", "--json", str(path))
+    counts = json.loads(path.read_text())
+    assert set(counts) == {"total", "parts", "experts", "router_input_dim"}
+    assert counts["router_input_dim"] == 256 and len(counts["experts"]) == 5  # data=synthetic: small backbone
+    assert sum(counts["parts"].values()) == counts["total"]
+    assert "router input width: 256" in result.stdout and "merging" in result.stdout
