@@ -233,10 +233,15 @@ def _where(trainer: L.Trainer) -> str:
 
 
 def last_checkpoint_note(trainer: L.Trainer) -> str:
-    paths = [
-        Path(cb.last_model_path) for cb in trainer.checkpoint_callbacks if getattr(cb, "last_model_path", "")
-    ]
-    existing = [p for p in paths if p.exists()]
+    """Which checkpoint is left to resume from (the step-wise or epoch-end ``last.ckpt``, else any)."""
+    paths = []
+    for cb in trainer.checkpoint_callbacks:
+        if getattr(cb, "dirpath", None):
+            paths.append(Path(cb.dirpath) / LAST)
+        paths += [
+            Path(p) for p in (getattr(cb, "last_model_path", ""), getattr(cb, "best_model_path", "")) if p
+        ]
+    existing = [p for p in paths if p.is_file()]
     if not existing:
         return "no checkpoint was written"
     return f"no checkpoint was written at this step; the last one is {existing[0]}"
