@@ -69,6 +69,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default="0.0,0.25,0.75,1.01",
         help="extra GEMINUS thresholds driven closed loop ('' for none)",
     )
+    parser.add_argument(
+        "--tau-seeds",
+        type=int,
+        default=None,
+        help="how many of --seeds (the first ones) are driven at the extra taus (default: all)",
+    )
     parser.add_argument("--launcher", choices=LAUNCHERS, default="joblib", help="Hydra launcher of the fits")
     parser.add_argument(
         "--workers", type=int, default=2, help="parallel processes (recording, fits, driving)"
@@ -91,6 +97,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     for v in args.variant_list:
         if v not in known:
             parser.error(f"--variants: unknown experiment {v!r}; known: {', '.join(sorted(known))}")
+    args.tau_seed_list = (
+        args.seed_list[: args.tau_seeds] if args.tau_seeds is not None else list(args.seed_list)
+    )
+    if args.tau_seeds is not None and not 1 <= args.tau_seeds <= len(args.seed_list):
+        parser.error(
+            f"--tau-seeds must lie in 1..{len(args.seed_list)} (the number of --seeds), got {args.tau_seeds}"
+        )
     if not args.seed_list or not args.variant_list:
         parser.error("--seeds and --variants need at least one value each")
     if args.taus.strip() and "geminus" not in args.variant_list:
@@ -369,7 +382,7 @@ def closed_loop_tasks(
     for (variant, seed), folder in runs.items():
         ckpt = str(folder / "checkpoints" / "last.ckpt")
         models.append({"label": model_label(variant, seed), "kind": "planner", "ckpt": ckpt})
-        if variant == "geminus":
+        if variant == "geminus" and seed in args.tau_seed_list:
             for tau in args.tau_list:
                 if math.isclose(tau, taus_default.get(seed, float("nan"))):
                     continue  # the default-tau run above is that point
@@ -480,6 +493,7 @@ def main(argv: list[str] | None = None) -> int:
         "train_clips": summary.get("train_clips"),
         "val_clips": summary.get("val_clips"),
         "taus": args.tau_list,
+        "tau_seeds": args.tau_seed_list,
         "default_tau": sorted(set(taus_default.values())),
         "launcher": args.launcher,
         "workers": args.workers,
@@ -497,6 +511,7 @@ def main(argv: list[str] | None = None) -> int:
         variants=args.variant_list,
         seeds=args.seed_list,
         taus=args.tau_list,
+        tau_seeds=args.tau_seed_list,
         taus_default=taus_default,
         uncertainty=uncertainty,
         settings=settings,

@@ -200,6 +200,7 @@ def build_report(
     variants: Sequence[str],
     seeds: Sequence[int],
     taus: Sequence[float],
+    tau_seeds: Sequence[int] | None = None,
     taus_default: Mapping[int, float],
     uncertainty: Mapping[str, Any] | None,
     settings: Mapping[str, Any],
@@ -237,6 +238,7 @@ def build_report(
             "ds_diff_width": ds.diff.width,
         }
     tau_curve = []
+    tau_seeds = list(seeds if tau_seeds is None else tau_seeds)
     if "geminus" in variants:
         default = sorted(set(taus_default.values()))
         points = sorted({*taus, *default})
@@ -244,13 +246,14 @@ def build_report(
             labels = [
                 model_label("geminus", s) if math.isclose(tau, taus_default.get(s, float("nan")))
                 else model_label("geminus", s, tau)
-                for s in seeds
+                for s in tau_seeds
             ]  # fmt: skip
             m, _, first = model_matrices(records, labels)
             tau_curve.append(
                 {
                     "tau": tau,
                     "default": any(math.isclose(tau, d) for d in default),
+                    "seeds": len(tau_seeds),
                     "driving_score": stats.mean_interval(m["ds"], n_resamples=resamples).as_dict(),
                     "success_rate": stats.mean_interval(m["success"], n_resamples=resamples).as_dict(),
                 }
@@ -358,7 +361,7 @@ def plot_uncertainty(analysis: Mapping[str, Any], path: Path) -> None:
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(6, 4.6), dpi=120, sharex=True, height_ratios=[3, 1])
     for name in analysis["experts"]:
         if name != "global":
-            ax.plot(centres, [b["l2"][name] for b in bins], ":", lw=1, alpha=0.7, label=name)
+            ax.plot(centres, [b["l2"][name] for b in bins], ":.", lw=1, alpha=0.7, label=name)
     ax.plot(centres, [b["l2_global"] for b in bins], "k-o", lw=2, label="Global Expert")
     ax.plot(centres, [b["l2_router_choice"] for b in bins], "r-s", lw=2, label="router's scene expert")
     if bins and "l2_label_expert" in bins[0]:
@@ -441,10 +444,12 @@ def paper_table(report: Mapping[str, Any]) -> str:
 
 
 def tau_table(report: Mapping[str, Any]) -> str:
-    lines = ["| tau | Driving Score [95% CI] | Success Rate [95% CI] |", "|---:|---:|---:|"]
+    lines = ["| tau | Seeds | Driving Score [95% CI] | Success Rate [95% CI] |", "|---:|---:|---:|---:|"]
     for p in report["tau_curve"]:
         mark = " (trained default)" if p["default"] else ""
-        lines.append(f"| {p['tau']:g}{mark} | {ci(p['driving_score'])} | {ci(p['success_rate'])} |")
+        lines.append(
+            f"| {p['tau']:g}{mark} | {p.get('seeds', '-')} | {ci(p['driving_score'])} | {ci(p['success_rate'])} |"
+        )
     return "\n".join(lines)
 
 

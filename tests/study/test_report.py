@@ -1,0 +1,110 @@
+"""report.json from hand-made closed-loop records: the keys, the numbers, the scorer cross-check."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from moedrive.evaluation.b2d_score import make_route_record
+from moedrive.sim.scenarios import suite
+from moedrive.study import report as study_report
+from moedrive.study.cli import model_label
+
+ROUTES = suite(2, first_index=2000)  # 20 routes, 2 per type
+SEEDS = [0, 1, 2]
+VARIANTS = ["single_expert", "geminus"]
+
+
+def _records(completion: np.ndarray) -> list[dict]:
+    """Leaderboard records: a route completed 100% without infraction is a success; otherwise its DS = completion."""
+    out = []
+    for i, (spec, c) in enumerate(zip(ROUTES, completion)):
+        record = make_route_record(
+            route_id=f"RouteScenario_{spec.route_id}_rep0",
+            scenario_name=spec.sim_type,
+            route_completion_pct=float(c),
+            infractions={},
+            index=i,
+            meta={"expert_log": ["global"] * 3 + ["merging"]},
+        )
+        out.append(record)
+    return out
+
+
+def _report(shift: float = 20.0) -> dict:
+    rng = np.random.default_rng(0)
+    records = {}
+    for seed in SEEDS:
+        base = rng.choice([40.0, 100.0], size=len(ROUTES))
+        records[model_label("single_expert", seed)] = _records(base)
+        better = np.minimum(base + shift, 100.0)
+        records[model_label("geminus", seed)] = _records(better)
+        records[model_label("geminus", seed, 0.0)] = _records(base)
+    records["expert"] = _records(np.full(len(ROUTES), 100.0))
+    metrics = {"l2_avg": 1.0, "l2": {"0.5": 0.5, "1.0": 0.8, "1.5": 1.2, "2.0": 1.5}, "router_accuracy": None}
+    open_loop = {model_label(v, s): {**metrics, "l2_avg": 1.0 + s} for v in VARIANTS for s in SEEDS}
+    return study_report.build_report(
+        records=records,
+        routes=ROUTES,
+        runs={},
+        open_loop=open_loop,
+        variants=VARIANTS,
+        seeds=SEEDS,
+        taus=[0.0],
+        taus_default={s: 0.5 for s in SEEDS},
+        uncertainty=None,
+        settings={
+            "seeds": SEEDS, "variants": VARIANTS, "machine": "test", "epochs": 1, "max_samples": 10,
+            "train_clips": 1, "val_clips": 1, "routes": len(ROUTES), "routes_per_type": 2, "first_index": 2000,
+        },  # fmt: skip
+        resamples=199,
+    )
+
+
+def test_report_json_keys_and_numbers(tmp_path):
+    report = _report()
+    assert set(report) >= {"variants", "pairs", "tau_curve", "settings", "open_loop", "paper", "ordering"}
+    for v in VARIANTS:
+        row = report["variants"][v]
+        assert row["seeds"] == 3 and row["routes"] == len(ROUTES)
+        assert set(row["driving_score"]) == {"mean", "lo", "hi"} and set(row["success_rate"]) == {
+            "mean",
+            "lo",
+            "hi",
+        }
+        assert set(row["abilities"]) == {
+            "merging",
+            "overtaking",
+            "emergency_brake",
+            "give_way",
+            "traffic_sign",
+        }
+    single = report["variants"]["single_expert"]["driving_score"]["mean"]
+    geminus = report["variants"]["geminus"]["driving_score"]["mean"]
+    assert geminus > single
+    pair = report["pairs"]["geminus-single_expert"]
+    assert set(pair) >= {"ds_diff", "p_value", "sr_diff", "significant"}
+    assert pair["ds_diff"]["mean"] == pytest.approx(geminus - single)
+    assert pair["ds_diff"]["lo"] > 0 and pair["p_value"] < 0.05 and pair["significant"]
+    # the trained tau (0.5) is the geminus row; tau 0 is the base policy again
+    assert [p["tau"] for p in report["tau_curve"]] == [0.0, 0.5]
+    assert report["tau_curve"][0]["driving_score"]["mean"] == pytest.approx(single)
+    assert report["tau_curve"][1]["driving_score"]["mean"] == pytest.approx(geminus)
+    assert report["open_loop"]["geminus"]["l2_avg"]["mean"] == pytest.approx(2.0)
+    assert report["references"]["expert"]["driving_score"]["mean"] == pytest.approx(100.0)
+    assert report["ordering"]["claims"][0]["verdict"] == "reproduced (significant)"
+    path = study_report.write(tmp_path, report)
+    text = path.read_text()
+    assert "| GEMINUS (1+2+3) - SingleExpert-E2E |" not in text  # the pair row uses the short titles
+    assert "GEMINUS - SingleExpert-E2E" in text and "**yes**" in text
+    assert json.loads((tmp_path / "report.json").read_text())["pairs"]["geminus-single_expert"]["significant"]
+    assert (tmp_path / "ds_per_variant.png").exists() and (tmp_path / "ds_vs_tau.png").exists()
+
+
+def test_routes_must_match_between_models():
+    records = {model_label("single_expert", 0): _records(np.full(len(ROUTES), 50.0))}
+    records[model_label("single_expert", 1)] = list(reversed(records[model_label("single_expert", 0)]))
+    with pytest.raises(study_report.StudyError, match="other routes"):
+        study_report.model_matrices(records, [model_label("single_expert", s) for s in (0, 1)])
