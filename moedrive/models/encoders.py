@@ -2,6 +2,13 @@
 
 Both live in the ``encoder`` registry. An image encoder maps a uint8 RGB batch ``[B, 3, H, W]`` to a feature
 vector; a measurement encoder maps (speed, target point, command one-hot) to a feature vector.
+
+Pretrained weights (the paper's ImageNet ResNet-34, ``pretrained: true`` in ``conf/model/image_encoder/resnet34``)
+come from ``weights_path`` (a local torchvision / timm state dict) when given, else through timm (its cache, or a
+download). Whether they can be had is checked before anything is built (:func:`check_weights_source`, called by
+``validate_model_config``): offline without a file, one :class:`WeightsLoadError` line says how to supply one.
+Inside :func:`pretrained_weights_disabled` (a checkpoint's weights about to be loaded, a parameter count) nothing
+is downloaded or read.
 """
 
 from __future__ import annotations
