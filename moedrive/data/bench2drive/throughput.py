@@ -8,9 +8,11 @@ building, collation, inter-process transfer). Both measure a warm steady state: 
 have done one warm-up batch before the clock starts, and nothing is prefetched into the timed part.
 
 Each result has two rates: ``samples_per_s`` (wall clock) and ``samples_per_cpu_s`` (samples per CPU-second of
-every process involved: the workers, read from ``/proc/<pid>/stat``, plus this process). On a shared machine the
-wall-clock rate mostly measures how long the scheduler kept the workers waiting; CPU time measures the work done,
-so the ratio of two CPU rates is what the benchmark compares (``None`` where ``/proc`` is unavailable).
+the processes that produce the samples: the worker processes, read from ``/proc/<pid>/task/*/schedstat``, or this
+process when there are none). On a shared machine the wall-clock rate mostly measures how long the scheduler kept the
+workers waiting; CPU time measures the work done, so the ratio of two CPU rates is what the benchmark compares
+(``None`` where ``/proc`` is unavailable). The consuming process (the trainer receiving batches) is not counted:
+it runs on its own core in parallel with the workers, as in training.
 
 :func:`cache_read_report` is what ``moedrive data index --cache`` prints: the cache's size against the source
 JPEGs, its build time and the read speed of one worker (torch-free: it reads through :class:`FrameCache`).
@@ -36,35 +38,51 @@ if TYPE_CHECKING:
 _TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
+def _task_cpu_seconds(pid: int) -> float:
+    """CPU seconds of every thread of ``pid``: ``schedstat`` (nanoseconds), else ``stat`` (clock ticks)."""
+    try:
+        total = 0
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/schedstat") as f:
+                total += int(f.read().split()[0])
+        if total > 0:
+            return total / 1e9
+    except (OSError, ValueError, IndexError):
+        pass
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / _TICK  # utime, stime (fields 14 and 15 of stat)
+
+
 def process_cpu_seconds(pids: Iterable[int]) -> float | None:
-    """User + system CPU seconds of the live processes ``pids`` (``None`` if one cannot be read)."""
+    """CPU seconds of the live processes ``pids`` (``None`` if one cannot be read)."""
     total = 0.0
     for pid in pids:
         try:
-            with open(f"/proc/{pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
+            total += _task_cpu_seconds(pid)
+        except (OSError, ValueError, IndexError):
             return None
-        total += (int(fields[11]) + int(fields[12])) / _TICK  # utime, stime (fields 14 and 15 of stat)
     return total
 
 
 class _CpuClock:
-    """CPU seconds of this process plus a set of worker processes, between :meth:`start` and :meth:`stop`."""
+    """CPU seconds of the worker processes ``pids`` (of this process when there are none), between
+    :meth:`start` and :meth:`stop`."""
 
     def __init__(self, pids: Sequence[int]) -> None:
         self.pids = list(pids)
 
+    def _now(self) -> float | None:
+        return process_cpu_seconds(self.pids) if self.pids else time.process_time()
+
     def start(self) -> None:
-        self._own = time.process_time()
-        self._workers = process_cpu_seconds(self.pids)
+        self._start = self._now()
 
     def stop(self) -> float | None:
-        own = time.process_time() - self._own
-        workers = process_cpu_seconds(self.pids)
-        if self._workers is None or workers is None:
+        end = self._now()
+        if self._start is None or end is None:
             return None
-        return own + workers - self._workers
+        return end - self._start
 
 
 def _dataset(root: str | os.PathLike[str], split: str, cfg: Mapping[str, Any] | None) -> Bench2DriveDataset:
