@@ -47,7 +47,7 @@ def test_ablation_multirun_writes_four_runs_with_metrics(tmp_path):
         "geminus": ["global", "merging", "overtaking", "emergency_brake", "give_way", "traffic_sign"],
     }
     for experiment, experts in expected_experts.items():
-        run_dir = sweep / experiment
+        run_dir = sweep / f"experiment={experiment}"
         metrics = read_metrics(run_dir)
         assert set(metrics) >= METRIC_KEYS
         assert list(metrics["l2"]) == ["0.5", "1.0", "1.5", "2.0"]
@@ -58,7 +58,7 @@ def test_ablation_multirun_writes_four_runs_with_metrics(tmp_path):
         assert (metrics["router_accuracy"] is not None) == has_router
         assert (run_dir / "config.yaml").is_file() and (run_dir / "checkpoints" / "last.ckpt").is_file()
         assert (run_dir / "checkpoints" / "best.ckpt").is_file()
-    assert "| geminus |" in result.stdout and (sweep / "ablation.md").is_file()
+    assert "| experiment=geminus |" in result.stdout and (sweep / "ablation.md").is_file()
 
 
 def test_checkpoints_load_weights_only_with_plain_hyperparameters(tmp_path):
