@@ -9,6 +9,7 @@ draws from the global RNG.
 from __future__ import annotations
 
 import os
+import signal
 from typing import Any
 
 import lightning as L
@@ -18,6 +19,22 @@ from torch.utils.data import DataLoader, Dataset
 from moedrive.data import build_dataset
 from moedrive.training.module import _plain
 from moedrive.training.reliability import ResumableDataLoader, ResumableSampler
+
+
+def worker_init(worker_id: int) -> None:
+    """Loader workers ignore preemption signals: the main process saves a checkpoint first, then shuts them down.
+
+    A scheduler signals every process of a job; a worker dying of SIGTERM would make the main process fail
+    ("DataLoader worker exited unexpectedly") before it could write ``last.ckpt``. Workers still exit when the
+    main process ends (torch's shutdown, or its watchdog when the parent is gone). Lightning's worker seeding
+    (``seed_everything(workers=True)``) is applied as Lightning would have added it.
+    """
+    for signum in (signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2):
+        signal.signal(signum, signal.SIG_IGN)
+    if os.environ.get("PL_SEED_WORKERS") == "1":
+        from lightning.fabric.utilities.seed import pl_worker_init_function
+
+        pl_worker_init_function(worker_id)
 
 
 def auto_workers() -> int:
@@ -76,6 +93,7 @@ class DrivingDataModule(L.LightningDataModule):
             batch_size=batch_size,
             shuffle=shuffle,
             num_workers=self.num_workers,
+            worker_init_fn=worker_init if self.num_workers > 0 else None,
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
             drop_last=False,
@@ -94,6 +112,7 @@ class DrivingDataModule(L.LightningDataModule):
                 dataset, num_replicas=world_size, rank=rank, shuffle=True, seed=self.seed
             ),
             num_workers=self.num_workers,
+            worker_init_fn=worker_init if self.num_workers > 0 else None,
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
             drop_last=False,

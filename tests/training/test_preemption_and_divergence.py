@@ -166,3 +166,24 @@ def test_diverging_learning_rate_exits_1_naming_the_loss_and_leaves_strict_json(
         json.loads(path.read_text(), parse_constant=refuse)
     assert not (tmp_path / "metrics.json").exists()
     assert json.loads((tmp_path / "attempts.json").read_text())[-1]["outcome"] == "diverged"
+
+
+class SignalDispositions(torch.utils.data.Dataset):
+    def __len__(self):
+        return 2
+
+    def __getitem__(self, i):
+        return torch.tensor([signal.getsignal(s) == signal.SIG_IGN for s in (signal.SIGTERM, signal.SIGUSR1)])
+
+
+def test_loader_workers_leave_preemption_signals_to_the_main_process(monkeypatch):
+    from moedrive.training.datamodule import DrivingDataModule
+
+    datamodule = DrivingDataModule(
+        {"name": "synthetic"}, batch_size=2, eval_batch_size=2, num_workers=1, seed=0
+    )
+    monkeypatch.setattr(datamodule, "dataset", lambda split: SignalDispositions())
+    for loader in (datamodule.train_dataloader(), datamodule.val_dataloader()):
+        (batch,) = list(loader)
+        assert batch.all()  # both signals ignored in the worker
+    assert signal.getsignal(signal.SIGTERM) != signal.SIG_IGN  # not in this process
