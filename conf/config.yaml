@@ -24,8 +24,8 @@ resume: true          # fit: resume from <run dir>/checkpoints/last.ckpt when it
 # Print them with: moedrive fit --cfg job
 
 runtime:              # image-encoder speed-ups, each tested to match eager fp32 (docs/performance.md)
-  channels_last: false
-  bf16: false
+  channels_last: null   # null: on when training on CUDA, off on CPU
+  bf16: null            # null: bf16 autocast on CUDA, off on CPU (slower there)
   compile: false
 
 plugins:

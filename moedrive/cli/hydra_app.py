@@ -141,6 +141,23 @@ def prepare_run(cfg: DictConfig, verb: str, run_dir: Path) -> tuple[DictConfig, 
     return cfg, resume_from
 
 
+def resolve_runtime(runtime: Any, accelerator: Any) -> dict[str, Any]:
+    """``runtime`` with ``null`` (auto) switches decided: bf16 autocast and channels-last on when training on CUDA.
+
+    Both are tested to match eager fp32 (docs/performance.md); on CPU they stay off (bf16 is slower there).
+    """
+    options = dict(
+        OmegaConf.to_container(runtime, resolve=True) if isinstance(runtime, DictConfig) else runtime or {}
+    )
+    auto = [k for k in ("channels_last", "bf16") if k in options and options[k] is None]
+    if auto:
+        import torch
+
+        cuda = str(accelerator or "cpu") in ("gpu", "cuda", "auto") and torch.cuda.is_available()
+        options.update({k: cuda for k in auto})
+    return options
+
+
 def job_identity() -> dict[str, Any]:
     """Which sweep (if any) this job belongs to, and its own command-line overrides: the ablation table's keys."""
     from hydra.core.hydra_config import HydraConfig
@@ -207,7 +224,10 @@ def _run_verb_in_folder(cfg: DictConfig) -> dict[str, Any] | None:
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
     module = MoEDriveModule(
-        model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer, runtime=cfg.get("runtime")
+        model=cfg.model,
+        loss=cfg.loss,
+        optimizer=cfg.optimizer,
+        runtime=resolve_runtime(cfg.get("runtime"), cfg.trainer.get("accelerator")),
     )
     datamodule = DrivingDataModule(**OmegaConf.to_container(cfg.data, resolve=True), seed=int(cfg.seed))
     callbacks: list[Any] = build_callbacks(cfg, run_dir)  # conf/callbacks/, +callbacks.<name>=...
