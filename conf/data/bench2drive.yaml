@@ -1,5 +1,9 @@
 # @package _global_
 # Bench2Drive-base clips as published. Point data.dataset.root at the folder of clip folders.
+defaults:
+  - /schema/dataset/bench2drive@data.dataset   # typed by the dataset's config dataclass
+  - _self_
+
 data:
   dataset:
     name: bench2drive

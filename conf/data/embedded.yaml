@@ -1,6 +1,7 @@
 # @package _global_
 # Clips recorded by the embedded simulator's expert (`moedrive sim record --out DIR`), in the Bench2Drive format.
 defaults:
+  - /schema/dataset/bench2drive@data.dataset   # typed by the dataset's config dataclass
   - override /model/image_encoder: small
 
 data:

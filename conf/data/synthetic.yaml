@@ -1,6 +1,7 @@
 # @package _global_
 # Procedural data whose image cue reveals the scenario (tests, first runs). Small images -> small backbone.
 defaults:
+  - /schema/dataset/synthetic@data.dataset   # typed by the dataset's config dataclass
   - override /model/image_encoder: small
 
 data:
