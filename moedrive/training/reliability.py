@@ -316,7 +316,10 @@ class PreemptionCheckpoint(L.Callback):
             )
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        # after Lightning registered its own handlers (Trainer._run), so ours take precedence
+        # after Lightning registered its own handlers (Trainer._run), so ours take precedence; a SIGTERM that
+        # Lightning's handler caught before (during setup or the sanity check) counts as ours
+        if getattr(trainer, "received_sigterm", False) and self.received is None:
+            self.received = signal.SIGTERM
         if threading.current_thread() is not threading.main_thread():
             return
         for signum in self.signals:
@@ -335,6 +338,8 @@ class PreemptionCheckpoint(L.Callback):
         self._restore_handlers()
 
     def _maybe_stop(self, trainer: L.Trainer) -> None:
+        if getattr(trainer, "received_sigterm", False) and self.received is None:
+            self.received = signal.SIGTERM  # Lightning's own handler (e.g. re-installed by other code)
         if not trainer.strategy.reduce_boolean_decision(self.received is not None, all=False):
             return
         signum = self.received or signal.SIGTERM

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import signal
 
+import pytest
 import torch
 from conftest import STEPS_PER_EPOCH, fit_args, interrupt_when, results, saved_step, start_fit
 
@@ -54,6 +55,7 @@ def test_loader_resumes_at_the_saved_batch_and_the_order_depends_on_seed_and_epo
     assert after_epoch.sampler.epoch == 3 and len([b for b in after_epoch]) == 13
 
 
+@pytest.mark.slow
 def test_kill9_mid_epoch_then_damaged_last_then_sigterm_resumes_to_the_uninterrupted_figures(
     baseline, tmp_path
 ):
@@ -91,6 +93,7 @@ def test_kill9_mid_epoch_then_damaged_last_then_sigterm_resumes_to_the_uninterru
     assert (run / "logs" / "metrics.csv").is_file() and (run / "logs" / "attempt-2" / "metrics.csv").is_file()
 
 
+@pytest.mark.slow
 def test_kill9_at_an_epoch_boundary_resumes_to_the_uninterrupted_figures(baseline, tmp_path):
     run = tmp_path / "run"
     rc = interrupt_when(start_fit(run), run, STEPS_PER_EPOCH, signal.SIGKILL, also="checkpoints/best.ckpt")

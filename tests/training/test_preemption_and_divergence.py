@@ -187,3 +187,17 @@ def test_loader_workers_leave_preemption_signals_to_the_main_process(monkeypatch
         (batch,) = list(loader)
         assert batch.all()  # both signals ignored in the worker
     assert signal.getsignal(signal.SIGTERM) != signal.SIG_IGN  # not in this process
+
+
+class SignalDuringSanityCheck(L.Callback):
+    def on_sanity_check_start(self, trainer, pl_module):
+        os.kill(os.getpid(), signal.SIGTERM)  # Lightning's own handler is the one installed now
+
+
+def test_sigterm_before_training_starts_stops_after_the_first_step_not_with_exit_0(tmp_path):
+    run = trainer(tmp_path, SignalDuringSanityCheck())
+    run.num_sanity_val_steps = 1
+    with pytest.raises(Preempted) as caught:
+        run.fit(Tiny(), loader(), loader())
+    assert caught.value.exit_code == 143
+    assert inspect_checkpoint(tmp_path / "last.ckpt", for_resume=True).global_step == 1
