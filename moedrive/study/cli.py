@@ -63,19 +63,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--train-routes-per-type", type=int, default=6, help="recorded expert clips per type")
     parser.add_argument("--val-routes-per-type", type=int, default=1)
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the recorded routes")
-    parser.add_argument("--max-samples", type=int, default=4000, help="samples per split, evenly spread")
+    parser.add_argument(
+        "--max-samples", type=int, default=3000, help="samples per split, evenly spread (default 3000)"
+    )
     parser.add_argument(
         "--taus",
-        default="0.0,0.25,0.75,1.01",
-        help="extra GEMINUS thresholds driven closed loop ('' for none)",
+        default="0.0,1.01",
+        help="extra GEMINUS thresholds driven closed loop (default 0.0 = always the Global Expert, 1.01 = never; "
+        "'' for none)",
     )
     parser.add_argument(
         "--tau-seeds",
         type=int,
-        default=None,
-        help="how many of --seeds (the first ones) are driven at the extra taus (default: all)",
+        default=1,
+        help="how many of --seeds (the first ones) are driven at the extra taus (default 1; 0: all)",
     )
-    parser.add_argument("--launcher", choices=LAUNCHERS, default="joblib", help="Hydra launcher of the fits")
+    parser.add_argument("--launcher", choices=LAUNCHERS, default="joblib", help="Hydra launcher of the fits (default joblib)")
     parser.add_argument(
         "--workers", type=int, default=2, help="parallel processes (recording, fits, driving)"
     )
@@ -97,13 +100,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     for v in args.variant_list:
         if v not in known:
             parser.error(f"--variants: unknown experiment {v!r}; known: {', '.join(sorted(known))}")
-    args.tau_seed_list = (
-        args.seed_list[: args.tau_seeds] if args.tau_seeds is not None else list(args.seed_list)
-    )
-    if args.tau_seeds is not None and not 1 <= args.tau_seeds <= len(args.seed_list):
-        parser.error(
-            f"--tau-seeds must lie in 1..{len(args.seed_list)} (the number of --seeds), got {args.tau_seeds}"
-        )
+    if args.tau_seeds < 0:
+        parser.error(f"--tau-seeds must be >= 0, got {args.tau_seeds}")
+    args.tau_seed_list = list(args.seed_list[: args.tau_seeds] if args.tau_seeds else args.seed_list)
     if not args.seed_list or not args.variant_list:
         parser.error("--seeds and --variants need at least one value each")
     if args.taus.strip() and "geminus" not in args.variant_list:

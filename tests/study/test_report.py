@@ -56,8 +56,16 @@ def _report(shift: float = 20.0) -> dict:
         taus_default={s: 0.5 for s in SEEDS},
         uncertainty=None,
         settings={
-            "seeds": SEEDS, "variants": VARIANTS, "machine": "test", "epochs": 1, "max_samples": 10,
-            "train_clips": 1, "val_clips": 1, "routes": len(ROUTES), "routes_per_type": 2, "first_index": 2000,
+            "seeds": SEEDS,
+            "variants": VARIANTS,
+            "machine": "test",
+            "epochs": 1,
+            "max_samples": 10,
+            "train_clips": 1,
+            "val_clips": 1,
+            "routes": len(ROUTES),
+            "routes_per_type": 2,
+            "first_index": 2000,
         },  # fmt: skip
         resamples=199,
     )

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow
 
 ARGS = [
     "--seeds", "0,1", "--variants", "single_expert,geminus", "--epochs", "1", "--max-samples", "200",
-    "--train-routes-per-type", "2", "--val-routes-per-type", "1", "--routes-per-type", "1", "--taus", "0.0",
+    "--train-routes-per-type", "2", "--val-routes-per-type", "1", "--routes-per-type", "1", "--taus", "0.0", "--tau-seeds", "0",
     "--workers", "2", "--resamples", "199", "--no-references", "--bins", "5",
 ]  # fmt: skip
 
