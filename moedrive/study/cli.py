@@ -78,7 +78,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=1,
         help="how many of --seeds (the first ones) are driven at the extra taus (default 1; 0: all)",
     )
-    parser.add_argument("--launcher", choices=LAUNCHERS, default="joblib", help="Hydra launcher of the fits (default joblib)")
+    parser.add_argument(
+        "--launcher", choices=LAUNCHERS, default="joblib", help="Hydra launcher of the fits (default joblib)"
+    )
     parser.add_argument(
         "--workers", type=int, default=2, help="parallel processes (recording, fits, driving)"
     )
@@ -176,6 +178,22 @@ def find_runs(runs_dir: Path) -> dict[tuple[str, int], Path]:
     return found
 
 
+_NEUTRAL = ("experiment", "seed", "launcher", "trainer.max_epochs", "trainer.enable_progress_bar")
+
+
+def _same_overrides(recorded: dict[str, Any], wanted: list[str]) -> bool:
+    """The run was trained with exactly the study's fit overrides (other than the swept and neutral keys)."""
+
+    def norm(items: dict[str, Any]) -> dict[str, str]:
+        return {
+            k.lstrip("+"): str(v).lower()
+            for k, v in items.items()
+            if k.lstrip("+") not in _NEUTRAL and not k.lstrip("+").startswith("hydra.")
+        }
+
+    return norm(recorded) == norm(dict(o.split("=", 1) for o in wanted))
+
+
 def run_is_complete(folder: Path, args: argparse.Namespace, data_dir: Path) -> bool:
     """A finished fit of this study's settings: every epoch done, same data and sample cap."""
     import yaml
@@ -186,6 +204,8 @@ def run_is_complete(folder: Path, args: argparse.Namespace, data_dir: Path) -> b
     except (OSError, ValueError, yaml.YAMLError):
         return False
     dataset = (config.get("data") or {}).get("dataset") or {}
+    if not _same_overrides(metrics.get("overrides") or {}, fit_overrides(args, data_dir)):
+        return False
     return (
         int(metrics.get("epoch", -1)) + 1 >= args.epochs
         and int((config.get("trainer") or {}).get("max_epochs", -1)) == args.epochs
@@ -417,6 +437,27 @@ def merged_records(results: dict[tuple[str, str], dict[str, Any]], label: str, r
     return [by_id[f"RouteScenario_{r.route_id}_rep0"] for r in routes]
 
 
+# CPU-seconds measured on this project's 2-core x86_64 machines (docs/study.md, "Cost and defaults")
+FIT_STARTUP_CPU_S = 9.0
+FIT_CPU_S_PER_SAMPLE_EPOCH = 3.5 / 800  # an epoch over 400 train + 400 val samples: ~3.5 CPU-s
+ROUTE_CPU_S = {"planner": 2.0, "expert": 0.6, "zero": 0.2}
+VAL_FRAMES_PER_CLIP = 170
+
+
+def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
+    """Rough wall minutes per stage on an idle machine with ``os.cpu_count()`` cores (the unit costs above)."""
+    cores = max(1, min(os.cpu_count() or 1, args.workers))
+    n_runs = len(args.variant_list) * len(args.seed_list)
+    val = min(args.max_samples, 10 * args.val_routes_per_type * VAL_FRAMES_PER_CLIP)
+    fit = FIT_STARTUP_CPU_S + args.epochs * (args.max_samples + val) * FIT_CPU_S_PER_SAMPLE_EPOCH
+    routes = 10 * args.routes_per_type
+    n_tau = len(args.tau_list) * len(args.tau_seed_list) if "geminus" in args.variant_list else 0
+    drive_cpu = routes * ((n_runs + n_tau) * ROUTE_CPU_S["planner"])
+    if not args.no_references:
+        drive_cpu += routes * (ROUTE_CPU_S["expert"] + ROUTE_CPU_S["zero"])
+    return {"train": n_runs * fit / cores / 60, "closed loop": drive_cpu / cores / 60}
+
+
 # -- main -----------------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
@@ -434,6 +475,13 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"[study] {len(args.variant_list)} variants x {len(args.seed_list)} seeds = {n_runs} trained models, "
         f"{10 * args.routes_per_type} held-out routes, taus {args.tau_list or '-'}; output {out}",
+        flush=True,
+    )
+
+    est = estimate_minutes(args)
+    print(
+        f"[study] estimate on an idle machine: train ~{est['train']:.0f} min, closed loop ~{est['closed loop']:.0f} min "
+        "(the progress bars below give the time left as measured)",
         flush=True,
     )
 
