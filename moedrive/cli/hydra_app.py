@@ -134,11 +134,25 @@ def prepare_run(cfg: DictConfig, verb: str, run_dir: Path) -> tuple[DictConfig, 
             raise ConfigSelectionError(f"ckpt_path={cfg.ckpt_path}: no such file")
         user = [o for o in task if not o.startswith(("run_name=", "++command="))]
         cfg = apply_checkpoint_config(cfg, read_checkpoint_record(cfg.ckpt_path), user, str(cfg.ckpt_path))
-    check_config(cfg)
     resume_from = None
     if verb == "fit":
         resume_from = resume_decision(run_dir, plain(cfg), bool(cfg.resume))
+    with weights_from_checkpoint(verb, cfg, resume_from):
+        check_config(cfg)
     return cfg, resume_from
+
+
+def weights_from_checkpoint(verb: str, cfg: DictConfig, resume_from: Path | None) -> Any:
+    """A context in which image encoders skip ImageNet weights, when a checkpoint is about to supply every weight.
+
+    Evaluations and resumed fits must not need the pretrained file (or network) the run started from.
+    """
+    import contextlib
+
+    from moedrive.models.encoders import pretrained_weights_disabled
+
+    from_checkpoint = verb in EVAL_VERBS or resume_from is not None or cfg.get("ckpt_path") is not None
+    return pretrained_weights_disabled() if from_checkpoint else contextlib.nullcontext()
 
 
 def resolve_runtime(runtime: Any, accelerator: Any) -> dict[str, Any]:
@@ -223,12 +237,13 @@ def _run_verb_in_folder(cfg: DictConfig) -> dict[str, Any] | None:
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
-    module = MoEDriveModule(
-        model=cfg.model,
-        loss=cfg.loss,
-        optimizer=cfg.optimizer,
-        runtime=resolve_runtime(cfg.get("runtime"), cfg.trainer.get("accelerator")),
-    )
+    with weights_from_checkpoint(verb, cfg, resume_from):
+        module = MoEDriveModule(
+            model=cfg.model,
+            loss=cfg.loss,
+            optimizer=cfg.optimizer,
+            runtime=resolve_runtime(cfg.get("runtime"), cfg.trainer.get("accelerator")),
+        )
     datamodule = DrivingDataModule(**OmegaConf.to_container(cfg.data, resolve=True), seed=int(cfg.seed))
     callbacks: list[Any] = build_callbacks(cfg, run_dir)  # conf/callbacks/, +callbacks.<name>=...
     callbacks.append(config_callback(checkpoint_record(cfg, HydraConfig.get().runtime.choices)))
@@ -474,7 +489,10 @@ def preflight(verb: str, positional: list[str], multirun: bool) -> list[str]:
         message = composition_error(exc)
         raise ConfigSelectionError(message + _unknown_key_hint(message, positional, verb)) from exc
     if verb not in EVAL_VERBS:  # an evaluation's model and data come from its checkpoint: checked in the job
-        check_config(cfg)
+        from moedrive.models.encoders import pretrained_weights_disabled
+
+        with pretrained_weights_disabled():  # the job checks the weights, once it knows whether it resumes
+            check_config(cfg)
     return extra
 
 

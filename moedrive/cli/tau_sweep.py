@@ -129,10 +129,14 @@ def run(argv: list[str]) -> dict[str, Path]:
     ckpt_path = Path(unquote(str(cfg.ckpt_path))).expanduser()
     # the checkpoint's own config is the base; the command line applies on top (as for `moedrive test`)
     cfg = apply_checkpoint_config(cfg, read_checkpoint_record(ckpt_path), overrides, str(ckpt_path))
-    check_config(cfg)
+    from moedrive.models.encoders import pretrained_weights_disabled
+
+    with pretrained_weights_disabled():
+        check_config(cfg)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
-    module = MoEDriveModule(model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer)
+    with pretrained_weights_disabled():  # every weight comes from the checkpoint
+        module = MoEDriveModule(model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer)
     check_threshold_router(module.policy.router)  # before reading weights: the clearer error
     checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=True)
     state = checkpoint.get("state_dict", checkpoint) if isinstance(checkpoint, dict) else None

@@ -168,7 +168,10 @@ def check_pretrained_available(backbone: nn.Module, name: str, timeout: float = 
 
 def check_weights_source(config: TimmImageEncoderConfig) -> None:
     """Before anything is built: the weights file exists, or timm can get the pretrained weights (see
-    :func:`check_pretrained_available`). Nothing to check when the encoder starts from scratch."""
+    :func:`check_pretrained_available`). Nothing to check when the encoder starts from scratch, or inside
+    :func:`pretrained_weights_disabled` (a checkpoint supplies every weight)."""
+    if not _load_pretrained:
+        return
     if config.weights_path:
         path = Path(config.weights_path).expanduser()
         if not path.is_file():

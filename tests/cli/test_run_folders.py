@@ -161,3 +161,19 @@ def test_paths_with_run_folder_characters_reach_hydra_quoted(tmp_path):
     assert ckpt.is_file()
     out = run_moedrive("test", "data=synthetic", f"ckpt_path={ckpt}", *QUIET, cwd=tmp_path)
     assert "test done" in out.stdout
+
+
+def test_evaluation_needs_no_imagenet_file_the_checkpoint_has_every_weight(tmp_path):
+    """A run started from a local ImageNet file evaluates after that file is gone (weights come from the ckpt)."""
+    import timm
+
+    weights = tmp_path / "backbone.pth"
+    torch.save(timm.create_model("test_resnet", num_classes=256).state_dict(), weights)
+    run_dir = tmp_path / "run"
+    pretrained = ["model.image_encoder.pretrained=true", f"model.image_encoder.weights_path={weights}"]
+    run_moedrive("fit", "experiment=single_expert", *TINY, *pretrained, f"hydra.run.dir={run_dir}")
+    weights.unlink()
+    out = run_moedrive("test", f"ckpt_path={run_dir}/checkpoints/last.ckpt", *QUIET, cwd=tmp_path)
+    assert "test done" in out.stdout
+    refused = run_moedrive("fit", "experiment=single_expert", *TINY, *pretrained, cwd=tmp_path, check=False)
+    assert refused.returncode == 2 and str(weights) in refused.stderr  # a fresh fit does need the file
