@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from moedrive.models.policy import DrivingPolicy
-from moedrive.models.routers import normalized_entropy
+from moedrive.models.routers import normalized_entropy, router_tau
 from moedrive.types import Batch
 
 ABLATIONS: tuple[str, ...] = ("single_expert", "vanilla_moe", "scenario_moe", "geminus", "geminus_lora")
@@ -137,7 +137,7 @@ def calibrate_router(policy: DrivingPolicy, feature: Tensor, global_share: float
         directions = torch.zeros(n, inputs.shape[1])
         directions[:k] = vh[:k] / scale[:, None]  # standardised principal coordinates
         gain = 1.0
-        tau = getattr(router, "tau", None)
+        tau = router_tau(router)
         if tau is not None:
             z = (inputs - mean) @ directions.T
             candidates = torch.logspace(-1, 2, 61)
