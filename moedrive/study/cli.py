@@ -371,10 +371,21 @@ def drive(tasks: list[dict[str, Any]], workers: int) -> dict[tuple[str, str], di
     bar = tqdm(total=total, initial=done, desc="closed loop", unit="route", smoothing=0.1)
     try:
         if todo:
-            with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+            # SDL (pygame's renderer) catches SIGTERM in the workers by default, so Pool.terminate() -- what
+            # leaving a `with Pool` block does -- would wait forever for a worker that rendered; the workers
+            # inherit this hint, and on success the pool is closed and joined (workers exit on their own).
+            os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
+            pool = multiprocessing.get_context("spawn").Pool(min(workers, len(todo)))
+            try:
                 for out in pool.imap_unordered(drive_task, todo):
                     results[out["key"]] = out["data"]
                     bar.update(len(out["data"]["_checkpoint"]["records"]))
+                pool.close()
+            except BaseException:
+                pool.terminate()
+                raise
+            finally:
+                pool.join()
     finally:
         bar.close()
     return results
