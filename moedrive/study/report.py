@@ -593,7 +593,11 @@ def write(out_dir: Path, report: Mapping[str, Any]) -> Path:
         plot_tau(report["tau_curve"], out_dir / "ds_vs_tau.png")
     util = report.get("closed_loop_utilization")
     if util:
-        experts = sorted(util.get("overall", {}), key=lambda e: (e != "global", e))
+        names = {
+            *util.get("overall", {}),
+            *((report.get("open_loop") or {}).get("geminus") or {}).get("expert_utilization", {}),
+        }
+        experts = sorted(names, key=lambda e: (e != "global", e))
         plot_utilization_per_ability(util, experts, out_dir / "utilization_per_ability.png")
     if report.get("uncertainty"):
         plot_uncertainty(report["uncertainty"], out_dir / "uncertainty_reliability.png")
