@@ -38,11 +38,9 @@ def _csv(text: str, cast, what: str) -> list:
     try:
         values = [cast(x.strip()) for x in str(text).split(",") if x.strip()]
     except ValueError:
-        raise SystemExit(
-            f"moedrive study: error: --{what} {text!r}: expected comma-separated values"
-        ) from None
+        raise ValueError(f"--{what} {text!r}: expected comma-separated values") from None
     if len(set(values)) != len(values):
-        raise SystemExit(f"moedrive study: error: --{what} {text!r}: a value is repeated")
+        raise ValueError(f"--{what} {text!r}: a value is repeated")
     return values
 
 
@@ -95,9 +93,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="extra Hydra override for every fit (repeatable), e.g. model/image_encoder=test_resnet",
     )
     args = parser.parse_args(argv)
-    args.seed_list = _csv(args.seeds, int, "seeds")
-    args.variant_list = _csv(args.variants, str, "variants")
-    args.tau_list = _csv(args.taus, float, "taus")
+    try:
+        args.seed_list = _csv(args.seeds, int, "seeds")
+        args.variant_list = _csv(args.variants, str, "variants")
+        args.tau_list = _csv(args.taus, float, "taus")
+    except ValueError as exc:
+        parser.error(str(exc))
     known = _known_experiments()
     for v in args.variant_list:
         if v not in known:

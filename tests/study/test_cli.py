@@ -1,0 +1,80 @@
+"""``moedrive study`` options and reuse rules (no training, no driving)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from moedrive.study import cli
+
+
+def test_bad_options_end_in_one_line(capsys):
+    for argv, message in (
+        (["--variants", "nope"], "unknown experiment 'nope'"),
+        (["--seeds", "0,0"], "repeated"),
+        (["--variants", "single_expert"], "--taus needs geminus"),
+        (["--routes-per-type", "0"], "--routes-per-type must be >= 1"),
+        (["--first-index", "3"], "overlaps the recorded routes"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            cli.parse_args(argv)
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err
+
+
+def test_defaults_and_their_estimate():
+    args = cli.parse_args([])
+    assert args.seed_list == [0, 1, 2] and args.variant_list == list(cli.PAPER_VARIANTS)
+    assert args.routes_per_type == 10 and args.tau_list == [0.0, 1.01] and args.tau_seed_list == [0]
+    assert cli.parse_args(["--tau-seeds", "0"]).tau_seed_list == [0, 1, 2]
+    estimate = cli.estimate_minutes(args)
+    assert sum(estimate.values()) < 45  # the budget the defaults were chosen for (docs/study.md)
+    assert "data.num_workers=0" in cli.fit_overrides(args, args_dir := __import__("pathlib").Path("/d"))
+    assert f"data.dataset.root={args_dir}" in cli.fit_overrides(args, args_dir)
+
+
+def _results(route_ids, fingerprint):
+    records = [{"route_id": f"RouteScenario_{i}_rep0"} for i in route_ids]
+    return {
+        "_checkpoint": {"records": records, "progress": [len(records), len(records)]},
+        "study": fingerprint,
+    }
+
+
+def test_a_results_file_is_reused_only_for_the_same_checkpoint_tau_and_routes(tmp_path):
+    ckpt = tmp_path / "last.ckpt"
+    ckpt.write_bytes(b"weights")
+    task = {"kind": "planner", "ckpt": str(ckpt), "tau": 0.0, "routes": [{"route_id": 1}, {"route_id": 2}]}
+    fingerprint = cli._fingerprint(task)
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(_results([1, 2], fingerprint)))
+    assert cli.reusable(path, fingerprint) is not None
+    assert cli.reusable(path, {**fingerprint, "tau": 0.25}) is None
+    path.write_text(json.dumps(_results([2, 1], fingerprint)))  # other order: not the chunk asked for
+    assert cli.reusable(path, fingerprint) is None
+    partial = _results([1], fingerprint)
+    partial["_checkpoint"]["progress"] = [1, 2]
+    path.write_text(json.dumps(partial))
+    assert cli.reusable(path, fingerprint) is None
+    path.write_text(json.dumps(_results([1, 2], fingerprint)))
+    ckpt.write_bytes(b"retrained weights")  # a retrained checkpoint must be driven again
+    assert cli.reusable(path, cli._fingerprint(task)) is None
+    path.write_text("{not json")
+    assert cli.reusable(path, fingerprint) is None
+
+
+def test_a_run_is_reused_only_with_the_same_fit_overrides():
+    wanted = [
+        "data=embedded",
+        "data.dataset.max_samples=200",
+        "trainer.deterministic=true",
+        "data.num_workers=0",
+    ]
+    recorded = {
+        "experiment": "geminus", "seed": "1", "data": "embedded", "data.dataset.max_samples": "200",
+        "trainer.deterministic": "True", "data.num_workers": "0", "launcher": "joblib", "trainer.max_epochs": "5",
+    }  # fmt: skip
+    assert cli._same_overrides(recorded, wanted)
+    assert not cli._same_overrides({**recorded, "model/image_encoder": "test_resnet"}, wanted)
+    assert not cli._same_overrides({**recorded, "data.dataset.max_samples": "300"}, wanted)
