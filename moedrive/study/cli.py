@@ -230,7 +230,7 @@ def run_watched(verb_args: list[str], log: Path, count_done, total: int, poll_s:
     log.parent.mkdir(parents=True, exist_ok=True)
     print(f"$ moedrive {' '.join(verb_args)}\n  (output: {log})", flush=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    with open(log, "ab") as handle, tqdm(total=total, desc="train", unit="run") as bar:
+    with open(log, "ab") as handle, tqdm(total=total, desc="train", unit="run", smoothing=0) as bar:
         proc = subprocess.Popen(
             [sys.executable, "-m", "moedrive.cli.main", *verb_args],
             stdout=handle,
@@ -369,7 +369,7 @@ def drive(tasks: list[dict[str, Any]], workers: int) -> dict[tuple[str, str], di
     total = sum(len(t["routes"]) for t in tasks)
     done = total - sum(len(t["routes"]) for t in todo)
     print(f"[study] closed loop: {len(tasks)} chunks, {len(tasks) - len(todo)} reused", flush=True)
-    bar = tqdm(total=total, initial=done, desc="closed loop", unit="route", smoothing=0.1)
+    bar = tqdm(total=total, initial=done, desc="closed loop", unit="route", smoothing=0)
     try:
         if todo:
             # SDL (pygame's renderer) catches SIGTERM in the workers by default, so Pool.terminate() -- what
