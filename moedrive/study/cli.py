@@ -301,6 +301,7 @@ def _fingerprint(task: dict[str, Any]) -> dict[str, Any]:
         "kind": task["kind"],
         "tau": task.get("tau"),
         "routes": [r["route_id"] for r in task["routes"]],
+        "route_seeds": [r["seed"] for r in task["routes"]],  # --data-seed moves the seeds, not the ids
     }
     if task.get("ckpt"):
         stat = Path(task["ckpt"]).stat()

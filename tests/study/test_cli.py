@@ -45,12 +45,15 @@ def _results(route_ids, fingerprint):
 def test_a_results_file_is_reused_only_for_the_same_checkpoint_tau_and_routes(tmp_path):
     ckpt = tmp_path / "last.ckpt"
     ckpt.write_bytes(b"weights")
-    task = {"kind": "planner", "ckpt": str(ckpt), "tau": 0.0, "routes": [{"route_id": 1}, {"route_id": 2}]}
+    routes = [{"route_id": 1, "seed": 1}, {"route_id": 2, "seed": 2}]
+    task = {"kind": "planner", "ckpt": str(ckpt), "tau": 0.0, "routes": routes}
     fingerprint = cli._fingerprint(task)
     path = tmp_path / "r.json"
     path.write_text(json.dumps(_results([1, 2], fingerprint)))
     assert cli.reusable(path, fingerprint) is not None
     assert cli.reusable(path, {**fingerprint, "tau": 0.25}) is None
+    other_seeds = cli._fingerprint({**task, "routes": [{**r, "seed": r["seed"] + 5} for r in routes]})
+    assert cli.reusable(path, other_seeds) is None  # same route ids, other --data-seed
     path.write_text(json.dumps(_results([2, 1], fingerprint)))  # other order: not the chunk asked for
     assert cli.reusable(path, fingerprint) is None
     partial = _results([1], fingerprint)
