@@ -19,6 +19,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from moedrive.cli.run_config import SWEEP_ID_ENV, swept_keys
+from moedrive.runs import atomic_write_text, write_json
 from moedrive.types import HORIZONS
 
 FIGURES = ("l2_avg", *(f"l2_{h}" for h in HORIZONS), "router_accuracy", "global_share")
@@ -35,17 +36,6 @@ def _figures(run: dict[str, Any]) -> dict[str, float | None]:
     out["router_accuracy"] = run.get("router_accuracy")
     out["global_share"] = util.get("global")
     return out
-
-
-def _finite(value: Any) -> Any:
-    """Non-finite floats as None, so the JSON is strict."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_finite(v) for v in value]
-    return value
 
 
 def collect_runs(sweep_dir: Path, sweep_id: str | None) -> list[dict[str, Any]]:
@@ -128,9 +118,7 @@ class AblationTable(Callback):
         text = f"# Ablation ({config.command}, {len(runs)} runs)\n\n{table}\n"
         if groups:
             text += f"\n## Mean and standard deviation over seeds\n\n{seed_table(groups)}\n"
-        (sweep_dir / "ablation.md").write_text(text)
+        atomic_write_text(sweep_dir / "ablation.md", text)
         report = {"sweep_id": sweep_id, "swept_keys": keys, "runs": runs, "seed_groups": groups}
-        (sweep_dir / "ablation.json").write_text(
-            json.dumps(_finite(report), indent=2, allow_nan=False) + "\n"
-        )
+        write_json(sweep_dir / "ablation.json", report)  # atomic, strict (null for a non-finite figure)
         print(f"\n{text}\n[moedrive] ablation table: {sweep_dir / 'ablation.md'}")

@@ -58,6 +58,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from moedrive.runs import pid_alive
+
 if TYPE_CHECKING:
     import numpy as np
 
@@ -296,22 +298,6 @@ def clip_problem(clip_dir: str | os.PathLike[str], expect: dict[str, Any] | None
     return None
 
 
-def _pid_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a zombie is dead for our purpose (its parent has not reaped it yet)
-        with open(f"/proc/{pid}/stat", encoding="ascii") as handle:
-            return handle.read().rpartition(")")[2].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
-
-
 def remove_stale_partials(out_dir: str | os.PathLike[str]) -> list[str]:
     """Remove the temp folders in ``out_dir`` whose writing process is gone; returns their names."""
     removed = []
@@ -320,7 +306,7 @@ def remove_stale_partials(out_dir: str | os.PathLike[str]) -> list[str]:
         names = [e.name for e in entries if e.is_dir(follow_symlinks=False)]
     for name in sorted(names):
         parsed = parse_partial(name)
-        if parsed is None or (parsed[1] != os.getpid() and _pid_alive(parsed[1])):
+        if parsed is None or (parsed[1] != os.getpid() and pid_alive(parsed[1])):
             continue
         shutil.rmtree(out_dir / name, ignore_errors=True)
         removed.append(name)

@@ -48,6 +48,7 @@ from moedrive.data.bench2drive.errors import (
 )
 from moedrive.data.bench2drive.scan import CacheSpec, ClipScan, ScanOptions, scan_clip_or_error
 from moedrive.data.bench2drive.summary import summarize, write_summary
+from moedrive.runs import atomic_write_text
 from moedrive.types import TEACHER_FEATURE_DIM
 
 log = logging.getLogger(__name__)
@@ -124,17 +125,8 @@ def _write_npy(path: Path, array: np.ndarray) -> None:
 
 
 def _atomic_write_json(path: Path, payload: dict[str, Any]) -> None:
-    """Write to a temp file in the same folder, flush it to disk, then rename: never half a file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(json.dumps(payload, indent=1))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Temp file in the same folder, flushed to disk, then renamed: never half a file."""
+    atomic_write_text(path, json.dumps(payload, indent=1))
 
 
 def load_index(index_dir: str | os.PathLike[str]) -> StoredIndex:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from moedrive.data.bench2drive.clips import SUMMARY_FILENAME, split_of
+from moedrive.runs import atomic_write_text
 from moedrive.scenarios import SUBSET_TITLES, SUBSETS
 
 if TYPE_CHECKING:
@@ -58,18 +59,7 @@ def summarize(index: StoredIndex, val_names: frozenset[str], val_source: str) ->
 
 def write_summary(index_dir: str | os.PathLike[str], summary: dict[str, Any]) -> Path:
     """Write ``index_summary.json`` atomically (temp file in the same folder, fsync, rename)."""
-    path = Path(index_dir) / SUMMARY_FILENAME
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(json.dumps(summary, indent=1))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_text(Path(index_dir) / SUMMARY_FILENAME, json.dumps(summary, indent=1))
 
 
 def format_table(summary: dict[str, Any]) -> str:
