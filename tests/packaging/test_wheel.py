@@ -64,10 +64,12 @@ def test_wheel_works_in_a_fresh_venv_from_outside_the_checkout(wheel, tmp_path):
     # reuse the dependencies installed here (torch, lightning, ...): a path entry, not a site dir, so the
     # editable moedrive's .pth finder of this environment is not activated in the new one
     (site / "_moedrive_test_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    # the example plugin is installed here in editable mode; the new venv gets it as a wheel, as a user would
-    plugin = _build(ROOT / "plugins" / "moedrive-example-plugin", tmp_path / "plugin")
+    # the plugins under plugins/ are installed here in editable mode (their metadata is visible through the
+    # path entry above); the new venv gets them as wheels, as a user would
+    sources = sorted(p.parent for p in (ROOT / "plugins").glob("*/pyproject.toml"))
+    plugins = [str(_build(source, tmp_path / source.name)) for source in sources]
     subprocess.run(
-        [sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel), str(plugin)],
+        [sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel), *plugins],
         check=True, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
