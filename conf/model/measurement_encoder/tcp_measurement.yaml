@@ -1,3 +1,0 @@
-name: tcp_measurement
-hidden: 128
-speed_scale: 12.0

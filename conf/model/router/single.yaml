@@ -1,2 +1,0 @@
-name: single
-expert_name: global
