@@ -317,13 +317,21 @@ _CURRENT: dict[str, Any] = {}
 
 def note_attempt(**details: Any) -> None:
     """Add details (e.g. ``resumed_from``) to the running attempt's record in ``attempts.json``."""
-    if _CURRENT:
+    if "number" in _CURRENT:
         end_attempt(_CURRENT["run_dir"], _CURRENT["number"], "running", **details)
+
+
+def mark_handed_over() -> None:
+    """The running attempt saved its checkpoint and handed over to a scheduler's requeue (submitit exits)."""
+    if "number" in _CURRENT:
+        _CURRENT["handed_over"] = True
 
 
 def outcome_of(exc: BaseException | None) -> str:
     if exc is None:
         return "finished"
+    if isinstance(exc, SystemExit) and _CURRENT.get("handed_over"):
+        return "preempted"
     name = type(exc).__name__
     return {"Preempted": "preempted", "Diverged": "diverged", "KeyboardInterrupt": "interrupted"}.get(
         name, "failed"

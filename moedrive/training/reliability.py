@@ -39,7 +39,7 @@ from lightning.fabric.plugins import TorchCheckpointIO
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
-from moedrive.runs import RunError, commit_temp, temp_path_for
+from moedrive.runs import RunError, commit_temp, mark_handed_over, temp_path_for
 
 log = logging.getLogger("moedrive")
 
@@ -353,6 +353,7 @@ class PreemptionCheckpoint(L.Callback):
         self._restore_handlers()
         if callable(previous) and _handler_module(previous).startswith("submitit"):
             log.warning("%s; handing over to submitit (requeue)", message)
+            mark_handed_over()
             previous(signum, None)  # submitit: checkpoint the job description, requeue, sys.exit(-1)
         if signum == signal.SIGUSR1 and os.environ.get("SLURM_JOB_ID") and shutil.which("scontrol"):
             requeue_slurm_job()

@@ -86,6 +86,21 @@ def test_attempts_are_recorded_and_earlier_logs_archived(tmp_path):
     assert attempts[1]["pid"] == os.getpid() and attempts[1]["error"] == "SIGTERM received"
 
 
+def test_an_attempt_handed_over_to_submitit_is_recorded_as_preempted(tmp_path):
+    from moedrive.runs import mark_handed_over, run_guard
+
+    with pytest.raises(SystemExit), run_guard(tmp_path, "fit"):
+        mark_handed_over()
+        raise SystemExit(-1)  # what submitit's requeue does
+    with pytest.raises(RuntimeError), run_guard(tmp_path, "fit"):
+        raise RuntimeError("boom")
+    assert [(a["outcome"], a.get("error")) for a in read_attempts(tmp_path)] == [
+        ("preempted", "-1"),
+        ("failed", "boom"),
+    ]
+    assert (tmp_path / ".lock").read_text() == ""  # released after each
+
+
 def test_evaluations_never_overwrite_a_fits_metrics(tmp_path):
     assert metrics_path(tmp_path, "test") == tmp_path / "metrics.json"  # its own folder
     (tmp_path / "metrics.json").write_text(json.dumps({"command": "fit", "l2_avg": 1.0}))
