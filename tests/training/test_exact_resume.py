@@ -7,7 +7,7 @@ import signal
 
 import pytest
 import torch
-from conftest import STEPS_PER_EPOCH, fit_args, interrupt_when, results, saved_step, start_fit
+from fit_runs import STEPS_PER_EPOCH, fit_args, interrupt_when, results, saved_step, start_fit
 
 from moedrive.testing import run_moedrive
 from moedrive.training.reliability import ResumableDataLoader, ResumableSampler
