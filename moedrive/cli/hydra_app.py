@@ -259,7 +259,13 @@ def _run_verb_in_folder(cfg: DictConfig) -> dict[str, Any] | None:
         plugins=[AtomicCheckpointIO()],  # temp file + fsync + rename; last-prev.ckpt; no non-finite weights
     )
     if trainer.is_global_zero:
-        atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        # an evaluation beside a fit's checkpoints keeps the fit's config.yaml (its resume rule reads it)
+        config_name = (
+            "config.yaml"
+            if verb == "fit" or metrics_path(run_dir, verb).name == "metrics.json"
+            else (f"config-{verb}.yaml")
+        )
+        atomic_write_text(run_dir / config_name, OmegaConf.to_yaml(cfg, resolve=True))
 
     ckpt_path = cfg.ckpt_path
     if verb == "fit":

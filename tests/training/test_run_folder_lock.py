@@ -117,9 +117,12 @@ def test_evaluations_never_overwrite_a_fits_metrics(tmp_path):
 def test_test_in_the_fits_folder_records_the_checkpoint_and_keeps_metrics_json(baseline):
     run = baseline["dir"]
     fit_metrics = (run / "metrics.json").read_bytes()
+    fit_config = (run / "config.yaml").read_bytes()
     last = run / "checkpoints" / "last.ckpt"
     run_moedrive("test", f"ckpt_path={last}", f"hydra.run.dir={run}", "trainer.enable_progress_bar=false")
     assert (run / "metrics.json").read_bytes() == fit_metrics
+    assert (run / "config.yaml").read_bytes() == fit_config  # the fit's resume rule still reads its own
+    assert (run / "config-test.yaml").is_file()
     tested = json.loads((run / "metrics-test.json").read_text())
     assert tested["command"] == "test" and tested["stage"] == "test"
     assert tested["ckpt_path"] == str(last) and tested["ckpt_global_step"] == 16 and tested["ckpt_epoch"] == 1
