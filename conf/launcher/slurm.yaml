@@ -11,3 +11,8 @@ hydra:
     mem_gb: 64
     partition: null
     nodes: 1
+    # preemption / time limit: SLURM signals the job signal_delay_s before the end; moedrive saves last.ckpt at
+    # the current step and submitit requeues it up to max_num_timeout times; the requeued job resumes from the
+    # run folder (docs/reliability.md)
+    signal_delay_s: 120
+    max_num_timeout: 3
