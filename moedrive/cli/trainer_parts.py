@@ -17,7 +17,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from moedrive.cli.hydra_app import ConfigSelectionError
+from moedrive.errors import UserError
 
 log = logging.getLogger("moedrive")
 
@@ -31,11 +31,11 @@ LOGGER_EXTRAS: dict[str, tuple[tuple[str, ...], str]] = {
 }
 
 
-class MissingExtraError(ConfigSelectionError):
+class MissingExtraError(UserError):
     """A configured logger needs a package that is not installed; the message says which extra to install."""
 
 
-class TrainerPartError(ConfigSelectionError):
+class TrainerPartError(UserError):
     """A ``logger``/``callbacks`` node is malformed; the message names the node."""
 
 

@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from moedrive.study.stats import model_label
+
 PAPER_VARIANTS = ("single_expert", "vanilla_moe", "scenario_moe", "geminus")
 OPTIONAL_VARIANTS = ("geminus_lora",)
 LAUNCHERS = ("basic", "joblib", "slurm")
@@ -433,11 +435,6 @@ def closed_loop_tasks(
                 }
             )
     return tasks, routes, [m["label"] for m in models]
-
-
-def model_label(variant: str, seed: int | None = None, tau: float | None = None) -> str:
-    label = variant if seed is None else f"{variant},seed={seed}"
-    return label if tau is None else f"{label},tau={tau:g}"
 
 
 def merged_records(results: dict[tuple[str, str], dict[str, Any]], label: str, routes: list) -> list[dict]:

@@ -207,7 +207,7 @@ def build_report(
     resamples: int = stats.N_RESAMPLES,
 ) -> dict[str, Any]:
     """Everything ``report.json`` holds (see docs/study.md for the keys)."""
-    from moedrive.study.cli import model_label
+    from moedrive.study.stats import model_label
 
     matrices, summary, route_records = {}, {}, None
     for v in variants:

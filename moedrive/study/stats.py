@@ -219,3 +219,9 @@ def pair_keys(variants: Sequence[str]) -> list[tuple[str, str]]:
     """Every unordered pair once, later variants first (``geminus-single_expert`` for the paper order)."""
     order = list(variants)
     return [(order[j], order[i]) for i in range(len(order)) for j in range(i + 1, len(order))]
+
+
+def model_label(variant: str, seed: int | None = None, tau: float | None = None) -> str:
+    """The key of one driven model in the study's results: ``geminus,seed=1[,tau=0.5]``."""
+    label = variant if seed is None else f"{variant},seed={seed}"
+    return label if tau is None else f"{label},tau={tau:g}"

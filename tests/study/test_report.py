@@ -10,7 +10,7 @@ import pytest
 from moedrive.evaluation.b2d_score import make_route_record
 from moedrive.sim.scenarios import suite
 from moedrive.study import report as study_report
-from moedrive.study.cli import model_label
+from moedrive.study.stats import model_label
 
 ROUTES = suite(2, first_index=2000)  # 20 routes, 2 per type
 SEEDS = [0, 1, 2]
