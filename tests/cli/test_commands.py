@@ -148,7 +148,7 @@ def test_config_tree_ships_in_the_wheel(tmp_path):
     for config in (
         "config.yaml",
         "experiment/geminus.yaml",
-        "model/router/dual_aware.yaml",
+        "model/image_encoder/resnet34.yaml",
         "trainer/ddp_cpu.yaml",
     ):
         assert f"moedrive/conf/{config}" in names

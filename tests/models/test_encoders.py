@@ -119,13 +119,16 @@ def test_weights_are_skipped_when_they_come_from_elsewhere(tmp_path):
 
 
 def test_paper_presets_ask_for_imagenet_and_the_cpu_presets_do_not():
-    from omegaconf import OmegaConf
+    from moedrive.cli.hydra_app import compose, register_parts_with_hydra
 
-    from moedrive.cli.hydra_app import config_dir
-
-    presets = config_dir() / "model" / "image_encoder"
-    assert OmegaConf.load(presets / "resnet34.yaml").pretrained is True
-    assert OmegaConf.load(presets / "small.yaml").pretrained is False
+    register_parts_with_hydra()
+    paper = compose(["experiment=geminus", "model/image_encoder=resnet34"]).model.image_encoder
+    assert paper.pretrained is True and paper.backbone == "resnet34.tv_in1k"
+    for data in (
+        "synthetic",
+        "embedded",
+    ):  # the CPU presets train from scratch (their YAML keeps the default)
+        assert compose(["experiment=geminus", f"data={data}"]).model.image_encoder.pretrained is False
 
 
 def test_image_size_is_checked_against_the_backbone_without_building_it():
