@@ -66,27 +66,15 @@ def _closed_loop_task(task: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run_closed_loop(tasks: list[dict[str, Any]], workers: int) -> dict[str, dict[str, Any]]:
-    import multiprocessing
-
     from tqdm import tqdm
 
+    from moedrive.sim.pool import imap_spawned
+
     results = {}
-    # Leaving a `with Pool` block terminates the workers, and SDL (the renderer) catches SIGTERM in them: a
-    # worker that rendered would never exit. Workers inherit the hint below; on success the pool is closed
-    # and joined (the workers exit on their own).
-    os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
-    pool = multiprocessing.get_context("spawn").Pool(workers)
-    try:
-        for result in tqdm(
-            pool.imap_unordered(_closed_loop_task, tasks), total=len(tasks), desc="closed loop", unit="run"
-        ):
-            results[result["label"]] = result
-        pool.close()
-    except BaseException:
-        pool.terminate()
-        raise
-    finally:
-        pool.join()
+    for result in tqdm(
+        imap_spawned(_closed_loop_task, tasks, workers), total=len(tasks), desc="closed loop", unit="run"
+    ):
+        results[result["label"]] = result
     return results
 
 

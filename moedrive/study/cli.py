@@ -356,9 +356,9 @@ def drive_task(task: dict[str, Any]) -> dict[str, Any]:
 
 def drive(tasks: list[dict[str, Any]], workers: int) -> dict[tuple[str, str], dict[str, Any]]:
     """Run (or reuse) every chunk; a progress bar over routes with the time left."""
-    import multiprocessing
-
     from tqdm import tqdm
+
+    from moedrive.sim.pool import imap_spawned
 
     results: dict[tuple[str, str], dict[str, Any]] = {}
     todo = []
@@ -375,21 +375,9 @@ def drive(tasks: list[dict[str, Any]], workers: int) -> dict[tuple[str, str], di
     bar = tqdm(total=total, initial=done, desc="closed loop", unit="route", smoothing=0)
     try:
         if todo:
-            # SDL (pygame's renderer) catches SIGTERM in the workers by default, so Pool.terminate() -- what
-            # leaving a `with Pool` block does -- would wait forever for a worker that rendered; the workers
-            # inherit this hint, and on success the pool is closed and joined (workers exit on their own).
-            os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
-            pool = multiprocessing.get_context("spawn").Pool(min(workers, len(todo)))
-            try:
-                for out in pool.imap_unordered(drive_task, todo):
-                    results[out["key"]] = out["data"]
-                    bar.update(len(out["data"]["_checkpoint"]["records"]))
-                pool.close()
-            except BaseException:
-                pool.terminate()
-                raise
-            finally:
-                pool.join()
+            for out in imap_spawned(drive_task, todo, min(workers, len(todo))):  # always ends its workers
+                results[out["key"]] = out["data"]
+                bar.update(len(out["data"]["_checkpoint"]["records"]))
     finally:
         bar.close()
     return results
