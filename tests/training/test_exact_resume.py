@@ -67,8 +67,10 @@ def test_kill9_mid_epoch_then_damaged_last_then_sigterm_resumes_to_the_uninterru
     assert 0 < killed_at < STEPS_PER_EPOCH and not (run / "metrics.json").exists()  # mid-epoch 0
 
     # damage last.ckpt as a crash on a filesystem without atomic renames could; the step before is intact
+    # (the kill can land between keeping last.ckpt as last-prev.ckpt and renaming the next step over it: then
+    # both hold the same step, a state a real crash can leave too)
     previous = saved_step(checkpoints / "last-prev.ckpt")
-    assert previous == killed_at - 1
+    assert previous in (killed_at - 1, killed_at)
     last = checkpoints / "last.ckpt"
     last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
 
