@@ -11,6 +11,10 @@ config::
     moedrive-lightning fit --config run.yaml
     moedrive-lightning fit --config run.yaml --model.router.tau 0.3 --trainer.max_epochs 2
 
+Every field of the selected router, expert bank, encoders and dataset is printed with its type and default as
+an end-of-line comment (``tau: 0.5  # float, default 0.5``): jsonargparse's own ``comments`` flag stops at a
+union of dataclasses, which is what a part choice is.
+
 The part dataclasses come from the registries (``Entry.config_cls`` plus ``name``, see moedrive.cli.schema); the
 wrapper turns them into the plain dicts MoEDriveModule takes, so checkpoints are the same either way.
 """
@@ -82,6 +86,51 @@ def _plain(node: Any) -> Any:
     return dataclasses.asdict(node) if dataclasses.is_dataclass(node) else node
 
 
+def _type_name(hint: Any) -> str:
+    if isinstance(hint, type) and not typing.get_args(hint):
+        return hint.__name__
+    return str(hint).replace("typing.", "").replace(f"{__name__}.", "")
+
+
+def _field_comment(f: dataclasses.Field, hint: Any) -> str:
+    if f.default is not dataclasses.MISSING:
+        return f"{_type_name(hint)}, default {f.default!r}"
+    if f.default_factory is not dataclasses.MISSING:
+        return f"{_type_name(hint)}, default {f.default_factory()!r}"
+    return f"{_type_name(hint)}, required"
+
+
+def annotate_parts(text: str, parts: dict[tuple[str, ...], dict[str, type]]) -> str:
+    """``text`` (a YAML config) with each part's fields commented with their type and default.
+
+    ``parts`` maps a key path (``("model", "router")``) to the typed nodes of that choice by ``name``; a part
+    whose path or name is not in ``text`` is left as it is.
+    """
+    from io import StringIO
+
+    from ruamel.yaml import YAML
+
+    yaml = YAML()
+    yaml.preserve_quotes = True
+    root = yaml.load(text)
+    if not isinstance(root, dict):
+        return text
+    for path, nodes in parts.items():
+        node: Any = root
+        for key in path:
+            node = node.get(key) if isinstance(node, dict) else None
+        cls = nodes.get(node.get("name")) if isinstance(node, dict) else None
+        if cls is None:
+            continue
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in node and f.name != "name":
+                node.yaml_add_eol_comment(_field_comment(f, hints[f.name]), f.name)
+    out = StringIO()
+    yaml.dump(root, out)
+    return out.getvalue()
+
+
 load_plugins()
 from moedrive.models.encoders import ImageEncoder, MeasurementEncoder  # noqa: E402
 from moedrive.registry import ENCODERS, EXPERTS, ROUTERS  # noqa: E402
@@ -96,6 +145,13 @@ MeasurementEncoderChoice, MEASUREMENT_ENCODERS = _choices(ENCODERS, MeasurementE
 RouterChoice, ROUTER_NODES = _choices(ROUTERS)
 ExpertsChoice, EXPERT_NODES = _choices(EXPERTS, None, {n: {"join": PAPER_JOIN} for n in EXPERTS.list()})
 DatasetChoice, DATASET_NODES = _choices(DATASETS)
+PART_NODES: dict[tuple[str, ...], dict[str, type]] = {
+    ("model", "image_encoder"): IMAGE_ENCODERS,
+    ("model", "measurement_encoder"): MEASUREMENT_ENCODERS,
+    ("model", "router"): ROUTER_NODES,
+    ("model", "experts"): EXPERT_NODES,
+    ("data", "dataset"): DATASET_NODES,
+}
 
 
 class MoEDrivePolicy(MoEDriveModule):
@@ -175,14 +231,23 @@ class MoEDriveData(DrivingDataModule):
 
 def main(args: list[str] | None = None) -> int:
     """The ``moedrive-lightning`` console script."""
-    from lightning.pytorch.cli import LightningCLI
+    from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
     from moedrive.cli.logs import quiet_library_warnings
+
+    class ArgumentParser(LightningArgumentParser):
+        """Dumps (``--print_config``, the saved ``config.yaml``) with every part field's type and default."""
+
+        def dump(self, *args: Any, **kwargs: Any) -> str:
+            text = super().dump(*args, **kwargs)
+            fmt = kwargs.get("format", "parser_mode")
+            return annotate_parts(text, PART_NODES) if fmt in ("parser_mode", "yaml") else text
 
     quiet_library_warnings()
     LightningCLI(
         MoEDrivePolicy,
         MoEDriveData,
+        parser_class=ArgumentParser,
         args=args,
         save_config_kwargs={"overwrite": True},
         trainer_defaults={"accelerator": "cpu", "devices": 1},

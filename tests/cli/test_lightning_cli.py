@@ -75,8 +75,18 @@ def test_fit_with_a_config_file_through_the_console_script(tmp_path):
 
 
 def test_print_config_and_help_show_the_typed_router(tmp_path):
-    printed = yaml.safe_load(_moedrive_lightning("fit", "--print_config", cwd=tmp_path).stdout)
+    text = _moedrive_lightning("fit", "--print_config", cwd=tmp_path).stdout
+    printed = yaml.safe_load(text)
     router = printed["model"]["router"]
+    # under the router, each field with its type and default
+    router_lines = text.split("  router:\n", 1)[1].split("  experts:\n", 1)[0].splitlines()
+    assert [line.split("#")[1].strip() for line in router_lines if line.strip().startswith("tau:")] == [
+        "float, default 0.5"
+    ]
+    assert any(line.split("#")[-1].strip() == "list[int], default [256]" for line in router_lines)
+    (tmp_path / "printed.yaml").write_text(text)  # the commented config reads back as the same config
+    again = _moedrive_lightning("fit", "--config", "printed.yaml", "--print_config", cwd=tmp_path).stdout
+    assert yaml.safe_load(again) == printed
     assert router["name"] == "dual_aware" and router["tau"] == 0.5 and router["scenario_weight"] == 1.0
     assert printed["model"]["experts"]["name"] == "gru" and printed["data"]["dataset"]["name"] == "synthetic"
 
