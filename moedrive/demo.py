@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 VARIANTS = ("single_expert", "vanilla_moe", "scenario_moe", "geminus")
+DRIVE_BATCH = 10  # routes a trained model drives in lock-step, one batched network call per step
 
 
 def _moedrive(*args: str) -> None:
@@ -55,7 +56,7 @@ def _closed_loop_task(task: dict[str, Any]) -> dict[str, Any]:
         overrides = {"tau": task["tau"]} if task.get("tau") is not None else None
         ckpt = task["ckpt"]
         factory = lambda: PlannerPolicy.from_checkpoint(ckpt, overrides=overrides)  # noqa: E731
-    data = evaluate_suite(factory, routes, out_json=task["out_json"], progress=False)
+    data = evaluate_suite(factory, routes, out_json=task["out_json"], progress=False, batch=DRIVE_BATCH)
     scores = score_results(data, len(routes), abilities="embedded")
     return {
         "label": task["label"],

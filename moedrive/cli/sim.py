@@ -139,9 +139,17 @@ def drive_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=assignments.get("out", "results.json"))
     parser.add_argument("--gif-dir", default=None, help="also write one GIF per scenario type here")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=1,
+        help="routes driven in lock-step by a checkpoint, one batched network call per step (default 1)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     _camera_args(parser)
     args = parser.parse_args(flags)
+    if args.batch < 1:
+        parser.error(f"--batch must be >= 1, got {args.batch}")
     unknown = sorted(set(assignments) - {"ckpt_path", "tau", "routes_per_type", "seed", "out"})
     if unknown:
         parser.error(
@@ -172,7 +180,13 @@ def drive_main(argv: list[str] | None = None) -> int:
     config = EpisodeConfig(camera=_camera(args))
     label = f"drive {policy_kind}" + (f" {Path(args.ckpt).name}" if args.ckpt else "")
     data = evaluate_suite(
-        factory, routes, args.out, config=config, progress=not args.no_progress, label=label
+        factory,
+        routes,
+        args.out,
+        config=config,
+        progress=not args.no_progress,
+        label=label,
+        batch=args.batch,
     )
     if args.gif_dir:
         from moedrive.sim.render import render_route_gif

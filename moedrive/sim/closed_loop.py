@@ -196,6 +196,123 @@ class RouteMonitor:
         return status
 
 
+class RouteDrive:
+    """One route driven step by step: :meth:`observe`, the policy, :meth:`advance`; :meth:`finish` at the end.
+
+    :func:`run_route` drives one of these with ``policy.act``; :func:`drive_lockstep` drives several at once with
+    one batched policy call per step. Both make the same simulator calls in the same order for a route.
+    """
+
+    def __init__(
+        self,
+        spec: RouteSpec,
+        config: EpisodeConfig | None = None,
+        needs_image: bool = True,
+        on_step: Callable[[object, StepState], None] | None = None,
+        render_for_callback: bool = False,
+        index: int = 0,
+    ) -> None:
+        self.spec, self.index, self.on_step = spec, index, on_step
+        self.config = config = config or EpisodeConfig()
+        self.wall_start = time.perf_counter()
+        self.env = env = make_env(spec)
+        render = config.render if config.render is not None else (needs_image or render_for_callback)
+        self.camera = TopDownCamera(config.camera) if render else None
+        self.pid = PIDController()
+        self.monitor = RouteMonitor(env, spec, config)
+        self.experts: list[str] = []
+        self.timings = {"policy": 0.0, "render": 0.0, "sim": 0.0}
+        self.extra_steps = int(round(config.post_goal_s / POLICY_DT))
+        self.status: str | None = None
+        self.step, self.post_goal_collision, self.error = 0, False, None
+        self.lateral = env.route.project(env.vehicle.position)[1]
+        self.max_steps = int(math.ceil(self.monitor.time_limit / POLICY_DT)) + self.extra_steps + 2
+        self.done = self.max_steps <= 0
+        self._observed: tuple[DrivingObservation, np.ndarray] | None = None
+
+    def observe(self) -> DrivingObservation:
+        """The observation of the current step (camera rendered when needed)."""
+        t0 = time.perf_counter()
+        self._observed = observe(self.env, self.camera, self.monitor.s, self.lateral, self.step)
+        self.timings["render"] += time.perf_counter() - t0
+        return self._observed[0]
+
+    def crash(self, exc: BaseException) -> None:
+        """The policy raised: the leaderboard's ``Failed - Agent crashed``; the route ends."""
+        self.error = f"{type(exc).__name__}: {exc}"
+        self.status = scoring.STATUS_AGENT_CRASHED
+        self.monitor.status, self.monitor.termination = self.status, "agent_error"
+        self.done = True
+
+    def advance(self, output: object, policy_s: float = 0.0, policy_name: str = "policy") -> None:
+        """Apply the policy's output for the observed step (PID, on_step, two simulation sub-steps)."""
+        assert self._observed is not None and not self.done, "observe() before advance()"
+        obs, target_world = self._observed
+        self._observed = None
+        env, monitor, config = self.env, self.monitor, self.config
+        waypoints, info = split_output(output)
+        self.timings["policy"] += policy_s
+        self.experts.append(str(info.get("expert", policy_name)))
+        control = self.pid.control(waypoints, float(env.vehicle.speed), obs.target_point)
+        if self.on_step is not None:
+            light_code, _ = light_ahead(env, monitor.s)
+            self.on_step(
+                env,
+                StepState(
+                    self.step,
+                    env.sim_time,
+                    obs,
+                    waypoints,
+                    info,
+                    control,
+                    monitor.s,
+                    target_world,
+                    light_code,
+                    env.route.speed_limit_at(monitor.s),
+                    self.status is not None,
+                ),
+            )
+        t3 = time.perf_counter()
+        env.step(config.control.to_action(control))
+        self.timings["sim"] += time.perf_counter() - t3
+        self.step += 1
+        if self.status is None:
+            self.status = monitor.update()
+            self.lateral = env.route.project(env.vehicle.position, hint_s=monitor.s)[1]
+            if self.status is not None and (monitor.termination != "goal" or self.extra_steps == 0):
+                self.done = True
+        else:
+            monitor.s, self.lateral = env.route.project(env.vehicle.position, hint_s=monitor.s)
+            self.extra_steps -= 1
+            if env.collision is not None:
+                self.post_goal_collision = True
+                self.done = True
+            elif self.extra_steps <= 0:
+                self.done = True
+        if self.step >= self.max_steps:
+            self.done = True
+
+    def finish(self) -> dict:
+        """The route's leaderboard record; closes the environment."""
+        if self.status is None:  # defensive: the time limit always ends a route
+            self.status = self.monitor._finish(scoring.STATUS_TIMED_OUT, "timeout")
+        record = _record(
+            self.spec,
+            self.monitor,
+            self.index,
+            self.experts,
+            self.timings,
+            self.step,
+            time.perf_counter() - self.wall_start,
+            self.env,
+        )
+        record["meta"]["post_goal_collision"] = self.post_goal_collision
+        if self.error is not None:
+            record["meta"]["agent_error"] = self.error
+        self.env.close()
+        return record
+
+
 def run_route(
     spec: RouteSpec,
     policy,
@@ -210,81 +327,72 @@ def run_route(
     (the recorder writes frames from it). An exception raised by the policy ends the route with the
     leaderboard's ``Failed - Agent crashed``.
     """
-    config = config or EpisodeConfig()
-    wall_start = time.perf_counter()
-    env = make_env(spec)
-    needs_image = getattr(policy, "needs_image", True)
-    render = config.render if config.render is not None else (needs_image or render_for_callback)
-    camera = TopDownCamera(config.camera) if render else None
-    pid = PIDController()
+    drive = RouteDrive(
+        spec, config, getattr(policy, "needs_image", True), on_step, render_for_callback, index
+    )
     policy.reset()
-    monitor = RouteMonitor(env, spec, config)
-    experts: list[str] = []
-    timings = {"policy": 0.0, "render": 0.0, "sim": 0.0}
-    extra_steps = int(round(config.post_goal_s / POLICY_DT))
-    status, step, post_goal_collision, error = None, 0, False, None
-    lateral = env.route.project(env.vehicle.position)[1]
-    max_steps = int(math.ceil(monitor.time_limit / POLICY_DT)) + extra_steps + 2
-    while step < max_steps:
+    name = getattr(policy, "name", "policy")
+    while not drive.done:
+        obs = drive.observe()
         t0 = time.perf_counter()
-        obs, target_world = observe(env, camera, monitor.s, lateral, step)
-        t1 = time.perf_counter()
         try:
-            waypoints, info = split_output(policy.act(obs))
+            output = policy.act(obs)
         except Exception as exc:  # the leaderboard scores an agent that raises as "Failed - Agent crashed"
-            error = f"{type(exc).__name__}: {exc}"
-            status = scoring.STATUS_AGENT_CRASHED
-            monitor.status, monitor.termination = status, "agent_error"
+            drive.crash(exc)
             break
-        t2 = time.perf_counter()
-        experts.append(str(info.get("expert", getattr(policy, "name", "policy"))))
-        control = pid.control(waypoints, float(env.vehicle.speed), obs.target_point)
-        if on_step is not None:
-            light_code, _ = light_ahead(env, monitor.s)
-            on_step(
-                env,
-                StepState(
-                    step,
-                    env.sim_time,
-                    obs,
-                    waypoints,
-                    info,
-                    control,
-                    monitor.s,
-                    target_world,
-                    light_code,
-                    env.route.speed_limit_at(monitor.s),
-                    status is not None,
-                ),
-            )
-        t3 = time.perf_counter()
-        env.step(config.control.to_action(control))
-        t4 = time.perf_counter()
-        timings["render"] += t1 - t0
-        timings["policy"] += t2 - t1
-        timings["sim"] += t4 - t3
-        step += 1
-        if status is None:
-            status = monitor.update()
-            lateral = env.route.project(env.vehicle.position, hint_s=monitor.s)[1]
-            if status is not None and (monitor.termination != "goal" or extra_steps == 0):
-                break
-        else:
-            monitor.s, lateral = env.route.project(env.vehicle.position, hint_s=monitor.s)
-            extra_steps -= 1
-            if env.collision is not None:
-                post_goal_collision = True
-                break
-            if extra_steps <= 0:
-                break
-    if status is None:  # defensive: the time limit always ends a route
-        status = monitor._finish(scoring.STATUS_TIMED_OUT, "timeout")
-    record = _record(spec, monitor, index, experts, timings, step, time.perf_counter() - wall_start, env)
-    record["meta"]["post_goal_collision"] = post_goal_collision
-    if error is not None:
-        record["meta"]["agent_error"] = error
-    env.close()
-    return record
+        drive.advance(output, time.perf_counter() - t0, name)
+    return drive.finish()
+
+
+def drive_lockstep(
+    routes: Sequence[RouteSpec],
+    policy,
+    batch: int,
+    config: EpisodeConfig | None = None,
+    on_route_done: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Drive ``routes`` ``batch`` at a time in lock-step: one ``policy.act_batch`` call per step for all of them.
+
+    For a stateless policy (it has ``act_batch``; :class:`~moedrive.sim.policies.PlannerPolicy`): the policy
+    runs batched instead of frame by frame, the simulator calls of each route are those of :func:`run_route`.
+    Every call is padded to ``batch`` frames, so a route's frames always go through the network in a batch of
+    the same shape, whichever routes share it. A finished route's slot takes the next route. A policy error
+    in a batched call is retried frame by frame, so that only the route whose frame raises is ``Agent crashed``.
+    Returns the records in the order of ``routes``.
+    """
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    name = getattr(policy, "name", "policy")
+    records: list[dict | None] = [None] * len(routes)
+    queue = list(enumerate(routes))[::-1]
+    active: list[RouteDrive] = []
+    while queue or active:
+        while queue and len(active) < batch:
+            index, spec = queue.pop()
+            active.append(RouteDrive(spec, config, getattr(policy, "needs_image", True), index=index))
+        observations = [d.observe() for d in active]
+        t0 = time.perf_counter()
+        try:
+            outputs: list[object] = list(policy.act_batch(observations, pad_to=batch))
+        except Exception:
+            outputs = []
+            for d, obs in zip(active, observations):
+                try:
+                    outputs.append(policy.act_batch([obs], pad_to=batch)[0])
+                except Exception as exc:  # noqa: BLE001 - scored as the leaderboard scores it
+                    d.crash(exc)
+                    outputs.append(None)
+        share = (time.perf_counter() - t0) / len(active)
+        for d, output in zip(active, outputs):
+            if not d.done:
+                d.advance(output, share, name)
+        for d in [d for d in active if d.done]:
+            record = d.finish()
+            records[d.index] = record
+            if on_route_done is not None:
+                on_route_done(record)
+        active = [d for d in active if not d.done]
+    return [r for r in records if r is not None]
 
 
 def _record(
@@ -407,24 +515,39 @@ def evaluate_suite(
     config: EpisodeConfig | None = None,
     progress: bool = True,
     label: str | None = None,
+    batch: int = 1,
 ) -> dict:
     """Drive a fresh policy (``policy_factory()``, once; ``reset()`` per route) over ``routes``.
+
+    ``batch > 1`` drives that many routes in lock-step with one batched policy call per step
+    (:func:`drive_lockstep`) when the policy has ``act_batch``; otherwise routes run one after another.
 
     Returns (and writes to ``out_json`` when given) ``{"_checkpoint": {"records", "global_record", "progress"},
     "entry_status", "eligible", ...}`` in the leaderboard's results layout; the colleague's
     ``moedrive.evaluation.b2d_score.score_results`` is added under ``"b2d_scores"`` when importable.
     """
     policy = policy_factory()
-    records = []
-    iterator = routes
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        iterator = tqdm(
-            routes, desc=label or f"closed loop ({getattr(policy, 'name', 'policy')})", unit="route"
+        bar = tqdm(
+            total=len(routes),
+            desc=label or f"closed loop ({getattr(policy, 'name', 'policy')})",
+            unit="route",
         )
-    for index, spec in enumerate(iterator):
-        records.append(run_route(spec, policy, config=config, index=index))
+    if batch > 1 and hasattr(policy, "act_batch"):
+        records = drive_lockstep(
+            routes, policy, batch, config, on_route_done=(lambda _: bar.update()) if bar else None
+        )
+    else:
+        records = []
+        for index, spec in enumerate(routes):
+            records.append(run_route(spec, policy, config=config, index=index))
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
     data = {
         "_checkpoint": {
             "records": records,

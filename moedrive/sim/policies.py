@@ -117,25 +117,50 @@ class PlannerPolicy:
         if callable(reset):
             reset()
 
-    def act(self, obs: DrivingObservation) -> tuple[np.ndarray, dict]:
+    def _image(self, obs: DrivingObservation) -> np.ndarray:
         if obs.image is None:
             raise ValueError("PlannerPolicy needs the camera image")
-        image = prepare_image(
+        return prepare_image(
             obs.image, tuple(self.planner.image_size), getattr(self.planner, "camera_crop", None)
         )
+
+    @staticmethod
+    def _info(plan: Any, all_experts: bool) -> dict:
+        info = {"expert": plan.expert, "expert_index": int(plan.expert_index)}
+        if plan.uncertainty is not None:
+            info["uncertainty"] = float(plan.uncertainty)
+        if all_experts and plan.all_waypoints is not None:
+            info["all_waypoints"] = {k: np.asarray(v).tolist() for k, v in plan.all_waypoints.items()}
+        return info
+
+    def act(self, obs: DrivingObservation) -> tuple[np.ndarray, dict]:
         plan = self.planner.plan(
-            image,
+            self._image(obs),
             float(obs.speed),
             np.asarray(obs.target_point, dtype=np.float32),
             int(obs.command),
             all_experts=self.all_experts,
         )
-        info = {"expert": plan.expert, "expert_index": int(plan.expert_index)}
-        if plan.uncertainty is not None:
-            info["uncertainty"] = float(plan.uncertainty)
-        if self.all_experts and plan.all_waypoints is not None:
-            info["all_waypoints"] = {k: np.asarray(v).tolist() for k, v in plan.all_waypoints.items()}
-        return np.asarray(plan.waypoints, dtype=np.float32), info
+        return np.asarray(plan.waypoints, dtype=np.float32), self._info(plan, self.all_experts)
+
+    def act_batch(
+        self, observations: list[DrivingObservation], pad_to: int | None = None
+    ) -> list[tuple[np.ndarray, dict]]:
+        """``act`` for several routes' frames in one network call (the planner keeps no state between frames);
+        the batch is padded to ``pad_to`` frames (copies of the last one) so its shape does not vary."""
+        n = len(observations)
+        rows = list(observations) + [observations[-1]] * max(0, (pad_to or n) - n)
+        plans = self.planner.plan_batch(
+            np.stack([self._image(o) for o in rows]),
+            np.asarray([float(o.speed) for o in rows], dtype=np.float32),
+            np.stack([np.asarray(o.target_point, dtype=np.float32) for o in rows]),
+            np.asarray([int(o.command) for o in rows], dtype=np.int64),
+            all_experts=self.all_experts,
+        )
+        return [
+            (np.asarray(plans[i].waypoints, dtype=np.float32), self._info(plans[i], self.all_experts))
+            for i in range(n)
+        ]
 
 
 def split_output(output) -> tuple[np.ndarray, dict]:

@@ -85,6 +85,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--workers", type=int, default=2, help="parallel processes (recording, fits, driving)"
     )
     parser.add_argument("--no-references", action="store_true", help="skip the expert / zero-policy rows")
+    parser.add_argument(
+        "--drive-batch",
+        type=int,
+        default=10,
+        help="routes of a chunk driven in lock-step, one batched network call per step (default 10; 1: one by one)",
+    )
     parser.add_argument("--bins", type=int, default=10, help="U(x) bins of the reliability analysis")
     parser.add_argument("--resamples", type=int, default=4999, help="bootstrap / permutation resamples")
     parser.add_argument(
@@ -304,6 +310,7 @@ def _fingerprint(task: dict[str, Any]) -> dict[str, Any]:
         "tau": task.get("tau"),
         "routes": [r["route_id"] for r in task["routes"]],
         "route_seeds": [r["seed"] for r in task["routes"]],  # --data-seed moves the seeds, not the ids
+        "batch": task.get("batch", 1),  # lock-step batches change the network's float rounding
     }
     if task.get("ckpt"):
         stat = Path(task["ckpt"]).stat()
@@ -347,7 +354,7 @@ def drive_task(task: dict[str, Any]) -> dict[str, Any]:
         overrides = {"tau": task["tau"]} if task.get("tau") is not None else None
         factory = lambda: PlannerPolicy.from_checkpoint(task["ckpt"], overrides=overrides)  # noqa: E731
     start = time.perf_counter()
-    data = evaluate_suite(factory, routes, progress=False)
+    data = evaluate_suite(factory, routes, progress=False, batch=task.get("batch", 1))
     data["study"] = task["fingerprint"]
     data["study_wall_s"] = time.perf_counter() - start
     write_json(task["out_json"], data)
@@ -403,13 +410,21 @@ def closed_loop_tasks(
         models += [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
     for (variant, seed), folder in runs.items():
         ckpt = str(folder / "checkpoints" / "last.ckpt")
-        models.append({"label": model_label(variant, seed), "kind": "planner", "ckpt": ckpt})
+        models.append(
+            {"label": model_label(variant, seed), "kind": "planner", "ckpt": ckpt, "batch": args.drive_batch}
+        )
         if variant == "geminus" and seed in args.tau_seed_list:
             for tau in args.tau_list:
                 if math.isclose(tau, taus_default.get(seed, float("nan"))):
                     continue  # the default-tau run above is that point
                 models.append(
-                    {"label": model_label(variant, seed, tau), "kind": "planner", "ckpt": ckpt, "tau": tau}
+                    {
+                        "label": model_label(variant, seed, tau),
+                        "kind": "planner",
+                        "ckpt": ckpt,
+                        "tau": tau,
+                        "batch": args.drive_batch,
+                    }
                 )
     tasks = []
     for model in models:
