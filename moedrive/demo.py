@@ -22,15 +22,22 @@ import time
 from pathlib import Path
 from typing import Any
 
+from moedrive.sim.recipe import fit_recipe
+
 VARIANTS = ("single_expert", "vanilla_moe", "scenario_moe", "geminus")
 DRIVE_BATCH = 10  # routes a trained model drives in lock-step, one batched network call per step
 
 
-def _moedrive(*args: str) -> None:
-    """Run a moedrive CLI verb in a subprocess (exactly the command a user would type)."""
+def _moedrive(*args: str, threads: int | None = None) -> None:
+    """Run a moedrive CLI verb in a subprocess (exactly the command a user would type); ``threads`` sets
+    ``OMP_NUM_THREADS`` for it."""
     cmd = [sys.executable, "-m", "moedrive.cli.main", *args]
-    print(f"\n$ moedrive {' '.join(args)}", flush=True)
+    print(
+        f"\n$ {'' if threads is None else f'OMP_NUM_THREADS={threads} '}moedrive {' '.join(args)}", flush=True
+    )
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     result = subprocess.run(cmd, env=env)
     if result.returncode != 0:
         raise SystemExit(f"moedrive demo: step failed: moedrive {' '.join(args)} (exit {result.returncode})")
@@ -193,11 +200,15 @@ def main(argv: list[str] | None = None) -> int:
     common = [
         "data=embedded", f"data.dataset.root={data_dir}", f"data.dataset.max_samples={args.max_samples}",
         f"seed={args.seed}", "trainer.deterministic=true",
-        "trainer.enable_progress_bar=true",
     ]  # fmt: skip
     t = time.perf_counter()
-    _moedrive("fit", "-m", f"experiment={','.join(VARIANTS)}", *common, f"trainer.max_epochs={args.epochs}",
-              f"hydra.sweep.dir={runs_dir}", "resume=false")  # fmt: skip
+    # the variants train in parallel processes (joblib), one thread each: on 2 cores two single-thread fits
+    # finish in about the time one two-thread fit takes; no loader workers (the jobs already share the cores)
+    parallel = ["+launcher=joblib", f"hydra.launcher.n_jobs={args.workers}", "data.num_workers=0",
+                "trainer.enable_progress_bar=false"] if args.workers > 1 else ["trainer.enable_progress_bar=true"]  # fmt: skip
+    _moedrive("fit", "-m", f"experiment={','.join(VARIANTS)}", *common, *fit_recipe(args.epochs), *parallel,
+              f"hydra.sweep.dir={runs_dir}", "resume=false",
+              threads=max(1, (os.cpu_count() or 1) // args.workers) if args.workers > 1 else None)  # fmt: skip
     timings["train 4 variants"] = time.perf_counter() - t
 
     def ckpt_of(variant: str) -> Path:  # one folder per sweep job, named by the swept key

@@ -51,7 +51,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         prog="moedrive study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", default="outputs/study", help="output folder (default: outputs/study)")
-    parser.add_argument("--seeds", default="0,1,2", help="training seeds (default: 0,1,2)")
+    parser.add_argument("--seeds", default="0,1,2,3,4", help="training seeds (default: 0,1,2,3,4)")
     parser.add_argument(
         "--variants",
         default=",".join(PAPER_VARIANTS),
@@ -155,11 +155,16 @@ def _moedrive(*verb_args: str) -> None:
 # -- training -------------------------------------------------------------------------------------------------
 def fit_overrides(args: argparse.Namespace, data_dir: Path) -> list[str]:
     """The overrides every fit job shares (the sweep adds ``experiment=`` and ``seed=``)."""
+    from moedrive.sim.recipe import fit_recipe
+
     return [
         "data=embedded",
         f"data.dataset.root={data_dir}",
         f"data.dataset.max_samples={args.max_samples}",
-        f"trainer.max_epochs={args.epochs}",
+        *fit_recipe(args.epochs),  # the last epoch at a tenth of the learning rate
+        # the study reads the final validation only: validating after every epoch cost ~15% of a fit
+        f"++trainer.check_val_every_n_epoch={args.epochs}",
+        "++trainer.num_sanity_val_steps=0",
         "trainer.deterministic=true",
         "trainer.enable_progress_bar=false",
         # no loader worker processes: the launcher's jobs already share the cores, and joblib's loky workers
@@ -453,7 +458,7 @@ def merged_records(results: dict[tuple[str, str], dict[str, Any]], label: str, r
 # CPU-seconds measured on this project's 2-core x86_64 machines (docs/study.md, "Cost and defaults")
 FIT_STARTUP_CPU_S = 9.0
 FIT_CPU_S_PER_SAMPLE_EPOCH = 3.5 / 800  # an epoch over 400 train + 400 val samples: ~3.5 CPU-s
-ROUTE_CPU_S = {"planner": 2.0, "expert": 0.6, "zero": 0.2}
+ROUTE_CPU_S = {"planner": 0.7, "expert": 0.6, "zero": 0.2}  # planner: lock-step batches of 10 (docs/study.md)
 VAL_FRAMES_PER_CLIP = 170
 
 
@@ -462,7 +467,7 @@ def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
     cores = max(1, min(os.cpu_count() or 1, args.workers))
     n_runs = len(args.variant_list) * len(args.seed_list)
     val = min(args.max_samples, 10 * args.val_routes_per_type * VAL_FRAMES_PER_CLIP)
-    fit = FIT_STARTUP_CPU_S + args.epochs * (args.max_samples + val) * FIT_CPU_S_PER_SAMPLE_EPOCH
+    fit = FIT_STARTUP_CPU_S + (args.epochs * args.max_samples + val) * FIT_CPU_S_PER_SAMPLE_EPOCH  # val: once
     routes = 10 * args.routes_per_type
     n_tau = len(args.tau_list) * len(args.tau_seed_list) if "geminus" in args.variant_list else 0
     drive_cpu = routes * ((n_runs + n_tau) * ROUTE_CPU_S["planner"])

@@ -25,13 +25,17 @@ def test_bad_options_end_in_one_line(capsys):
 
 def test_defaults_and_their_estimate():
     args = cli.parse_args([])
-    assert args.seed_list == [0, 1, 2] and args.variant_list == list(cli.PAPER_VARIANTS)
+    assert args.seed_list == [0, 1, 2, 3, 4] and args.variant_list == list(cli.PAPER_VARIANTS)
     assert args.routes_per_type == 10 and args.tau_list == [0.0, 1.01] and args.tau_seed_list == [0]
-    assert cli.parse_args(["--tau-seeds", "0"]).tau_seed_list == [0, 1, 2]
+    assert cli.parse_args(["--tau-seeds", "0"]).tau_seed_list == [0, 1, 2, 3, 4]
+    assert args.drive_batch == 10
     estimate = cli.estimate_minutes(args)
     assert sum(estimate.values()) < 45  # the budget the defaults were chosen for (docs/study.md)
-    assert "data.num_workers=0" in cli.fit_overrides(args, args_dir := __import__("pathlib").Path("/d"))
-    assert f"data.dataset.root={args_dir}" in cli.fit_overrides(args, args_dir)
+    overrides = cli.fit_overrides(args, args_dir := __import__("pathlib").Path("/d"))
+    assert "data.num_workers=0" in overrides and f"data.dataset.root={args_dir}" in overrides
+    # the recipe: the last of 5 epochs at a tenth of the rate, validated once at the end
+    assert {"trainer.max_epochs=5", "optimizer.lr_milestones=[4]", "optimizer.lr_gamma=0.1"} <= set(overrides)
+    assert "++trainer.check_val_every_n_epoch=5" in overrides
 
 
 def _results(route_ids, fingerprint):
@@ -52,6 +56,9 @@ def test_a_results_file_is_reused_only_for_the_same_checkpoint_tau_and_routes(tm
     path.write_text(json.dumps(_results([1, 2], fingerprint)))
     assert cli.reusable(path, fingerprint) is not None
     assert cli.reusable(path, {**fingerprint, "tau": 0.25}) is None
+    assert (
+        cli.reusable(path, cli._fingerprint({**task, "batch": 10})) is None
+    )  # lock-step batches round differently
     other_seeds = cli._fingerprint({**task, "routes": [{**r, "seed": r["seed"] + 5} for r in routes]})
     assert cli.reusable(path, other_seeds) is None  # same route ids, other --data-seed
     path.write_text(json.dumps(_results([2, 1], fingerprint)))  # other order: not the chunk asked for
