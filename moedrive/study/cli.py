@@ -457,7 +457,9 @@ def merged_records(results: dict[tuple[str, str], dict[str, Any]], label: str, r
 
 # CPU-seconds measured on this project's 2-core x86_64 machines (docs/study.md, "Cost and defaults")
 FIT_STARTUP_CPU_S = 9.0
-FIT_CPU_S_PER_SAMPLE_EPOCH = 3.5 / 800  # an epoch over 400 train + 400 val samples: ~3.5 CPU-s
+# per sample and epoch: the default study's 20 fits took 1072 s wall, two one-thread jobs at a time (~107 CPU-s
+# a fit: 5 x 3000 training samples + one validation pass over ~1700 frames)
+FIT_CPU_S_PER_SAMPLE_EPOCH = 0.0059
 ROUTE_CPU_S = {"planner": 0.7, "expert": 0.6, "zero": 0.2}  # planner: lock-step batches of 10 (docs/study.md)
 VAL_FRAMES_PER_CLIP = 170
 
