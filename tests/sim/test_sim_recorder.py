@@ -229,7 +229,14 @@ def _start_recording(out):
     )
     env = dict(os.environ, SDL_VIDEODRIVER="offscreen")
     return subprocess.Popen(
-        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+        [sys.executable, "-c", code],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        # as from a terminal: a shell's background job inherits SIGINT ignored, and Python then never raises
+        # KeyboardInterrupt (the recording would finish instead of stopping)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
 
 
