@@ -48,27 +48,17 @@ def _closed_loop_task(task: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    from moedrive.evaluation.b2d_score import score_results
     from moedrive.sim.closed_loop import evaluate_suite
-    from moedrive.sim.policies import ExpertPolicy, PlannerPolicy, ZeroPolicy
+    from moedrive.sim.policies import policy_factory
     from moedrive.sim.scenarios import RouteSpec
 
     routes = [RouteSpec(**r) for r in task["routes"]]
-    kind = task["kind"]
-    if kind == "expert":
-        factory = ExpertPolicy
-    elif kind == "zero":
-        factory = ZeroPolicy
-    else:
-        overrides = {"tau": task["tau"]} if task.get("tau") is not None else None
-        ckpt = task["ckpt"]
-        factory = lambda: PlannerPolicy.from_checkpoint(ckpt, overrides=overrides)  # noqa: E731
+    factory = policy_factory(task["kind"], task.get("ckpt"), task.get("tau"))
     data = evaluate_suite(factory, routes, out_json=task["out_json"], progress=False, batch=DRIVE_BATCH)
-    scores = score_results(data, len(routes), abilities="embedded")
     return {
         "label": task["label"],
         "tau": task.get("tau"),
-        "scores": scores,
+        "scores": data["b2d_scores"],  # evaluate_suite's score_results(data, len(routes), abilities="embedded")
         "records": data["_checkpoint"]["records"],
     }
 

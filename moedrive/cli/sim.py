@@ -162,17 +162,10 @@ def drive_main(argv: list[str] | None = None) -> int:
         parser.error("--policy planner needs a checkpoint")
 
     from moedrive.sim.closed_loop import EpisodeConfig, evaluate_suite
-    from moedrive.sim.policies import ExpertPolicy, PlannerPolicy, ZeroPolicy
+    from moedrive.sim.policies import policy_factory
     from moedrive.sim.scenarios import suite
 
-    overrides = {"tau": args.tau} if args.tau is not None else None
-
-    def factory():
-        if policy_kind == "expert":
-            return ExpertPolicy()
-        if policy_kind == "zero":
-            return ZeroPolicy()
-        return PlannerPolicy.from_checkpoint(args.ckpt, device=args.device, overrides=overrides)
+    factory = policy_factory(policy_kind, args.ckpt, args.tau, device=args.device)
 
     routes = suite(
         args.routes_per_type, base_seed=args.seed, types=_types(args.types), first_index=args.first_index

@@ -12,6 +12,7 @@ at the camera sets ``needs_image = False`` so the loop skips rendering.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -161,6 +162,26 @@ class PlannerPolicy:
             (np.asarray(plans[i].waypoints, dtype=np.float32), self._info(plans[i], self.all_experts))
             for i in range(n)
         ]
+
+
+POLICY_KINDS = ("planner", "expert", "zero")
+
+
+def policy_factory(
+    kind: str, ckpt: str | None = None, tau: float | None = None, device: str = "cpu"
+) -> Callable[[], Policy]:
+    """A zero-argument factory of the policy ``kind`` names (what ``evaluate_suite`` takes): ``planner`` loads
+    ``ckpt`` (optionally at threshold ``tau``), ``expert`` and ``zero`` are the two reference policies."""
+    if kind == "expert":
+        return ExpertPolicy
+    if kind == "zero":
+        return ZeroPolicy
+    if kind != "planner":
+        raise ValueError(f"policy kind must be one of {', '.join(POLICY_KINDS)}, got {kind!r}")
+    if not ckpt:
+        raise ValueError("a planner policy needs a checkpoint")
+    overrides = {"tau": tau} if tau is not None else None
+    return lambda: PlannerPolicy.from_checkpoint(ckpt, device=device, overrides=overrides)
 
 
 def split_output(output) -> tuple[np.ndarray, dict]:

@@ -347,17 +347,11 @@ def drive_task(task: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(1)
     from moedrive.runs import write_json
     from moedrive.sim.closed_loop import evaluate_suite
-    from moedrive.sim.policies import ExpertPolicy, PlannerPolicy, ZeroPolicy
+    from moedrive.sim.policies import policy_factory
     from moedrive.sim.scenarios import RouteSpec
 
     routes = [RouteSpec(**r) for r in task["routes"]]
-    if task["kind"] == "expert":
-        factory = ExpertPolicy
-    elif task["kind"] == "zero":
-        factory = ZeroPolicy
-    else:
-        overrides = {"tau": task["tau"]} if task.get("tau") is not None else None
-        factory = lambda: PlannerPolicy.from_checkpoint(task["ckpt"], overrides=overrides)  # noqa: E731
+    factory = policy_factory(task["kind"], task.get("ckpt"), task.get("tau"))
     start = time.perf_counter()
     data = evaluate_suite(factory, routes, progress=False, batch=task.get("batch", 1))
     data["study"] = task["fingerprint"]
@@ -415,21 +409,13 @@ def closed_loop_tasks(
         models += [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
     for (variant, seed), folder in runs.items():
         ckpt = str(folder / "checkpoints" / "last.ckpt")
-        models.append(
-            {"label": model_label(variant, seed), "kind": "planner", "ckpt": ckpt, "batch": args.drive_batch}
-        )
+        models.append({"label": model_label(variant, seed), "kind": "planner", "ckpt": ckpt})
         if variant == "geminus" and seed in args.tau_seed_list:
             for tau in args.tau_list:
                 if math.isclose(tau, taus_default.get(seed, float("nan"))):
                     continue  # the default-tau run above is that point
                 models.append(
-                    {
-                        "label": model_label(variant, seed, tau),
-                        "kind": "planner",
-                        "ckpt": ckpt,
-                        "tau": tau,
-                        "batch": args.drive_batch,
-                    }
+                    {"label": model_label(variant, seed, tau), "kind": "planner", "ckpt": ckpt, "tau": tau}
                 )
     tasks = []
     for model in models:
@@ -440,6 +426,8 @@ def closed_loop_tasks(
                     "key": (model["label"], sim_type),
                     "routes": chunk,
                     "out_json": str(loop_dir / model["label"] / f"{sim_type}.json"),
+                    # lock-step batches for the planners (the reference policies drive route by route)
+                    "batch": args.drive_batch if model["kind"] == "planner" else 1,
                 }
             )
     return tasks, routes, [m["label"] for m in models]

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from moedrive.evaluation.b2d_score import make_route_record
+from moedrive.scenarios import SUBSETS
 from moedrive.sim.scenarios import suite
 from moedrive.study import report as study_report
 from moedrive.study.stats import model_label
@@ -82,13 +83,7 @@ def test_report_json_keys_and_numbers(tmp_path):
             "lo",
             "hi",
         }
-        assert set(row["abilities"]) == {
-            "merging",
-            "overtaking",
-            "emergency_brake",
-            "give_way",
-            "traffic_sign",
-        }
+        assert set(row["abilities"]) == set(SUBSETS)
     single = report["variants"]["single_expert"]["driving_score"]["mean"]
     geminus = report["variants"]["geminus"]["driving_score"]["mean"]
     assert geminus > single

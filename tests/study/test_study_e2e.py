@@ -13,6 +13,7 @@ import time
 import pytest
 
 from moedrive.evaluation.b2d_score import score_results
+from moedrive.scenarios import SUBSETS
 
 pytestmark = pytest.mark.slow
 
@@ -41,13 +42,7 @@ def test_report_structure_and_numbers_from_the_runs(study):
         for key in ("driving_score", "success_rate"):
             assert set(row[key]) == {"mean", "lo", "hi"}
             assert row[key]["lo"] <= row[key]["mean"] <= row[key]["hi"]
-        assert set(row["abilities"]) == {
-            "merging",
-            "overtaking",
-            "emergency_brake",
-            "give_way",
-            "traffic_sign",
-        }
+        assert set(row["abilities"]) == set(SUBSETS)
         # the numbers are the closed-loop results files' numbers (mean over the seeds of the scorer's DS)
         per_seed = []
         for seed in (0, 1):
