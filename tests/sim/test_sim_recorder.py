@@ -21,6 +21,7 @@ from PIL import Image
 
 from moedrive.cli.sim import record_main
 from moedrive.data.bench2drive.clips import list_clip_dirs
+from moedrive.runs import pid_alive
 from moedrive.sim.recorder import (
     CLIP_MARKER,
     MIN_FRAMES,
@@ -257,11 +258,7 @@ def _wait_mid_run(proc, out, want_pids: int, want_clips: int) -> set[int]:
 
 
 def _dead(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as handle:
-            return handle.read().rpartition(")")[2].split()[0] == "Z"  # a zombie: exited, not yet reaped
-    except FileNotFoundError:
-        return True
+    return not pid_alive(pid)  # a zombie (exited, not yet reaped) counts as dead
 
 
 def _all_dead(pids: set[int], wait_s: float = 15.0) -> bool:
