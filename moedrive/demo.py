@@ -58,7 +58,7 @@ def _closed_loop_task(task: dict[str, Any]) -> dict[str, Any]:
     return {
         "label": task["label"],
         "tau": task.get("tau"),
-        "scores": data["b2d_scores"],  # evaluate_suite's score_results(data, len(routes), abilities="embedded")
+        "scores": data["b2d_scores"],  # evaluate_suite's score_results(..., abilities="embedded")
         "records": data["_checkpoint"]["records"],
     }
 
