@@ -32,12 +32,13 @@ _WORKER_PROBE = """
 import json, sys
 from torch.utils.data import DataLoader
 from moedrive.bench.cache_suite import worker_memory
+from moedrive.data.slots import loader_collate
 from moedrive.data.bench2drive.dataset import build_bench2drive_dataset
 cfg = json.loads(sys.argv[1])
 root, batch, batches = cfg.pop("root"), cfg.pop("batch"), cfg.pop("batches")
 dataset = build_bench2drive_dataset({"root": root, **cfg}, "train")
 indices = [k % len(dataset) for k in range(batch * batches)]
-loader = DataLoader(dataset, batch_size=batch, sampler=indices, num_workers=1)
+loader = DataLoader(dataset, batch_size=batch, sampler=indices, num_workers=1, collate_fn=loader_collate(1))
 it = iter(loader)
 pid = it._workers[0].pid
 peak = {"uss_mb": 0.0, "rss_mb": 0.0}

@@ -100,7 +100,7 @@ class Settings:
     cache_frames: int = 46
     """Annotations per generated cache clip (``cache_frames - 26`` samples each)."""
     cache_format_frames: int = 48
-    cache_rounds: int = 5
+    cache_rounds: int = 9
     tau_samples: int = 480
     tau_batch: int = 96
     tau_rounds: int = 3

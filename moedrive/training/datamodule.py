@@ -17,6 +17,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from moedrive.data import build_dataset
+from moedrive.data.slots import loader_collate
 from moedrive.training.module import _plain
 from moedrive.training.reliability import ResumableDataLoader, ResumableSampler
 
@@ -96,6 +97,7 @@ class DrivingDataModule(L.LightningDataModule):
             worker_init_fn=worker_init if self.num_workers > 0 else None,
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
+            collate_fn=loader_collate(self.num_workers),
             drop_last=False,
             generator=torch.Generator().manual_seed(self.seed),
         )
@@ -115,6 +117,7 @@ class DrivingDataModule(L.LightningDataModule):
             worker_init_fn=worker_init if self.num_workers > 0 else None,
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
+            collate_fn=loader_collate(self.num_workers),
             drop_last=False,
         )
         loader.trainer = trainer

@@ -221,3 +221,29 @@ def test_scan_without_cache_decodes_and_same_frame_as_reader(tree: Path) -> None
     assert cache is not None
     path = tree / index.clips[1].name / "camera" / "rgb_front" / "00002.jpg"
     np.testing.assert_array_equal(cache.frame(1, 2), chw_array(open_camera_jpeg(path, SIZE)))
+
+
+@pytest.mark.parametrize("cached", [True, False], ids=["frame-cache", "jpeg"])
+def test_worker_batches_equal_the_samples(tree: Path, cached: bool) -> None:
+    """The training loader with a worker (batches decoded into reusable shared segments, moedrive.data.slots)
+    delivers exactly what the dataset gives sample by sample in this process, over two epochs."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from moedrive.data.slots import SlotCollate
+
+    if cached:
+        _build(tree)
+    data = build_bench2drive_dataset(_cfg(tree, cache=cached), "train")
+    assert (data._cache is not None) is cached
+    collate = SlotCollate(min_bytes=1)  # tiny frames: every tensor field through the segments
+    loader = DataLoader(data, batch_size=4, num_workers=1, persistent_workers=True, collate_fn=collate)
+    order = list(range(len(data)))
+    for _ in range(2):
+        seen = 0
+        for batch in loader:
+            for row in range(batch["image"].shape[0]):
+                sample = data[order[seen + row]]
+                assert all(torch.equal(batch[key][row], sample[key]) for key in sample), seen + row
+            seen += batch["image"].shape[0]
+        assert seen == len(data)

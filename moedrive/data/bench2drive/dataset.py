@@ -26,6 +26,7 @@ from moedrive.data.bench2drive.errors import ConfigError, EmptySplitError, Index
 from moedrive.data.bench2drive.index import ensure_index, load_index
 from moedrive.data.bench2drive.samples import NAN_HEADING_MODES
 from moedrive.data.bench2drive.scan import ScanOptions
+from moedrive.data.slots import batch_array
 from moedrive.scenarios import SCENARIO_TABLES, SUBSETS, single_label
 from moedrive.types import (
     COMMAND,
@@ -300,9 +301,10 @@ class Bench2DriveDataset(Dataset):
         if ks.size and (ks.min() < -n or ks.max() >= n):
             raise IndexError(f"sample index out of range for {n} samples: {list(indices)[:8]}")
         ks = np.where(ks < 0, ks + n, ks)
-        # One buffer for the whole batch: per-sample buffers would be returned to the OS after every batch and
-        # page-faulted in again for the next (about 170 faults per 256x900 frame, a tenth of its decode time).
-        images = np.empty((ks.size, 3, *self.image_size), dtype=np.uint8)
+        # One buffer for the whole batch, in a loader worker a reusable shared segment that the collate sends as
+        # it is (moedrive.data.slots): fresh buffers are page-faulted in for every batch (about 170 faults per
+        # 256x900 frame, a quarter of its decode time from the cache).
+        images = batch_array((ks.size, 3, *self.image_size), np.uint8)
         for row, k in enumerate(ks):
             self.load_image(int(k), images[row])
         image_tensors = torch.from_numpy(images).unbind(0)

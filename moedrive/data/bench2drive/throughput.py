@@ -1,7 +1,7 @@
 """Data-path speed: the real loader against the bare cost of decoding the same frames.
 
-:func:`measure_loader_throughput` times a ``DataLoader`` over :class:`Bench2DriveDataset` (default collate,
-the same as training); :func:`measure_decode_bound` times only the decoding of the same frames -- the source JPEGs
+:func:`measure_loader_throughput` times a ``DataLoader`` over :class:`Bench2DriveDataset` (the collate of
+training: :func:`moedrive.data.slots.loader_collate`); :func:`measure_decode_bound` times only the decoding of the same frames -- the source JPEGs
 (decode + resize) or, with ``source="cache"``, the frame cache's entries (read + check + decode) -- with the same
 number of worker processes. Their ratio says how much the dataset adds on top of decoding (index lookups, tensor
 building, collation, inter-process transfer). Both measure a warm steady state: worker processes are started and
@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from moedrive.data.bench2drive.camera import chw_array, load_camera_jpeg, open_camera_jpeg
+from moedrive.data.bench2drive.camera import chw_array, open_camera_jpeg
 
 if TYPE_CHECKING:
     from moedrive.data.bench2drive.dataset import Bench2DriveDataset
@@ -110,7 +110,7 @@ def measure_loader_throughput(
     *,
     cfg: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Samples per second delivered by the training loader (``DataLoader`` + default collate).
+    """Samples per second delivered by the training loader (``DataLoader`` + the training collate).
 
     Args:
         root: Bench2Drive root (indexed on first use). split: ``train``, ``val`` or ``test``. workers: loader
@@ -120,12 +120,18 @@ def measure_loader_throughput(
     """
     from torch.utils.data import DataLoader
 
+    from moedrive.data.slots import loader_collate
     from moedrive.types import IMAGE
 
     dataset = _dataset(root, split, cfg)
     indices = [k % len(dataset) for k in range(n_batches * batch_size)]
     loader = DataLoader(
-        dataset, batch_size=batch_size, sampler=indices, num_workers=workers, persistent_workers=workers > 0
+        dataset,
+        batch_size=batch_size,
+        sampler=indices,
+        num_workers=workers,
+        persistent_workers=workers > 0,
+        collate_fn=loader_collate(workers),
     )
     warm = iter(loader)
     next(warm)  # starts the workers and touches every code path once
@@ -149,20 +155,33 @@ def measure_loader_throughput(
     }
 
 
+_WORKER_STATE: dict[str, Any] = {}
+
+
+def _out(shape: Sequence[int]) -> np.ndarray:
+    """This process's one output frame (``uint8 [3, H, W]``), reused: the bound pays no allocation."""
+    out = _WORKER_STATE.get("out")
+    if out is None or out.shape != (3, *shape):
+        out = _WORKER_STATE["out"] = np.empty((3, *shape), dtype=np.uint8)
+    return out
+
+
 def _decode_chunk(paths: Sequence[str], image_size: tuple[int, int], crop: tuple[int, ...] | None) -> int:
+    """Decode + resize + pack to ``[3, H, W]`` (what the loader does for each frame, and nothing else)."""
+    out = _out(image_size)
     for path in paths:
-        load_camera_jpeg(path, image_size, crop)
+        chw_array(open_camera_jpeg(path, image_size, crop), out)
     return len(paths)
 
 
-_WORKER_CACHE: dict[str, Any] = {}
+def _set_worker_cache(cache: Any) -> None:
+    _WORKER_STATE["cache"] = cache  # unpickled once per worker process (its initializer)
 
 
-def _decode_cache_chunk(cache: Any, items: Sequence[tuple[int, int]]) -> int:
-    """Read + check + decode cache entries (the cache object is unpickled once per worker process)."""
-    key = str(cache.directory)
-    cache = _WORKER_CACHE.setdefault(key, cache)
-    out = np.empty((3, *cache.shape), dtype=np.uint8)
+def _decode_cache_chunk(items: Sequence[tuple[int, int]]) -> int:
+    """Read + check + decode cache entries into one reused frame."""
+    cache = _WORKER_STATE["cache"]
+    out = _out(cache.shape)
     for clip, row in items:
         cache.read_into(clip, row, out)
     return len(items)
@@ -180,10 +199,10 @@ def measure_decode_bound(
 ) -> dict[str, Any]:
     """Samples per second of decoding the loader's frames alone, in ``workers`` processes.
 
-    ``source="jpeg"``: decode + resize the source JPEGs; ``source="cache"``: read, CRC-check and decode the frame
-    cache's entries. The frames are those :func:`measure_loader_throughput` reads first (same split order, same
-    size and crop); each process decodes chunks of ``chunk`` frames and returns only a count -- no dataset,
-    tensors or transfer.
+    ``source="jpeg"``: decode + resize the source JPEGs and pack them to ``[3, H, W]``; ``source="cache"``: read,
+    CRC-check and decode the frame cache's entries. The frames are those :func:`measure_loader_throughput` reads
+    first (same split order, same size and crop); each process decodes chunks of ``chunk`` frames into one
+    reused frame and returns only a count -- no dataset, tensors, allocation or transfer.
     """
     if source not in ("jpeg", "cache"):
         raise ValueError(f"source must be 'jpeg' or 'cache', got {source!r}")
@@ -198,12 +217,14 @@ def measure_decode_bound(
             for k in range(n_images)
         ]
         fn: Any = _decode_cache_chunk
+        init: tuple[Any, tuple[Any, ...]] = (_set_worker_cache, (cache,))
 
         def call(c: Sequence[Any]) -> int:
-            return _decode_cache_chunk(cache, c)
+            return _decode_cache_chunk(c)
     else:
         items = [dataset.image_path(k % len(dataset)) for k in range(n_images)]
         fn = _decode_chunk
+        init = (_WORKER_STATE.clear, ())
 
         def call(c: Sequence[Any]) -> int:
             return _decode_chunk(c, size, crop)
@@ -211,6 +232,7 @@ def measure_decode_bound(
     chunks = [items[i : i + chunk] for i in range(0, len(items), chunk)]
 
     if workers <= 0:
+        init[0](*init[1])
         call(items[:chunk])  # warm-up
         clock = _CpuClock([])
         clock.start()
@@ -219,10 +241,10 @@ def measure_decode_bound(
         seconds = time.perf_counter() - start
         cpu = clock.stop()
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=workers, initializer=init[0], initargs=init[1]) as pool:
             if source == "cache":
-                list(pool.map(fn, [cache] * workers, [items[:1]] * workers))  # start them, unpickle the cache
-                submit = lambda: pool.map(fn, [cache] * len(chunks), chunks)  # noqa: E731
+                list(pool.map(fn, [items[:1]] * workers))  # start them
+                submit = lambda: pool.map(fn, chunks)  # noqa: E731
             else:
                 list(pool.map(fn, [items[:1]] * workers, [size] * workers, [crop] * workers))  # start them
                 submit = lambda: pool.map(fn, chunks, [size] * len(chunks), [crop] * len(chunks))  # noqa: E731
@@ -232,6 +254,7 @@ def measure_decode_bound(
             decoded = sum(submit())
             seconds = time.perf_counter() - start
             cpu = clock.stop()
+    _WORKER_STATE.clear()
     return {
         **_rates(decoded, seconds, cpu),
         "workers": workers,
