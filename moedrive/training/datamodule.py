@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader, Dataset
 from moedrive.data import build_dataset
 from moedrive.data.slots import loader_collate
 from moedrive.training.module import _plain
-from moedrive.training.reliability import ResumableDataLoader, ResumableSampler
+from moedrive.training.reliability import ResumableDataLoader, ResumableSampler, StopsWorkersAtExit
 
 
 def worker_init(worker_id: int) -> None:
@@ -89,7 +89,7 @@ class DrivingDataModule(L.LightningDataModule):
             self.dataset(split)
 
     def _loader(self, split: str, shuffle: bool, batch_size: int) -> DataLoader:
-        return DataLoader(
+        return StopsWorkersAtExit(
             self.dataset(split),
             batch_size=batch_size,
             shuffle=shuffle,

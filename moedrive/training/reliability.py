@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import os
@@ -26,6 +27,7 @@ import random
 import shutil
 import signal
 import threading
+import weakref
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -96,7 +98,39 @@ class ResumableSampler(DistributedSampler):
         return iter(indices[skip:])
 
 
-class ResumableDataLoader(DataLoader):
+_LIVE_ITERATORS: weakref.WeakSet[Any] = weakref.WeakSet()
+_EXIT_HOOK = False
+
+
+def _stop_live_workers() -> None:
+    """Shut the workers of every loader iterator still alive down, as torch does when an iterator is freed.
+
+    Loader workers ignore SIGTERM (:func:`moedrive.training.datamodule.worker_init`), and multiprocessing's own exit
+    handler terminates daemonic children with SIGTERM and then joins them: it would wait forever on the workers of
+    an iterator that is still referenced when the interpreter exits (torch registers such a hook itself only for
+    persistent workers with pinned memory). Registered after multiprocessing's handler, so it runs first.
+    """
+    for iterator in list(_LIVE_ITERATORS):
+        with contextlib.suppress(Exception):
+            iterator._shutdown_workers()
+
+
+class StopsWorkersAtExit(DataLoader):
+    """A ``DataLoader`` whose worker processes are shut down when the interpreter exits (see
+    :func:`_stop_live_workers`), whoever still holds its iterator."""
+
+    def _get_iterator(self):  # type: ignore[override]
+        global _EXIT_HOOK
+        iterator = super()._get_iterator()
+        if self.num_workers > 0:
+            _LIVE_ITERATORS.add(iterator)
+            if not _EXIT_HOOK:
+                atexit.register(_stop_live_workers)
+                _EXIT_HOOK = True
+        return iterator
+
+
+class ResumableDataLoader(StopsWorkersAtExit):
     """A ``DataLoader`` whose position Lightning saves and restores (its ``_Stateful`` protocol).
 
     The position is the number of batches the *trainer* has finished in the current epoch, read from the fit

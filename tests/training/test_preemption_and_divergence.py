@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 
 import lightning as L
 import pytest
@@ -201,3 +203,36 @@ def test_sigterm_before_training_starts_stops_after_the_first_step_not_with_exit
         run.fit(Tiny(), loader(), loader())
     assert caught.value.exit_code == 143
     assert inspect_checkpoint(tmp_path / "last.ckpt", for_resume=True).global_step == 1
+
+
+_HELD_AT_EXIT = """
+import sys
+import torch
+from moedrive.training.datamodule import DrivingDataModule
+
+class Numbers(torch.utils.data.Dataset):
+    def __len__(self):
+        return 8
+
+    def __getitem__(self, i):
+        return torch.tensor(i)
+
+dm = DrivingDataModule({"name": "synthetic"}, batch_size=2, eval_batch_size=2, num_workers=1, seed=0)
+dm.dataset = lambda split: Numbers()
+train = dm.train_dataloader()
+list(train)  # persistent workers: the finished epoch's iterator stays on the loader
+held = iter(dm.val_dataloader())
+next(held)  # an iterator in mid-epoch, still referenced at exit
+print("exiting", flush=True)
+"""
+
+
+def test_workers_of_loaders_still_held_at_exit_do_not_hang_the_interpreter():
+    """Workers ignore SIGTERM; multiprocessing's exit handler terminates and joins daemonic children, so a loader
+    iterator still referenced at exit used to leave the process waiting forever. moedrive's loaders shut their
+    workers down first."""
+    result = subprocess.run(
+        [sys.executable, "-c", _HELD_AT_EXIT], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip() == "exiting"
