@@ -100,7 +100,7 @@ class Settings:
     cache_frames: int = 46
     """Annotations per generated cache clip (``cache_frames - 26`` samples each)."""
     cache_format_frames: int = 48
-    cache_rounds: int = 9
+    cache_rounds: int = 15
     tau_samples: int = 480
     tau_batch: int = 96
     tau_rounds: int = 3
@@ -133,12 +133,12 @@ class Settings:
             loader_clips=2,
             loader_source_size=(225, 400),
             loader_batch=8,
-            loader_batches=2,
+            loader_batches=4,
             loader_rounds=1,
             cache_clips=2,
             cache_frames=30,
             cache_format_frames=6,
-            cache_rounds=1,
+            cache_rounds=5,  # one short round is noise; five take ~3 s
             tau_samples=96,
             tau_batch=48,
             tau_rounds=1,

@@ -1,30 +1,32 @@
 """Batches from loader workers in reusable shared memory.
 
 A ``DataLoader`` worker hands each batch to the training process through shared memory. With the default
-collate, every batch gets a fresh shared-memory segment, and the kernel allocates and zeroes its pages as the
-batch is written: for a 256x900 frame that is about 170 page faults, 0.3-0.5 ms a sample on the machines the
-benchmark runs on, a quarter of the time it takes to decode the frame from the cache. :class:`SlotCollate` writes
-the large tensors of a batch (the images) into a few segments per worker that are used again and again, so their
-pages are allocated once.
+collate, every tensor of every batch gets a fresh shared-memory segment, and the kernel allocates and zeroes its
+pages as the batch is written: for a 256x900 frame that is about 170 page faults, 0.3-0.5 ms a sample on the
+machines the benchmark runs on, a quarter of the time it takes to decode the frame from the cache. Here a worker
+keeps a few segments and uses them again and again, so their pages are allocated once: the dataset decodes a
+batch's images straight into one (:func:`batch_array`), and :class:`SlotCollate` adds the batch's other tensors
+behind them and sends the whole batch as that one segment, without a copy.
 
 A segment is used again only after the training process has let go of the batch: each segment carries a flag
-(its last page) that the worker sets when it fills the segment, and that the receiving process clears when the
-tensor built on the segment is freed (every view of it included: the flag is cleared by a finalizer of the
-memory map the tensor's storage keeps alive). A worker whose segments are all still held by the training process
-makes a new one, up to ``slots`` per worker, and past that collates as usual into a fresh segment. Nothing waits
-and no segment is written while anything still reads it.
+(its last page) that the worker sets when it sends the segment, and that the receiving process clears when the
+last tensor built on the segment is freed (every view of it included: the flag is cleared by a finalizer of the
+memory map the tensors' storages keep alive). Within the worker, a segment is not handed out while an array or a
+batch over it lives. A worker whose segments are all held makes a new one, up to ``slots`` per worker, and past
+that collates as usual into fresh memory. Nothing waits and no segment is written while anything still reads it.
 
-The tensor the training process receives is an ordinary CPU tensor over its own mapping of the segment. Its
-storage is not one of torch's shared storages: passing it on to yet another process (a queue, ``share_memory_``)
-copies it into a new segment, as for any tensor, so the worker's later writes cannot reach a copy passed on.
+The tensors the training process receives are ordinary CPU tensors over its own mapping of the segment. Their
+storage is not one of torch's shared storages: passing one on to yet another process (a queue,
+``share_memory_``) copies it into a new segment, as for any tensor, so the worker's later writes cannot reach it.
 
-Only in loader worker processes on Linux (``os.memfd_create``); elsewhere, and for small tensors, this is
-``default_collate``.
+Only in loader worker processes on Linux (``os.memfd_create``); elsewhere, and for batches without a large
+tensor, this is ``default_collate``.
 """
 
 from __future__ import annotations
 
 import ctypes
+import math
 import mmap
 import os
 import weakref
@@ -39,6 +41,7 @@ from torch.utils.data import default_collate, get_worker_info
 __all__ = ["SlotCollate", "batch_array", "loader_collate", "slots_supported"]
 
 _PAGE = mmap.PAGESIZE
+_ALIGN = 64  # byte alignment of each tensor in a segment
 
 
 def slots_supported() -> bool:
@@ -127,17 +130,11 @@ def batch_array(shape: Sequence[int], dtype: Any = np.uint8) -> np.ndarray:
     the main process, ``np.empty``. The segment is not handed out again while any view of the array lives."""
     shape, dtype = tuple(int(d) for d in shape), np.dtype(dtype)
     if get_worker_info() is not None and slots_supported():
-        slot = _pool().acquire(int(np.prod(shape)) * dtype.itemsize)
+        nbytes = int(np.prod(shape)) * dtype.itemsize
+        slot = _pool().acquire(nbytes + nbytes // 16 + (64 << 10))  # room for the batch's other tensors
         if slot is not None:
             return slot.array(shape, dtype)
     return np.empty(shape, dtype=dtype)
-
-
-def _numpy_dtype(dtype: torch.dtype) -> np.dtype | None:
-    try:
-        return torch.empty(0, dtype=dtype).numpy().dtype
-    except TypeError:  # bfloat16 and friends: no numpy twin
-        return None
 
 
 def _release(flag: mmap.mmap) -> None:
@@ -145,48 +142,73 @@ def _release(flag: mmap.mmap) -> None:
     flag.close()
 
 
-def _rebuild(fd: Any, capacity: int, offset: int, shape: tuple[int, ...], dtype: str) -> torch.Tensor:
-    """In the receiving process: the batch tensor over this process's own mapping of the segment."""
+# key -> (byte offset, shape, dtype name) of the tensors a segment carries
+Layout = dict[str, tuple[int, tuple[int, ...], str]]
+
+
+def _rebuild(
+    fd: Any, capacity: int, layout: Layout, others: dict[str, Any], order: list[str]
+) -> dict[str, Any]:
+    """In the receiving process: the batch, its tensors over this process's own mapping of the segment."""
     handle = fd.detach()
     try:
         data = mmap.mmap(handle, capacity)
         flag = mmap.mmap(handle, _PAGE, offset=capacity)
     finally:
         os.close(handle)
-    dt = getattr(torch, dtype)
-    numel = int(np.prod(shape))
-    itemsize = torch.empty(0, dtype=dt).element_size()
-    tensor = torch.frombuffer(data, dtype=dt, count=numel, offset=offset * itemsize).view(shape)
-    # The storage keeps ``data`` alive; once no tensor or view uses it, the worker may fill the segment again.
+    tensors = {
+        key: torch.frombuffer(data, dtype=getattr(torch, dtype), count=math.prod(shape), offset=offset).view(
+            shape
+        )
+        for key, (offset, shape, dtype) in layout.items()
+    }
+    # Every storage keeps ``data`` alive; once no tensor or view uses it, the worker may fill the segment again.
     weakref.finalize(data, _release, flag)
-    return tensor
+    return {key: tensors[key] if key in tensors else others[key] for key in order}
 
 
-class _SlotTensor:
-    """A batch tensor in a segment, pickled (to the training process) as the segment's descriptor; marks the
-    segment held by the receiver when pickled (while it still holds the segment itself)."""
+class _SlotBatch:
+    """A collated batch whose tensors lie in one segment (``layout``) and whose other values (``others``) were
+    collated as usual; pickled (to the training process) as the segment's descriptor. It marks the segment held by
+    the receiver when pickled, while it still holds the segment itself."""
 
     def __init__(
-        self, slot: _Slot, offset: int, shape: tuple[int, ...], dtype: torch.dtype, *, copied: bool
+        self, slot: _Slot, layout: Layout, others: dict[str, Any], order: list[str], *, copied: bool
     ) -> None:
-        self.slot, self.offset, self.shape, self.dtype = slot, offset, shape, dtype
-        self.copied = copied  # stacked into the segment (else: decoded there by the dataset)
+        self.slot, self.layout, self.others, self.order = slot, layout, others, order
+        self.copied = (
+            copied  # the first tensor was stacked into the segment (else: the dataset decoded it there)
+        )
         slot.hold(self)
+
+    def __setitem__(self, key: str, value: Any) -> None:  # a collate that wraps this one may add values
+        self.others[key] = value
+        if key not in self.order:
+            self.order.append(key)
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         self.slot.mark_sent()
-        dtype = str(self.dtype).removeprefix("torch.")
-        return _rebuild, (DupFd(self.slot.fd), self.slot.capacity, self.offset, self.shape, dtype)
+        return _rebuild, (DupFd(self.slot.fd), self.slot.capacity, self.layout, self.others, self.order)
+
+
+def _aligned(n: int) -> int:
+    return -(-n // _ALIGN) * _ALIGN
+
+
+def _nbytes(tensor: torch.Tensor, n: int) -> int:
+    return tensor.element_size() * tensor.numel() * n
 
 
 class SlotCollate:
-    """``collate_fn`` for loaders with workers: tensors of at least ``min_bytes`` a batch are stacked into
-    reusable shared-memory segments (at most ``slots`` per worker), everything else goes through
-    ``default_collate``. Samples must be mappings (the dataset's dicts); in the main process (no workers), on a
-    platform without ``memfd_create``, or when every segment is held, this is exactly ``default_collate``.
+    """``collate_fn`` for loaders with workers: when a batch has a tensor of at least ``min_bytes`` (the images),
+    all its tensors go into one reusable shared-memory segment (at most ``slots`` per worker) -- the one the
+    dataset decoded the images into (:func:`batch_array`), which is then sent without a copy, else a free one --
+    and everything else through ``default_collate``. Samples must be mappings (the dataset's dicts); in the main
+    process (no workers), on a platform without ``memfd_create``, or when every segment is held, this is exactly
+    ``default_collate``.
 
-    ``slots`` should cover the batches in flight per worker: the loader's ``prefetch_factor`` (2), the one the
-    trainer is working on, and one more.
+    ``slots`` should cover the batches in flight per worker: the loader's ``prefetch_factor`` (2), the one being
+    decoded and the one the trainer is working on.
     """
 
     def __init__(self, slots: int = DEFAULT_SLOTS, min_bytes: int = 1 << 20) -> None:
@@ -204,60 +226,71 @@ class SlotCollate:
             or not slots_supported()
         ):
             return default_collate(samples)
-        first = samples[0]
-        large = [
-            key
-            for key, value in first.items()
-            if isinstance(value, torch.Tensor)
-            and value.layout == torch.strided
-            and value.device.type == "cpu"
-            and value.element_size() * value.numel() * len(samples) >= self.min_bytes
-        ]
-        if not large:
+        n, first = len(samples), samples[0]
+        tensors = {key: [s[key] for s in samples] for key, value in first.items() if _stackable(value)}
+        tensors = {
+            key: ts
+            for key, ts in tensors.items()
+            if all(
+                isinstance(t, torch.Tensor) and t.shape == ts[0].shape and t.dtype == ts[0].dtype for t in ts
+            )
+        }  # the rest (ragged, mixed) goes to default_collate, whose error names the mismatch
+        if not any(_nbytes(ts[0], n) >= self.min_bytes for ts in tensors.values()):
             return default_collate(samples)
-        rest = default_collate([{k: v for k, v in s.items() if k not in large} for s in samples])
-        batch = {}
-        for key in first:
-            batch[key] = self._stack([s[key] for s in samples]) if key in large else rest[key]
-        return batch
-
-    def _stack(self, tensors: list[torch.Tensor]) -> Any:
-        head = tensors[0]
-        shape = (len(tensors), *head.shape)
-        if any(t.shape != head.shape or t.dtype != head.dtype for t in tensors):
-            return default_collate(tensors)  # its error message names the mismatch
         pool = _pool(self.slots)
-        sent = self._in_place(pool, tensors)
-        if sent is not None:
-            return sent
-        dtype = _numpy_dtype(head.dtype)
-        slot = None if dtype is None else pool.acquire(head.element_size() * head.numel() * len(tensors))
+        layout: Layout = {}
+        slot, used = None, 0
+        for key, ts in tensors.items():  # a batch the dataset decoded into a segment is sent as it lies
+            found = _in_place(pool, ts)
+            if found is not None:
+                slot, offset = found
+                layout[key] = (offset, (n, *ts[0].shape), _dtype_name(ts[0].dtype))
+                used = offset + _nbytes(ts[0], n)
+                break
+        copied = slot is None
         if slot is None:
-            pool.fallbacks += 1
-            return default_collate(tensors)
-        out = torch.from_numpy(slot.array(shape, dtype))
-        torch.stack(tensors, out=out)
-        return _SlotTensor(slot, 0, shape, head.dtype, copied=True)
+            slot = pool.acquire(sum(_aligned(_nbytes(ts[0], n)) for ts in tensors.values()))
+            if slot is None:
+                pool.fallbacks += 1
+                return default_collate(samples)
+        for key, ts in tensors.items():
+            if key in layout:
+                continue
+            offset, size = _aligned(used), _nbytes(ts[0], n)
+            if offset + size > slot.capacity:
+                continue  # no room left: collated as usual
+            shape = (n, *ts[0].shape)
+            out = torch.frombuffer(slot.map, dtype=ts[0].dtype, count=math.prod(shape), offset=offset)
+            torch.stack(ts, out=out.view(shape))
+            layout[key] = (offset, shape, _dtype_name(ts[0].dtype))
+            used = offset + size
+        rest = [{k: v for k, v in s.items() if k not in layout} for s in samples]
+        others = default_collate(rest) if rest[0] else {}
+        return _SlotBatch(slot, layout, dict(others), list(first), copied=copied)
 
-    @staticmethod
-    def _in_place(pool: _SlotPool, tensors: list[torch.Tensor]) -> _SlotTensor | None:
-        """The batch as it lies, when the dataset decoded it into a segment (:func:`batch_array`): one after
-        the other, contiguous, in order."""
-        slot = pool.owner(tensors[0])
-        if slot is None:
+
+def _stackable(value: Any) -> bool:
+    return isinstance(value, torch.Tensor) and value.layout == torch.strided and value.device.type == "cpu"
+
+
+def _dtype_name(dtype: torch.dtype) -> str:
+    return str(dtype).removeprefix("torch.")
+
+
+def _in_place(pool: _SlotPool, tensors: list[torch.Tensor]) -> tuple[_Slot, int] | None:
+    """(segment, byte offset) of a batch that the dataset decoded into a segment (:func:`batch_array`): the
+    samples one after the other, contiguous, in order."""
+    head = tensors[0]
+    slot = pool.owner(head)
+    if slot is None:
+        return None
+    size, start = _nbytes(head, 1), head.data_ptr()
+    if (start - slot.address) % _ALIGN or start + len(tensors) * size > slot.address + slot.capacity:
+        return None
+    for k, t in enumerate(tensors):
+        if not t.is_contiguous() or t.data_ptr() != start + k * size:
             return None
-        step = tensors[0].numel()
-        start = tensors[0].data_ptr()
-        for k, t in enumerate(tensors):
-            if not t.is_contiguous() or t.data_ptr() != start + k * step * t.element_size():
-                return None
-        end = start + len(tensors) * step * tensors[0].element_size()
-        if end > slot.address + slot.capacity:
-            return None
-        offset = (start - slot.address) // tensors[0].element_size()
-        if (start - slot.address) % tensors[0].element_size():
-            return None
-        return _SlotTensor(slot, offset, (len(tensors), *tensors[0].shape), tensors[0].dtype, copied=False)
+    return slot, start - slot.address
 
 
 def loader_collate(num_workers: int) -> SlotCollate | None:

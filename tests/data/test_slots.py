@@ -41,8 +41,7 @@ class Recording(SlotCollate):
 
     def __call__(self, samples):
         batch = super().__call__(samples)
-        sent = batch["image"]
-        batch["sent_in_place"] = torch.tensor(type(sent).__name__ == "_SlotTensor" and sent.copied is False)
+        batch["sent_in_place"] = torch.tensor(type(batch).__name__ == "_SlotBatch" and batch.copied is False)
         return batch
 
 
@@ -78,6 +77,7 @@ def test_batches_are_right_and_segments_are_reused_once_released(in_place: bool)
             assert batch["image"].shape == (8, *SHAPE) and batch["index"].dtype == torch.int64
             assert bool(batch["sent_in_place"]) is in_place
             segments.add(_segment(batch["image"]))
+            assert _segment(batch["index"]) == _segment(batch["image"])  # one segment carries the whole batch
             del batch
     assert all("moedrive-batch" in s for s in segments), segments
     # 24 batches, each dropped before the next but two (prefetch) arrive: a handful of segments serve them all

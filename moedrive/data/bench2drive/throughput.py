@@ -101,6 +101,20 @@ def _rates(samples: int, seconds: float, cpu: float | None) -> dict[str, Any]:
     }
 
 
+class _Phases:
+    """A sampler whose epochs list ``warm`` until :attr:`phase` is set to ``"timed"``."""
+
+    def __init__(self, warm: list[int], timed: list[int]) -> None:
+        self.lists = {"warm": warm, "timed": timed}
+        self.phase = "warm"
+
+    def __iter__(self):
+        return iter(self.lists[self.phase])
+
+    def __len__(self) -> int:
+        return len(self.lists[self.phase])
+
+
 def measure_loader_throughput(
     root: str | os.PathLike[str],
     split: str = "train",
@@ -124,23 +138,28 @@ def measure_loader_throughput(
     from moedrive.types import IMAGE
 
     dataset = _dataset(root, split, cfg)
-    indices = [k % len(dataset) for k in range(n_batches * batch_size)]
+    sampler = _Phases(
+        warm=[k % len(dataset) for k in range(batch_size)],
+        timed=[k % len(dataset) for k in range(n_batches * batch_size)],
+    )
     loader = DataLoader(
         dataset,
         batch_size=batch_size,
-        sampler=indices,
+        sampler=sampler,
         num_workers=workers,
         persistent_workers=workers > 0,
         collate_fn=loader_collate(workers),
     )
-    warm = iter(loader)
-    next(warm)  # starts the workers and touches every code path once
-    timed = iter(loader)  # a new epoch: persistent workers first finish (untimed) what the warm-up prefetched
-    del warm
-    pids = [w.pid for w in getattr(timed, "_workers", [])] if workers > 0 else []
+    # A whole warm-up epoch of one batch starts the workers and touches every code path; when it is over the
+    # workers are idle, so all the work of the timed epoch (its prefetch included) falls inside the clock.
+    for _ in loader:
+        pass
+    sampler.phase = "timed"
+    pids = [w.pid for w in getattr(loader._iterator, "_workers", [])] if workers > 0 else []
     clock = _CpuClock(pids)
     clock.start()
     start = time.perf_counter()
+    timed = iter(loader)
     samples = sum(batch[IMAGE].shape[0] for batch in timed)
     seconds = time.perf_counter() - start
     cpu = clock.stop()
