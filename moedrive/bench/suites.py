@@ -132,9 +132,9 @@ class Settings:
             train_rounds=1,
             loader_clips=2,
             loader_source_size=(225, 400),
-            loader_batch=8,
+            loader_batch=32,  # the batch size of the full run: per-batch costs weigh the same
             loader_batches=4,
-            loader_rounds=1,
+            loader_rounds=3,
             cache_clips=2,
             cache_frames=30,
             cache_format_frames=6,

@@ -138,8 +138,11 @@ def measure_loader_throughput(
     from moedrive.types import IMAGE
 
     dataset = _dataset(root, split, cfg)
+    # The warm-up epoch is as long as the batches in flight (two per worker, the one decoding, the one consumed),
+    # so the workers' batch segments (moedrive.data.slots) exist before the clock starts, as in a long epoch.
+    warm_batches = 2 * max(workers, 1) + 2
     sampler = _Phases(
-        warm=[k % len(dataset) for k in range(batch_size)],
+        warm=[k % len(dataset) for k in range(warm_batches * batch_size)],
         timed=[k % len(dataset) for k in range(n_batches * batch_size)],
     )
     loader = DataLoader(
@@ -150,8 +153,8 @@ def measure_loader_throughput(
         persistent_workers=workers > 0,
         collate_fn=loader_collate(workers),
     )
-    # A whole warm-up epoch of one batch starts the workers and touches every code path; when it is over the
-    # workers are idle, so all the work of the timed epoch (its prefetch included) falls inside the clock.
+    # A whole warm-up epoch starts the workers and touches every code path; when it is over the workers are idle,
+    # so all the work of the timed epoch (its prefetch included) falls inside the clock.
     for _ in loader:
         pass
     sampler.phase = "timed"
