@@ -192,28 +192,23 @@ def cache_suite(settings: Settings, log: Log) -> list[Row]:
         )
 
         # loader from the cache vs the decode bound of the cache's own format (same workers, CPU time)
-        samples = settings.loader_batch * settings.loader_batches
-        timings = Timings({"loader": [], "decode_bound": []})
-        wall: dict[str, list[float]] = {"loader": [], "decode_bound": []}
-        for r in range(settings.cache_rounds):
-            if r >= 3 and settings.deadline is not None and time.perf_counter() > settings.deadline:
-                break
-            log(
-                f"  cache loader: round {r + 1}/{settings.cache_rounds} ({workers} worker(s), {samples} samples)"
-            )
-            for case in ("loader", "decode_bound") if r % 2 == 0 else ("decode_bound", "loader"):
-                if case == "loader":
-                    result = throughput.measure_loader_throughput(
-                        root, "train", workers, settings.loader_batch, settings.loader_batches, cfg=cfg
-                    )
-                    assert result["source"] == "frame cache", result
-                else:
-                    result = throughput.measure_decode_bound(
-                        root, "train", workers, samples, cfg=cfg, source="cache"
-                    )
-                rate = result["samples_per_cpu_s"] or result["samples_per_s"]
-                timings.seconds[case].append(1.0 / rate)
-                wall[case].append(result["samples_per_s"])
+        log(f"cache loader vs decode bound: {settings.cache_rounds} interleaved rounds")
+        results = throughput.compare_loader_to_decode(
+            root,
+            "train",
+            workers,
+            settings.loader_batch,
+            settings.loader_batches,
+            settings.cache_rounds,
+            cfg=cfg,
+            source="cache",
+            deadline=settings.deadline,
+            log=log,
+        )
+        assert all(r["source"] == "frame cache" for r in results["loader"]), results["loader"][0]
+        timings = Timings.from_rates(results)
+        wall = {case: [r["samples_per_s"] for r in rs] for case, rs in results.items()}
+        result = results["loader"][-1]
         ratio = 1.0 / timings.ratio("loader", "decode_bound")
         wall_ratio = statistics.median(a / b for a, b in zip(wall["loader"], wall["decode_bound"]))
         clock = "CPU time" if result["samples_per_cpu_s"] else "wall time"

@@ -18,7 +18,6 @@ import dataclasses
 import math
 import statistics
 import tempfile
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -506,28 +505,23 @@ def loader_suite(settings: Settings, log: Log) -> list[Row]:
             image_size=settings.loader_source_size,
             image_frames=range(n_frames - 26),
         )
-        samples = settings.loader_batch * settings.loader_batches
         cfg = {"cache": False, "image_size": list(PAPER.image_size)}
-        timings = Timings({"loader": [], "decode_bound": []})
-        wall: dict[str, list[float]] = {"loader": [], "decode_bound": []}
-        detail: dict[str, Any] = {}
-        for r in range(settings.loader_rounds):
-            if r >= 3 and settings.deadline is not None and time.perf_counter() > settings.deadline:
-                break
-            log(f"  loader: round {r + 1}/{settings.loader_rounds} ({workers} worker(s), {samples} samples)")
-            first = ("loader", "decode_bound") if r % 2 == 0 else ("decode_bound", "loader")
-            for case in first:
-                if case == "loader":
-                    result = throughput.measure_loader_throughput(
-                        root, "train", workers, settings.loader_batch, settings.loader_batches, cfg=cfg
-                    )
-                else:
-                    result = throughput.measure_decode_bound(root, "train", workers, samples, cfg=cfg)
-                # samples per CPU-second of every process involved (workers + this one): the work done, which
-                # the scheduler of a shared machine does not change; wall-clock rates are kept for the note
-                timings.seconds[case].append(1.0 / (result["samples_per_cpu_s"] or result["samples_per_s"]))
-                wall[case].append(result["samples_per_s"])
-                detail[case] = result
+        # samples per CPU-second of the processes producing them (workers, or this one): the work done, which
+        # the scheduler of a shared machine does not change; wall-clock rates are kept for the note
+        results = throughput.compare_loader_to_decode(
+            root,
+            "train",
+            workers,
+            settings.loader_batch,
+            settings.loader_batches,
+            settings.loader_rounds,
+            cfg=cfg,
+            deadline=settings.deadline,
+            log=log,
+        )
+        timings = Timings.from_rates(results)
+        wall = {case: [r["samples_per_s"] for r in rs] for case, rs in results.items()}
+        detail = {case: rs[-1] for case, rs in results.items()}
     clock = "CPU time" if detail["loader"]["samples_per_cpu_s"] else "wall time"
     wall_ratio = statistics.median(a / b for a, b in zip(wall["loader"], wall["decode_bound"]))
     note = (

@@ -28,6 +28,16 @@ class Timings:
 
     seconds: dict[str, list[float]] = field(default_factory=dict)
 
+    @classmethod
+    def from_rates(cls, results: dict[str, list[dict[str, Any]]]) -> Timings:
+        """Seconds per sample from throughput results per round (``samples_per_cpu_s``, else ``samples_per_s``)."""
+        return cls(
+            {
+                case: [1.0 / (r["samples_per_cpu_s"] or r["samples_per_s"]) for r in rounds]
+                for case, rounds in results.items()
+            }
+        )
+
     def median(self, case: str) -> float:
         return statistics.median(self.seconds[case])
 

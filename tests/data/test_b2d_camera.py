@@ -83,3 +83,19 @@ def test_throughput_probes_report_samples_per_second(make_clip):
     decode = measure_decode_bound(make_clip.root, "train", 0, n_images=6, cfg=cfg)
     assert loader["samples"] == 6 and loader["samples_per_s"] > 0 and loader["source"] == "jpeg"
     assert decode["samples"] == 6 and decode["samples_per_s"] > 0 and decode["image_size"] == [16, 32]
+
+
+def test_loader_and_decode_bound_alternate_over_the_same_frames(make_clip):
+    from moedrive.data.bench2drive.throughput import compare_loader_to_decode
+
+    make_clip("Accident_Town01_Route1_Weather1")
+    cfg = {"image_size": [16, 32], "index_workers": 0}
+    lines: list[str] = []
+    results = compare_loader_to_decode(make_clip.root, "train", 1, 2, 3, 3, cfg=cfg, log=lines.append)
+    assert set(results) == {"loader", "decode_bound"}
+    assert len(results["loader"]) == len(results["decode_bound"]) == 3 and len(lines) == 3
+    for loader, decode in zip(results["loader"], results["decode_bound"]):
+        assert loader["samples"] == decode["samples"] == 6
+        # the worker processes' CPU time over the timed window, not this process's
+        assert loader["cpu_seconds"] > 0 and decode["cpu_seconds"] > 0
+        assert loader["source"] == "jpeg" and decode["source"] == "jpeg"

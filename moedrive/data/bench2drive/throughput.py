@@ -1,11 +1,13 @@
 """Data-path speed: the real loader against the bare cost of decoding the same frames.
 
-:func:`measure_loader_throughput` times a ``DataLoader`` over :class:`Bench2DriveDataset` (the collate of
-training: :func:`moedrive.data.slots.loader_collate`); :func:`measure_decode_bound` times only the decoding of the same frames -- the source JPEGs
-(decode + resize) or, with ``source="cache"``, the frame cache's entries (read + check + decode) -- with the same
-number of worker processes. Their ratio says how much the dataset adds on top of decoding (index lookups, tensor
-building, collation, inter-process transfer). Both measure a warm steady state: worker processes are started and
-have done one warm-up batch before the clock starts, and nothing is prefetched into the timed part.
+:class:`LoaderTimer` times epochs of a ``DataLoader`` over :class:`Bench2DriveDataset` with the collate of training
+(:func:`moedrive.data.slots.loader_collate`); :class:`DecodeTimer` times only the decoding of the same frames --
+the source JPEGs (decode + resize) or, with ``source="cache"``, the frame cache's entries (read + check + decode)
+-- with the same number of worker processes. Their ratio says how much the dataset adds on top of decoding (index
+lookups, tensor building, collation, inter-process transfer). Both measure a warm steady state: worker processes
+are started and warmed up before any clock starts, and idle when it does, so nothing is done outside the timed
+part. :func:`compare_loader_to_decode` alternates the two, each started once, round after round (what the
+benchmark reports); :func:`measure_loader_throughput` and :func:`measure_decode_bound` are one timed pass each.
 
 Each result has two rates: ``samples_per_s`` (wall clock) and ``samples_per_cpu_s`` (samples per CPU-second of
 the processes that produce the samples: the worker processes, read from ``/proc/<pid>/task/*/schedstat``, or this
@@ -115,6 +117,75 @@ class _Phases:
         return len(self.lists[self.phase])
 
 
+class LoaderTimer:
+    """The training loader (``DataLoader`` + the training collate, persistent workers) over one dataset, timed
+    epoch by epoch: :meth:`epoch` returns the rates of one epoch of ``n_batches`` batches.
+
+    A warm-up epoch as long as the batches in flight (two per worker, the one decoding, the one consumed) starts
+    the workers, touches every code path and makes the workers' batch segments (:mod:`moedrive.data.slots`), as in
+    a long epoch; when an epoch is over the workers are idle, so all the work of the next one (its prefetch
+    included) falls inside its clock.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        split: str = "train",
+        workers: int = 0,
+        batch_size: int = 32,
+        n_batches: int = 20,
+        *,
+        cfg: Mapping[str, Any] | None = None,
+    ) -> None:
+        from torch.utils.data import DataLoader
+
+        from moedrive.data.slots import loader_collate
+
+        self.dataset = dataset = _dataset(root, split, cfg)
+        self.workers, self.batch_size, self.split = workers, batch_size, split
+        warm_batches = 2 * max(workers, 1) + 2
+        self._sampler = _Phases(
+            warm=[k % len(dataset) for k in range(warm_batches * batch_size)],
+            timed=[k % len(dataset) for k in range(n_batches * batch_size)],
+        )
+        self.loader = DataLoader(
+            dataset,
+            batch_size=batch_size,
+            sampler=self._sampler,
+            num_workers=workers,
+            persistent_workers=workers > 0,
+            collate_fn=loader_collate(workers),
+        )
+        for _ in self.loader:
+            pass
+        self._sampler.phase = "timed"
+        iterator = self.loader._iterator
+        self.pids = [w.pid for w in getattr(iterator, "_workers", [])] if workers > 0 else []
+
+    def epoch(self) -> dict[str, Any]:
+        from moedrive.types import IMAGE
+
+        clock = _CpuClock(self.pids)
+        clock.start()
+        start = time.perf_counter()
+        samples = sum(batch[IMAGE].shape[0] for batch in self.loader)
+        seconds = time.perf_counter() - start
+        return {
+            **_rates(samples, seconds, clock.stop()),
+            "workers": self.workers,
+            "batch_size": self.batch_size,
+            "split": self.split,
+            "image_size": list(self.dataset.image_size),
+            "source": "frame cache" if self.dataset._cache is not None else "jpeg",
+        }
+
+    def close(self) -> None:
+        iterator = getattr(self.loader, "_iterator", None)
+        if iterator is not None and hasattr(iterator, "_shutdown_workers"):
+            iterator._shutdown_workers()
+        self.loader = None  # type: ignore[assignment]
+
+
 def measure_loader_throughput(
     root: str | os.PathLike[str],
     split: str = "train",
@@ -124,7 +195,8 @@ def measure_loader_throughput(
     *,
     cfg: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Samples per second delivered by the training loader (``DataLoader`` + the training collate).
+    """Samples per second delivered by the training loader (``DataLoader`` + the training collate): one timed
+    epoch of a :class:`LoaderTimer`.
 
     Args:
         root: Bench2Drive root (indexed on first use). split: ``train``, ``val`` or ``test``. workers: loader
@@ -132,81 +204,128 @@ def measure_loader_throughput(
         batches (samples repeat if the split is small). cfg: further dataset options (e.g. ``{"image_size":
         [128, 450], "cache": False}``).
     """
-    from torch.utils.data import DataLoader
-
-    from moedrive.data.slots import loader_collate
-    from moedrive.types import IMAGE
-
-    dataset = _dataset(root, split, cfg)
-    # The warm-up epoch is as long as the batches in flight (two per worker, the one decoding, the one consumed),
-    # so the workers' batch segments (moedrive.data.slots) exist before the clock starts, as in a long epoch.
-    warm_batches = 2 * max(workers, 1) + 2
-    sampler = _Phases(
-        warm=[k % len(dataset) for k in range(warm_batches * batch_size)],
-        timed=[k % len(dataset) for k in range(n_batches * batch_size)],
-    )
-    loader = DataLoader(
-        dataset,
-        batch_size=batch_size,
-        sampler=sampler,
-        num_workers=workers,
-        persistent_workers=workers > 0,
-        collate_fn=loader_collate(workers),
-    )
-    # A whole warm-up epoch starts the workers and touches every code path; when it is over the workers are idle,
-    # so all the work of the timed epoch (its prefetch included) falls inside the clock.
-    for _ in loader:
-        pass
-    sampler.phase = "timed"
-    pids = [w.pid for w in getattr(loader._iterator, "_workers", [])] if workers > 0 else []
-    clock = _CpuClock(pids)
-    clock.start()
-    start = time.perf_counter()
-    timed = iter(loader)
-    samples = sum(batch[IMAGE].shape[0] for batch in timed)
-    seconds = time.perf_counter() - start
-    cpu = clock.stop()
-    del timed, loader  # shuts the workers down
-    return {
-        **_rates(samples, seconds, cpu),
-        "workers": workers,
-        "batch_size": batch_size,
-        "split": split,
-        "image_size": list(dataset.image_size),
-        "source": "frame cache" if dataset._cache is not None else "jpeg",
-    }
+    timer = LoaderTimer(root, split, workers, batch_size, n_batches, cfg=cfg)
+    try:
+        return timer.epoch()
+    finally:
+        timer.close()
 
 
 _WORKER_STATE: dict[str, Any] = {}
 
 
-def _out(shape: Sequence[int]) -> np.ndarray:
-    """This process's one output frame (``uint8 [3, H, W]``), reused: the bound pays no allocation."""
+def _out(n: int, shape: Sequence[int]) -> np.ndarray:
+    """This process's output batch (``uint8 [n, 3, H, W]``), reused: the bound pays no allocation, and writes each
+    frame of a chunk to its own place in memory, as a batch is written."""
     out = _WORKER_STATE.get("out")
-    if out is None or out.shape != (3, *shape):
-        out = _WORKER_STATE["out"] = np.empty((3, *shape), dtype=np.uint8)
+    if out is None or out.shape[0] < n or out.shape[1:] != (3, *shape):
+        out = _WORKER_STATE["out"] = np.empty((n, 3, *shape), dtype=np.uint8)
     return out
 
 
-def _decode_chunk(paths: Sequence[str], image_size: tuple[int, int], crop: tuple[int, ...] | None) -> int:
+def _set_worker_state(**state: Any) -> None:
+    _WORKER_STATE.clear()
+    _WORKER_STATE.update(state)
+
+
+def _decode_chunk(paths: Sequence[str]) -> int:
     """Decode + resize + pack to ``[3, H, W]`` (what the loader does for each frame, and nothing else)."""
-    out = _out(image_size)
-    for path in paths:
-        chw_array(open_camera_jpeg(path, image_size, crop), out)
+    size, crop = _WORKER_STATE["image_size"], _WORKER_STATE["crop"]
+    out = _out(len(paths), size)
+    for k, path in enumerate(paths):
+        chw_array(open_camera_jpeg(path, size, crop), out[k])
     return len(paths)
 
 
-def _set_worker_cache(cache: Any) -> None:
-    _WORKER_STATE["cache"] = cache  # unpickled once per worker process (its initializer)
-
-
 def _decode_cache_chunk(items: Sequence[tuple[int, int]]) -> int:
-    """Read + check + decode cache entries into one reused frame."""
+    """Read + check + decode cache entries into a reused batch buffer."""
     cache = _WORKER_STATE["cache"]
-    out = _out(cache.shape)
-    for clip, row in items:
-        cache.read_into(clip, row, out)
+    out = _out(len(items), cache.shape)
+    for k, (clip, row) in enumerate(items):
+        cache.read_into(clip, row, out[k])
     return len(items)
+
+
+class DecodeTimer:
+    """The decode bound of the loader's frames, in ``workers`` processes started once: :meth:`run` times one pass
+    over ``n_images`` frames.
+
+    ``source="jpeg"``: decode + resize the source JPEGs and pack them to ``[3, H, W]``; ``source="cache"``: read,
+    CRC-check and decode the frame cache's entries. The frames are those :class:`LoaderTimer` reads (same split
+    order, same size and crop); each process decodes chunks of ``chunk`` frames (a batch) into one reused
+    ``[chunk, 3, H, W]`` buffer, frame ``k`` of a chunk into its row ``k`` as the loader writes a batch, and returns
+    only a count -- no dataset, tensors, allocation or transfer.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        split: str = "train",
+        workers: int = 0,
+        n_images: int = 640,
+        *,
+        cfg: Mapping[str, Any] | None = None,
+        chunk: int = 8,
+        source: str = "jpeg",
+    ) -> None:
+        if source not in ("jpeg", "cache"):
+            raise ValueError(f"source must be 'jpeg' or 'cache', got {source!r}")
+        dataset = _dataset(root, split, {**(cfg or {}), "cache": source == "cache"})
+        self.size, self.split, self.workers, self.source = dataset.image_size, split, workers, source
+        n = len(dataset)
+        if source == "cache":
+            if dataset._cache is None:
+                raise ValueError(
+                    f"no frame cache for {root} at {self.size[0]}x{self.size[1]}: build it first"
+                )
+            state: dict[str, Any] = {"cache": dataset._cache}
+            items: list[Any] = [
+                (int(dataset._clip[k % n]), int(dataset._cache_row[k % n])) for k in range(n_images)
+            ]
+            self._fn: Any = _decode_cache_chunk
+        else:
+            state = {"image_size": dataset.image_size, "crop": dataset.crop}
+            items = [dataset.image_path(k % n) for k in range(n_images)]
+            self._fn = _decode_chunk
+        self._chunks = [items[i : i + chunk] for i in range(0, len(items), chunk)]
+        self._pool: ProcessPoolExecutor | None = None
+        if workers > 0:
+            self._pool = ProcessPoolExecutor(
+                max_workers=workers, initializer=_init_from_dict, initargs=(state,)
+            )
+            list(self._pool.map(self._fn, [items[:1]] * workers))  # start them, warm them up
+            self.pids = list(self._pool._processes)
+        else:
+            _set_worker_state(**state)
+            self._fn(items[:chunk])  # warm-up
+            self.pids = []
+
+    def run(self) -> dict[str, Any]:
+        clock = _CpuClock(self.pids)
+        clock.start()
+        start = time.perf_counter()
+        if self._pool is not None:
+            decoded = sum(self._pool.map(self._fn, self._chunks))
+        else:
+            decoded = sum(self._fn(c) for c in self._chunks)
+        seconds = time.perf_counter() - start
+        return {
+            **_rates(decoded, seconds, clock.stop()),
+            "workers": self.workers,
+            "split": self.split,
+            "image_size": list(self.size),
+            "source": self.source,
+        }
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+        _WORKER_STATE.clear()
+
+
+def _init_from_dict(state: dict[str, Any]) -> None:
+    _set_worker_state(**state)  # a pool process's initializer: the state is unpickled once per process
 
 
 def measure_decode_bound(
@@ -219,71 +338,51 @@ def measure_decode_bound(
     chunk: int = 8,
     source: str = "jpeg",
 ) -> dict[str, Any]:
-    """Samples per second of decoding the loader's frames alone, in ``workers`` processes.
+    """Samples per second of decoding the loader's frames alone, in ``workers`` processes: one timed pass of a
+    :class:`DecodeTimer` (see there)."""
+    timer = DecodeTimer(root, split, workers, n_images, cfg=cfg, chunk=chunk, source=source)
+    try:
+        return timer.run()
+    finally:
+        timer.close()
 
-    ``source="jpeg"``: decode + resize the source JPEGs and pack them to ``[3, H, W]``; ``source="cache"``: read,
-    CRC-check and decode the frame cache's entries. The frames are those :func:`measure_loader_throughput` reads
-    first (same split order, same size and crop); each process decodes chunks of ``chunk`` frames into one
-    reused frame and returns only a count -- no dataset, tensors, allocation or transfer.
+
+def compare_loader_to_decode(
+    root: str | os.PathLike[str],
+    split: str,
+    workers: int,
+    batch_size: int,
+    n_batches: int,
+    rounds: int,
+    *,
+    cfg: Mapping[str, Any] | None = None,
+    source: str = "jpeg",
+    deadline: float | None = None,
+    log: Any = None,
+) -> dict[str, list[dict[str, Any]]]:
+    """``rounds`` alternations of one loader epoch and one decode-bound pass over the same frames, with the same
+    workers, each started once: consecutive measurements are a second apart, so a change of the machine's speed
+    (a shared host) hits both cases of a round alike. Returns the rates per round of ``"loader"`` and
+    ``"decode_bound"`` (the loader first in even rounds). Stops after three rounds once ``deadline``
+    (``time.perf_counter()``) has passed.
     """
-    if source not in ("jpeg", "cache"):
-        raise ValueError(f"source must be 'jpeg' or 'cache', got {source!r}")
-    dataset = _dataset(root, split, {**(cfg or {}), "cache": source == "cache"})
-    size, crop = dataset.image_size, dataset.crop
-    if source == "cache":
-        if dataset._cache is None:
-            raise ValueError(f"no frame cache for {root} at {size[0]}x{size[1]}: build it first")
-        cache = dataset._cache
-        items = [
-            (int(dataset._clip[k % len(dataset)]), int(dataset._cache_row[k % len(dataset)]))
-            for k in range(n_images)
-        ]
-        fn: Any = _decode_cache_chunk
-        init: tuple[Any, tuple[Any, ...]] = (_set_worker_cache, (cache,))
-
-        def call(c: Sequence[Any]) -> int:
-            return _decode_cache_chunk(c)
-    else:
-        items = [dataset.image_path(k % len(dataset)) for k in range(n_images)]
-        fn = _decode_chunk
-        init = (_WORKER_STATE.clear, ())
-
-        def call(c: Sequence[Any]) -> int:
-            return _decode_chunk(c, size, crop)
-
-    chunks = [items[i : i + chunk] for i in range(0, len(items), chunk)]
-
-    if workers <= 0:
-        init[0](*init[1])
-        call(items[:chunk])  # warm-up
-        clock = _CpuClock([])
-        clock.start()
-        start = time.perf_counter()
-        decoded = sum(call(c) for c in chunks)
-        seconds = time.perf_counter() - start
-        cpu = clock.stop()
-    else:
-        with ProcessPoolExecutor(max_workers=workers, initializer=init[0], initargs=init[1]) as pool:
-            if source == "cache":
-                list(pool.map(fn, [items[:1]] * workers))  # start them
-                submit = lambda: pool.map(fn, chunks)  # noqa: E731
-            else:
-                list(pool.map(fn, [items[:1]] * workers, [size] * workers, [crop] * workers))  # start them
-                submit = lambda: pool.map(fn, chunks, [size] * len(chunks), [crop] * len(chunks))  # noqa: E731
-            clock = _CpuClock(list(pool._processes))
-            clock.start()
-            start = time.perf_counter()
-            decoded = sum(submit())
-            seconds = time.perf_counter() - start
-            cpu = clock.stop()
-    _WORKER_STATE.clear()
-    return {
-        **_rates(decoded, seconds, cpu),
-        "workers": workers,
-        "split": split,
-        "image_size": list(size),
-        "source": source,
-    }
+    loader = LoaderTimer(root, split, workers, batch_size, n_batches, cfg=cfg)
+    decode = DecodeTimer(
+        root, split, workers, batch_size * n_batches, cfg=cfg, chunk=batch_size, source=source
+    )
+    results: dict[str, list[dict[str, Any]]] = {"loader": [], "decode_bound": []}
+    try:
+        for r in range(rounds):
+            if r >= 3 and deadline is not None and time.perf_counter() > deadline:
+                break
+            if log is not None:
+                log(f"  round {r + 1}/{rounds} ({workers} worker(s), {batch_size * n_batches} samples)")
+            for case in ("loader", "decode_bound") if r % 2 == 0 else ("decode_bound", "loader"):
+                results[case].append(loader.epoch() if case == "loader" else decode.run())
+    finally:
+        loader.close()
+        decode.close()
+    return results
 
 
 # --- `moedrive data index --cache` ---------------------------------------------------------------------------------
