@@ -94,7 +94,6 @@ class _SlotPool:
         self.limit = limit
         self.slots: list[_Slot] = []
         self.pid = os.getpid()
-        self.fallbacks = 0  # batches collated into a fresh segment because every segment was held
 
     def acquire(self, nbytes: int) -> _Slot | None:
         """A free segment of at least ``nbytes``, a new one while under the limit, else ``None``."""
@@ -250,8 +249,7 @@ class SlotCollate:
         copied = slot is None
         if slot is None:
             slot = pool.acquire(sum(_aligned(_nbytes(ts[0], n)) for ts in tensors.values()))
-            if slot is None:
-                pool.fallbacks += 1
+            if slot is None:  # every segment held: collated into fresh memory
                 return default_collate(samples)
         for key, ts in tensors.items():
             if key in layout:

@@ -223,7 +223,8 @@ def _out(n: int, shape: Sequence[int]) -> np.ndarray:
     return out
 
 
-def _set_worker_state(**state: Any) -> None:
+def _set_worker_state(state: dict[str, Any]) -> None:
+    """A decode process's state (a pool process's initializer: unpickled once per process)."""
     _WORKER_STATE.clear()
     _WORKER_STATE.update(state)
 
@@ -291,12 +292,12 @@ class DecodeTimer:
         self._pool: ProcessPoolExecutor | None = None
         if workers > 0:
             self._pool = ProcessPoolExecutor(
-                max_workers=workers, initializer=_init_from_dict, initargs=(state,)
+                max_workers=workers, initializer=_set_worker_state, initargs=(state,)
             )
             list(self._pool.map(self._fn, [items[:1]] * workers))  # start them, warm them up
             self.pids = list(self._pool._processes)
         else:
-            _set_worker_state(**state)
+            _set_worker_state(state)
             self._fn(items[:chunk])  # warm-up
             self.pids = []
 
@@ -322,10 +323,6 @@ class DecodeTimer:
             self._pool.shutdown()
             self._pool = None
         _WORKER_STATE.clear()
-
-
-def _init_from_dict(state: dict[str, Any]) -> None:
-    _set_worker_state(**state)  # a pool process's initializer: the state is unpickled once per process
 
 
 def measure_decode_bound(
