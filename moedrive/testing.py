@@ -1,4 +1,5 @@
-"""Helpers for tests of moedrive and of plugins: tiny policy configs, random batches, a CLI runner."""
+"""Helpers for tests of moedrive and of plugins: tiny policy configs, random batches, a CLI runner, and a
+callback that holds a training process at a chosen step so a test can interrupt it there deterministically."""
 
 from __future__ import annotations
 
@@ -6,9 +7,11 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
+import lightning as L
 import torch
 
 TINY_IMAGE = {"name": "timm", "backbone": "test_resnet", "num_features": 64}
@@ -67,3 +70,33 @@ def run_moedrive(
 
 def read_metrics(run_dir: Path) -> dict[str, Any]:
     return json.loads((Path(run_dir) / "metrics.json").read_text())
+
+
+class HoldAtStep(L.Callback):
+    """Holds ``fit`` at the start of the batch where ``global_step == step``, once, after touching ``marker``.
+
+    By then everything of the steps before is on disk (``last.ckpt`` of step ``step``, and the epoch-end
+    checkpoints when ``step`` ends an epoch), so a test that waits for ``marker`` and then signals the process
+    interrupts it at exactly that step, however loaded the machine is. The hold ends when a preemption signal
+    was received (the batch then runs and the preemption checkpoint holds step ``step + 1``) or after
+    ``timeout_s``. Add it from the command line: ``+callbacks.hold._target_=moedrive.testing.HoldAtStep
+    +callbacks.hold.step=8 +callbacks.hold.marker=/tmp/held``.
+    """
+
+    def __init__(self, step: int, marker: str | Path, timeout_s: float = 300.0) -> None:
+        self.step, self.marker, self.timeout_s = int(step), Path(marker), float(timeout_s)
+        self.held = False
+
+    def on_train_batch_start(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, idx: int
+    ) -> None:
+        if self.held or trainer.global_step != self.step:
+            return
+        self.held = True
+        self.marker.write_text(str(self.step))
+        from moedrive.training.reliability import PreemptionCheckpoint
+
+        preemption = [cb for cb in trainer.callbacks if isinstance(cb, PreemptionCheckpoint)]
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline and not any(cb.received is not None for cb in preemption):
+            time.sleep(0.01)

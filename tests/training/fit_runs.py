@@ -42,29 +42,42 @@ def saved_step(path: Path) -> int:
     return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["global_step"])
 
 
-def start_fit(run_dir: Path, *extra: str) -> subprocess.Popen:
+def start_fit(run_dir: Path, *extra: str, hold_at: int | None = None) -> subprocess.Popen:
+    """The fit of :func:`fit_args` in the background; with ``hold_at``, held at that step (see ``interrupt``)."""
+    if hold_at is not None:
+        extra = (*extra, *hold_args(run_dir, hold_at))
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "HYDRA_FULL_ERROR": "1"}
     cmd = [sys.executable, "-m", "moedrive.cli.main", *fit_args(run_dir, *extra)]
     log = open(Path(str(run_dir) + ".log"), "w")  # noqa: SIM115 - closed with the process
     return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
 
 
-def interrupt_when(
-    proc: subprocess.Popen, run_dir: Path, at_least: int, sig: int = signal.SIGKILL, also: str | None = None
-) -> int:
-    """Send ``sig`` once ``last.ckpt`` holds step >= ``at_least`` (and ``also`` exists); returns the exit code."""
-    last = run_dir / "checkpoints" / "last.ckpt"
+def _marker(run_dir: Path, step: int) -> Path:
+    return Path(f"{run_dir}.held-{step}")
+
+
+def hold_args(run_dir: Path, step: int) -> list[str]:
+    """Overrides adding :class:`moedrive.testing.HoldAtStep` (``callbacks`` are result-neutral: resume works)."""
+    marker = _marker(run_dir, step)
+    marker.unlink(missing_ok=True)
+    return [
+        "+callbacks.hold._target_=moedrive.testing.HoldAtStep", f"+callbacks.hold.step={step}",
+        f"+callbacks.hold.marker={marker}",
+    ]  # fmt: skip
+
+
+def interrupt(proc: subprocess.Popen, run_dir: Path, step: int, sig: int = signal.SIGKILL) -> int:
+    """Send ``sig`` to a fit started with ``hold_at=step`` once it is held there; returns the exit code.
+
+    A held fit has written everything up to ``step`` and runs nothing more until signalled, so the interrupted
+    state does not depend on how fast the machine is (polling ``last.ckpt`` instead lost that race under load).
+    """
+    marker = _marker(run_dir, step)
     deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None:
-        if last.exists() and (also is None or (run_dir / also).exists()):
-            try:
-                if saved_step(last) >= at_least:
-                    break
-            except Exception:  # noqa: BLE001 - replaced while reading; try again
-                pass
+    while time.time() < deadline and proc.poll() is None and not marker.exists():
         time.sleep(0.02)
-    assert proc.poll() is None, (
-        f"the fit ended before step {at_least}: {Path(str(run_dir) + '.log').read_text()}"
+    assert proc.poll() is None and marker.exists(), (
+        f"the fit did not reach step {step}: {Path(str(run_dir) + '.log').read_text()}"
     )
     proc.send_signal(sig)
     return proc.wait(timeout=300)

@@ -7,7 +7,7 @@ import signal
 
 import pytest
 import torch
-from fit_runs import STEPS_PER_EPOCH, fit_args, interrupt_when, results, saved_step, start_fit
+from fit_runs import STEPS_PER_EPOCH, fit_args, interrupt, results, saved_step, start_fit
 
 from moedrive.testing import run_moedrive
 from moedrive.training.reliability import ResumableDataLoader, ResumableSampler
@@ -61,28 +61,26 @@ def test_kill9_mid_epoch_then_damaged_last_then_sigterm_resumes_to_the_uninterru
 ):
     run = tmp_path / "run"
     checkpoints = run / "checkpoints"
-    rc = interrupt_when(start_fit(run), run, 3, signal.SIGKILL)
+    killed_at = 3  # mid-epoch 0
+    rc = interrupt(start_fit(run, hold_at=killed_at), run, killed_at, signal.SIGKILL)
     assert rc == -signal.SIGKILL
-    killed_at = saved_step(checkpoints / "last.ckpt")
-    assert 0 < killed_at < STEPS_PER_EPOCH and not (run / "metrics.json").exists()  # mid-epoch 0
+    assert saved_step(checkpoints / "last.ckpt") == killed_at and not (run / "metrics.json").exists()
 
     # damage last.ckpt as a crash on a filesystem without atomic renames could; the step before is intact
-    # (the kill can land between keeping last.ckpt as last-prev.ckpt and renaming the next step over it: then
-    # both hold the same step, a state a real crash can leave too)
     previous = saved_step(checkpoints / "last-prev.ckpt")
-    assert previous in (killed_at - 1, killed_at)
+    assert previous == killed_at - 1
     last = checkpoints / "last.ckpt"
     last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
 
-    proc = start_fit(run)
-    rc = interrupt_when(proc, run, STEPS_PER_EPOCH + 3, signal.SIGTERM)  # mid-epoch 1
+    held_at = STEPS_PER_EPOCH + 3  # mid-epoch 1
+    rc = interrupt(start_fit(run, hold_at=held_at), run, held_at, signal.SIGTERM)
     log = (tmp_path / "run.log").read_text()
     damaged = [line for line in log.splitlines() if "last.ckpt is damaged" in line]
     assert len(damaged) == 1 and str(last) in damaged[0]
     assert f"resuming from {checkpoints / 'last-prev.ckpt'} (step {previous})" in log
     assert rc == 143  # 128 + SIGTERM: a scheduler sees a preempted job, not a success
     stopped_at = saved_step(last)
-    assert STEPS_PER_EPOCH < stopped_at < 2 * STEPS_PER_EPOCH
+    assert stopped_at == held_at + 1  # the batch under way when the signal came is finished, then saved
     assert f"moedrive: error: SIGTERM received: saved {last} at step {stopped_at}" in log
     assert not (run / "metrics.json").exists()
 
@@ -98,8 +96,8 @@ def test_kill9_mid_epoch_then_damaged_last_then_sigterm_resumes_to_the_uninterru
 @pytest.mark.slow
 def test_kill9_at_an_epoch_boundary_resumes_to_the_uninterrupted_figures(baseline, tmp_path):
     run = tmp_path / "run"
-    rc = interrupt_when(start_fit(run), run, STEPS_PER_EPOCH, signal.SIGKILL, also="checkpoints/best.ckpt")
-    assert rc == -signal.SIGKILL
+    rc = interrupt(start_fit(run, hold_at=STEPS_PER_EPOCH), run, STEPS_PER_EPOCH, signal.SIGKILL)
+    assert rc == -signal.SIGKILL and (run / "checkpoints" / "best.ckpt").is_file()
     assert saved_step(run / "checkpoints" / "last.ckpt") == STEPS_PER_EPOCH  # after epoch 0's validation
     run_moedrive(*fit_args(run))
     assert results(run) == baseline["results"]
