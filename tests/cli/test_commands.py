@@ -99,22 +99,20 @@ def test_fit_killed_mid_epoch_resumes_to_the_same_step_count(tmp_path):
     assert steps == 2 * 960 // 16
 
     killed = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "moedrive.cli.main", *args, f"hydra.run.dir={killed}"]
+    held = tmp_path / "held"  # HoldAtStep: killed at step 10 exactly, however loaded the machine is
+    hold = ["+callbacks.hold._target_=moedrive.testing.HoldAtStep", "+callbacks.hold.step=10",
+            f"+callbacks.hold.marker={held}"]  # fmt: skip
+    cmd = [sys.executable, "-m", "moedrive.cli.main", *args, *hold, f"hydra.run.dir={killed}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    last = killed / "checkpoints" / "last.ckpt"
     deadline = time.time() + 300
-    size = -1
-    while time.time() < deadline and proc.poll() is None:  # kill right after the first complete last.ckpt
-        current = last.stat().st_size if last.exists() else -1
-        if current > 0 and current == size:
-            break
-        size = current
+    while time.time() < deadline and proc.poll() is None and not held.exists():
         time.sleep(0.05)
+    assert proc.poll() is None and held.exists(), "the fit never reached step 10"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    last = killed / "checkpoints" / "last.ckpt"
     assert last.exists() and not (killed / "metrics.json").exists()
-    saved_step = torch.load(last, weights_only=True, map_location="cpu")["global_step"]
-    assert 0 < saved_step < 960 // 16  # killed within the first epoch
+    assert torch.load(last, weights_only=True, map_location="cpu")["global_step"] == 10  # within epoch 0
 
     resumed = run_moedrive(*args, f"hydra.run.dir={killed}")
     assert "resuming from" in resumed.stdout + resumed.stderr
