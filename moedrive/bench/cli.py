@@ -38,6 +38,7 @@ SUITE_BUDGET_S: dict[str, float] = {
     "dispatch": 200.0,
     "startup": 60.0,
     "cache": 150.0,
+    "closed_loop": 60.0,
 }
 """Seconds after which a suite does only its minimum rounds (keeps the default run under 10 minutes on a loaded
 2-core machine; suites usually finish well before)."""
@@ -148,6 +149,15 @@ TARGETS: dict[str, Target] = {
         500.0,
         "peak RSS (MB) of one loader worker's job, 256x900",
         "value",
+    ),
+    "simulator_vs_planner_per_frame": Target(
+        "closed_loop",
+        None,
+        1,
+        "simulator",
+        "<=",
+        1.0,
+        "embedded simulator (render + physics) / GEMINUS planner forward, ms per closed-loop frame",
     ),
 }
 

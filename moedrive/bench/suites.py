@@ -8,6 +8,7 @@
 ``tau_sweep``  one routing pass + 11 thresholds vs one plain evaluation pass over the same loader
 ``startup``    peak RSS of ``--help``, ``data index``, ``b2d-score`` in fresh processes; torch imported or not
 ``cache``      frame-cache formats; the cache's bytes vs the source JPEGs; its loader vs its own decode bound
+``closed_loop``  the embedded simulator's work per frame (render + physics) vs the planner it evaluates
 =============  =================================================================================================
 """
 
@@ -744,6 +745,12 @@ def cache_suite(settings: Settings, log: Log) -> list[Row]:
     return run(settings, log)
 
 
+def closed_loop_suite(settings: Settings, log: Log) -> list[Row]:
+    from moedrive.bench.closed_loop_suite import closed_loop_suite as run
+
+    return run(settings, log)
+
+
 SUITES: dict[str, Callable[[Settings, Log], list[Row]]] = {
     "inference": inference_suite,
     "head": head_suite,
@@ -753,6 +760,7 @@ SUITES: dict[str, Callable[[Settings, Log], list[Row]]] = {
     "dispatch": dispatch_suite,
     "startup": startup_suite,
     "cache": cache_suite,
+    "closed_loop": closed_loop_suite,
 }
-DEFAULT_SUITES = ("startup", "inference", "head", "train", "loader", "cache", "tau_sweep")
+DEFAULT_SUITES = ("startup", "inference", "head", "train", "loader", "cache", "tau_sweep", "closed_loop")
 """What ``moedrive bench`` runs unless ``--suites`` says otherwise (``dispatch`` is the scheme comparison)."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 from moedrive.bench.cli import TARGETS, evaluate_targets, format_markdown, format_table
 from moedrive.bench.machine import describe_machine
@@ -19,6 +18,7 @@ TARGET_KEYS = {
     "geminus_vs_single_train_throughput",
     "loader_vs_decode_bound",
     "tau_sweep_vs_one_pass",
+    "simulator_vs_planner_per_frame",
     "startup_peak_rss_mb",
     "startup_torch_imported",
     "cache_bytes_vs_jpeg_bytes",
@@ -30,10 +30,7 @@ ABSOLUTE = {"startup_torch_imported"}  # a count: 0 is the goal
 
 def test_bench_quick_writes_every_target_ratio(tmp_path):
     out = tmp_path / "bench.json"
-    start = time.perf_counter()
-    result = run_moedrive("bench", "--quick", "--clock", "cpu", "--out", str(out), timeout=180)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 180  # ~40 s on two loaded cores
+    result = run_moedrive("bench", "--quick", "--clock", "cpu", "--out", str(out), timeout=300)  # ~40 s
     report = json.loads(out.read_text())
     assert set(TARGETS) == TARGET_KEYS
     for key in TARGET_KEYS:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from moedrive.sim.camera import CameraConfig, TopDownCamera
@@ -66,14 +64,3 @@ def test_speed_limit_zone_marker_is_visible():
     env.vehicle.position = lane.position(env.params["zone_start"] - 10.0, 0.0)
     image = TopDownCamera().render(env)
     assert near(image, (220, 30, 30), 50).sum() > 20
-
-
-def test_render_cost_is_small():
-    camera = TopDownCamera()
-    env = make_env(RouteSpec("SimTrafficLight", seed=0, route_id=0))
-    camera.render(env)
-    start = time.perf_counter()
-    for _ in range(20):
-        camera.render(env)
-    per_frame_ms = (time.perf_counter() - start) / 20 * 1000
-    assert per_frame_ms < 25.0, per_frame_ms

@@ -10,7 +10,7 @@ import pytest
 
 from moedrive.inference import Plan
 from moedrive.sim import scoring
-from moedrive.sim.closed_loop import evaluate_suite, run_route
+from moedrive.sim.closed_loop import POLICY_DT, evaluate_suite, run_route
 from moedrive.sim.policies import ExpertPolicy, PlannerPolicy, ZeroPolicy
 from moedrive.sim.scenarios import SCENARIO_TYPES, RouteSpec, suite
 
@@ -90,9 +90,7 @@ def test_zero_policy_scores_far_below_the_expert(expert_results):
     routes = [
         r for r in suite(1, first_index=500) if r.sim_type in ("SimCutIn", "SimTrafficLight", "SimRoundabout")
     ]
-    start = time.perf_counter()
     data = evaluate_suite(ZeroPolicy, routes, progress=False)
-    assert time.perf_counter() - start < 30.0
     zero = data["_checkpoint"]["global_record"]
     assert zero["success_rate"] == 0.0
     assert zero["driving_score"] < expert_results[0]["_checkpoint"]["global_record"]["driving_score"] - 60.0
@@ -101,13 +99,18 @@ def test_zero_policy_scores_far_below_the_expert(expert_results):
         assert record["scores"]["score_route"] < 5.0
 
 
-def test_one_episode_runs_well_under_30_seconds():
+def test_a_record_splits_its_wall_time_into_policy_render_and_simulation():
+    # what `moedrive bench --suites closed_loop` measures (the cost itself is a benchmark, not a test)
     spec = RouteSpec("SimTrafficLight", seed=3, route_id=3)  # the heaviest scenario (most traffic)
     for policy in (ExpertPolicy(), ZeroPolicy()):
         start = time.perf_counter()
         record = run_route(spec, policy)
-        assert time.perf_counter() - start < 30.0
-        assert record["meta"]["duration_system"] < 30.0
+        elapsed = time.perf_counter() - start
+        meta = record["meta"]
+        timings = meta["timings_s"]
+        assert set(timings) == {"policy", "render", "sim"} and timings["sim"] > 0
+        assert sum(timings.values()) <= meta["duration_system"] <= elapsed
+        assert meta["steps"] == round(meta["duration_game"] / POLICY_DT)
 
 
 def test_collision_is_scored_with_its_penalty():

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import pytest
 
@@ -96,10 +95,8 @@ def test_rerun_reuses_every_piece(study, capsys):
 
     before = {p: p.stat().st_mtime_ns for p in (study / "closed_loop").rglob("*.json")}
     ckpts = {p: p.stat().st_mtime_ns for p in (study / "runs").rglob("last.ckpt")}
-    start = time.perf_counter()
     assert main(["--out", str(study), *ARGS]) == 0
     out = capsys.readouterr().out
     assert "complete" in out and "reused" in out
     assert {p: p.stat().st_mtime_ns for p in (study / "closed_loop").rglob("*.json")} == before
     assert {p: p.stat().st_mtime_ns for p in (study / "runs").rglob("last.ckpt")} == ckpts
-    assert time.perf_counter() - start < 120
