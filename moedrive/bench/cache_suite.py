@@ -25,8 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from moedrive.bench.suites import Log, Row, Settings
-from moedrive.bench.timing import Timings
+from moedrive.bench.suites import Log, Row, Settings, loader_vs_decode_row
 
 _WORKER_PROBE = """
 import json, sys
@@ -206,29 +205,12 @@ def cache_suite(settings: Settings, log: Log) -> list[Row]:
             log=log,
         )
         assert all(r["source"] == "frame cache" for r in results["loader"]), results["loader"][0]
-        timings = Timings.from_rates(results)
-        wall = {case: [r["samples_per_s"] for r in rs] for case, rs in results.items()}
-        result = results["loader"][-1]
-        ratio = 1.0 / timings.ratio("loader", "decode_bound")
-        wall_ratio = statistics.median(a / b for a, b in zip(wall["loader"], wall["decode_bound"]))
-        clock = "CPU time" if result["samples_per_cpu_s"] else "wall time"
         rows.append(
-            Row(
-                "cache",
-                f"{DEFAULT_FORMAT} {size[0]}x{size[1]}",
-                settings.loader_batch,
-                "loader",
-                "decode_bound",
-                1.0 / timings.median("loader"),
-                1.0 / timings.median("decode_bound"),
-                "samples/CPU-s" if clock == "CPU time" else "samples/s",
-                ratio,
-                timings.spread("loader"),
-                f"{workers} worker(s), {clock}, {len(timings.seconds['loader'])} interleaved rounds; wall-clock "
-                f"ratio {wall_ratio:.2f} ({statistics.median(wall['loader']):.0f} vs "
-                f"{statistics.median(wall['decode_bound']):.0f} samples/s)",
+            loader_vs_decode_row(
+                "cache", f"{DEFAULT_FORMAT} {size[0]}x{size[1]}", settings.loader_batch, results,
+                f"{workers} worker(s)",
             )
-        )
+        )  # fmt: skip
 
         log("cache: memory of one loader worker at 256x900 (sampled after every batch)")
         probe = worker_rss_mb(str(root), cfg, settings.loader_batch, max(settings.loader_batches, 4))

@@ -187,6 +187,32 @@ def _rows_vs_baseline(
     return rows
 
 
+def loader_vs_decode_row(
+    suite: str, setup: str, batch: int, results: dict[str, list[dict[str, Any]]], describe: str
+) -> Row:
+    """The row of a :func:`~moedrive.data.bench2drive.throughput.compare_loader_to_decode` result: loader vs
+    decode bound in samples per CPU-second of the producing processes (wall time where no CPU time was read),
+    the median of per-round ratios; the note adds ``describe``, the rounds and the wall-clock ratio."""
+    timings = Timings.from_rates(results)
+    wall = {case: [r["samples_per_s"] for r in rounds] for case, rounds in results.items()}
+    clock = "CPU time" if results["loader"][-1]["samples_per_cpu_s"] else "wall time"
+    wall_ratio = statistics.median(a / b for a, b in zip(wall["loader"], wall["decode_bound"]))
+    return Row(
+        suite,
+        setup,
+        batch,
+        "loader",
+        "decode_bound",
+        1.0 / timings.median("loader"),
+        1.0 / timings.median("decode_bound"),
+        "samples/CPU-s" if clock == "CPU time" else "samples/s",
+        1.0 / timings.ratio("loader", "decode_bound"),
+        timings.spread("loader"),
+        f"{describe}; {clock}, {len(wall['loader'])} interleaved rounds; wall-clock ratio {wall_ratio:.2f} "
+        f"({statistics.median(wall['loader']):.0f} vs {statistics.median(wall['decode_bound']):.0f} samples/s)",
+    )
+
+
 def _progress(log: Log, what: str, total: int) -> Callable[[int], None]:
     def report(r: int) -> None:
         log(f"  {what}: round {r + 1}/{total}")
@@ -520,27 +546,11 @@ def loader_suite(settings: Settings, log: Log) -> list[Row]:
             deadline=settings.deadline,
             log=log,
         )
-        timings = Timings.from_rates(results)
-        wall = {case: [r["samples_per_s"] for r in rs] for case, rs in results.items()}
-        detail = {case: rs[-1] for case, rs in results.items()}
-    clock = "CPU time" if detail["loader"]["samples_per_cpu_s"] else "wall time"
-    wall_ratio = statistics.median(a / b for a, b in zip(wall["loader"], wall["decode_bound"]))
-    note = (
+    describe = (
         f"{workers} worker(s), {settings.loader_source_size[0]}x{settings.loader_source_size[1]} JPEG -> "
-        f"{PAPER.image_size[0]}x{PAPER.image_size[1]}, batch {settings.loader_batch}; {clock}, "
-        f"{len(wall['loader'])} interleaved rounds; wall-clock ratio {wall_ratio:.2f}"
+        f"{PAPER.image_size[0]}x{PAPER.image_size[1]}, batch {settings.loader_batch}"
     )
-    return _rows_vs_baseline(
-        "loader",
-        "bench2drive generated",
-        settings.loader_batch,
-        timings,
-        "decode_bound",
-        1,
-        "samples/CPU-s" if clock == "CPU time" else "samples/s",
-        throughput=True,
-        notes={"loader": note},
-    )
+    return [loader_vs_decode_row("loader", "bench2drive generated", settings.loader_batch, results, describe)]
 
 
 # ---------------------------------------------------------------------------------------------------------------
