@@ -12,12 +12,9 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Callable
 from typing import Any
 
-from moedrive.bench.suites import Row, Settings
-
-Log = Callable[[str], None]
+from moedrive.bench.suites import Log, Row, Settings
 
 
 class ShadowPlanner:
