@@ -18,7 +18,7 @@ from moedrive.data.bench2drive.camera import (
     to_chw_tensor,
 )
 from moedrive.data.bench2drive.generator import frame_image
-from moedrive.data.bench2drive.throughput import measure_decode_bound, measure_loader_throughput
+from moedrive.data.bench2drive.throughput import DecodeTimer, LoaderTimer
 
 
 def _jpeg(tmp_path, size=(90, 160), name="f.jpg"):
@@ -79,8 +79,10 @@ def _png_bytes() -> bytes:
 def test_throughput_probes_report_samples_per_second(make_clip):
     make_clip("Accident_Town01_Route1_Weather1")
     cfg = {"image_size": [16, 32], "index_workers": 0}
-    loader = measure_loader_throughput(make_clip.root, "train", 1, batch_size=2, n_batches=3, cfg=cfg)
-    decode = measure_decode_bound(make_clip.root, "train", 0, n_images=6, cfg=cfg)
+    with LoaderTimer(make_clip.root, "train", 1, batch_size=2, n_batches=3, cfg=cfg) as timer:
+        loader = timer.epoch()
+    with DecodeTimer(make_clip.root, "train", 0, n_images=6, cfg=cfg) as timer:
+        decode = timer.run()
     assert loader["samples"] == 6 and loader["samples_per_s"] > 0 and loader["source"] == "jpeg"
     assert decode["samples"] == 6 and decode["samples_per_s"] > 0 and decode["image_size"] == [16, 32]
 

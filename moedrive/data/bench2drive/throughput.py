@@ -7,7 +7,7 @@ the source JPEGs (decode + resize) or, with ``source="cache"``, the frame cache'
 lookups, tensor building, collation, inter-process transfer). Both measure a warm steady state: worker processes
 are started and warmed up before any clock starts, and idle when it does, so nothing is done outside the timed
 part. :func:`compare_loader_to_decode` alternates the two, each started once, round after round (what the
-benchmark reports); :func:`measure_loader_throughput` and :func:`measure_decode_bound` are one timed pass each.
+benchmark reports); one timed pass is ``with LoaderTimer(...) as t: t.epoch()`` (``DecodeTimer``: ``t.run()``).
 
 Each result has two rates: ``samples_per_s`` (wall clock) and ``samples_per_cpu_s`` (samples per CPU-second of
 the processes that produce the samples: the worker processes, read from ``/proc/<pid>/task/*/schedstat``, or this
@@ -185,30 +185,11 @@ class LoaderTimer:
             iterator._shutdown_workers()
         self.loader = None  # type: ignore[assignment]
 
+    def __enter__(self) -> LoaderTimer:
+        return self
 
-def measure_loader_throughput(
-    root: str | os.PathLike[str],
-    split: str = "train",
-    workers: int = 0,
-    batch_size: int = 32,
-    n_batches: int = 20,
-    *,
-    cfg: Mapping[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Samples per second delivered by the training loader (``DataLoader`` + the training collate): one timed
-    epoch of a :class:`LoaderTimer`.
-
-    Args:
-        root: Bench2Drive root (indexed on first use). split: ``train``, ``val`` or ``test``. workers: loader
-        worker processes (0: load in this process). batch_size, n_batches: the timed epoch is ``n_batches``
-        batches (samples repeat if the split is small). cfg: further dataset options (e.g. ``{"image_size":
-        [128, 450], "cache": False}``).
-    """
-    timer = LoaderTimer(root, split, workers, batch_size, n_batches, cfg=cfg)
-    try:
-        return timer.epoch()
-    finally:
-        timer.close()
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 _WORKER_STATE: dict[str, Any] = {}
@@ -324,24 +305,11 @@ class DecodeTimer:
             self._pool = None
         _WORKER_STATE.clear()
 
+    def __enter__(self) -> DecodeTimer:
+        return self
 
-def measure_decode_bound(
-    root: str | os.PathLike[str],
-    split: str = "train",
-    workers: int = 0,
-    n_images: int = 640,
-    *,
-    cfg: Mapping[str, Any] | None = None,
-    chunk: int = 8,
-    source: str = "jpeg",
-) -> dict[str, Any]:
-    """Samples per second of decoding the loader's frames alone, in ``workers`` processes: one timed pass of a
-    :class:`DecodeTimer` (see there)."""
-    timer = DecodeTimer(root, split, workers, n_images, cfg=cfg, chunk=chunk, source=source)
-    try:
-        return timer.run()
-    finally:
-        timer.close()
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def compare_loader_to_decode(
@@ -363,12 +331,13 @@ def compare_loader_to_decode(
     ``"decode_bound"`` (the loader first in even rounds). Stops after three rounds once ``deadline``
     (``time.perf_counter()``) has passed.
     """
-    loader = LoaderTimer(root, split, workers, batch_size, n_batches, cfg=cfg)
-    decode = DecodeTimer(
-        root, split, workers, batch_size * n_batches, cfg=cfg, chunk=batch_size, source=source
-    )
     results: dict[str, list[dict[str, Any]]] = {"loader": [], "decode_bound": []}
-    try:
+    with (
+        LoaderTimer(root, split, workers, batch_size, n_batches, cfg=cfg) as loader,
+        DecodeTimer(
+            root, split, workers, batch_size * n_batches, cfg=cfg, chunk=batch_size, source=source
+        ) as decode,
+    ):
         for r in range(rounds):
             if r >= 3 and deadline is not None and time.perf_counter() > deadline:
                 break
@@ -376,9 +345,6 @@ def compare_loader_to_decode(
                 log(f"  round {r + 1}/{rounds} ({workers} worker(s), {batch_size * n_batches} samples)")
             for case in ("loader", "decode_bound") if r % 2 == 0 else ("decode_bound", "loader"):
                 results[case].append(loader.epoch() if case == "loader" else decode.run())
-    finally:
-        loader.close()
-        decode.close()
     return results
 
 
