@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from moedrive.bench.suites import Log, Row, Settings, loader_vs_decode_row
+from moedrive.bench.suites import Log, Row, Settings, loader_vs_decode
 
 _WORKER_PROBE = """
 import json, sys
@@ -122,7 +122,6 @@ def _format_rows(frames: list[Any], source_bytes: float, source_rate: float, set
 def cache_suite(settings: Settings, log: Log) -> list[Row]:
     from moedrive.bench.data import SOURCE_QUALITY, write_textured_clips
     from moedrive.bench.models import PAPER
-    from moedrive.data.bench2drive import throughput
     from moedrive.data.bench2drive.cache import DEFAULT_FORMAT, DEFAULT_QUALITY, cache_directory
     from moedrive.data.bench2drive.camera import open_camera_jpeg
     from moedrive.data.bench2drive.dataset import Bench2DriveConfig
@@ -192,23 +191,10 @@ def cache_suite(settings: Settings, log: Log) -> list[Row]:
 
         # loader from the cache vs the decode bound of the cache's own format (same workers, CPU time)
         log(f"cache loader vs decode bound: {settings.cache_rounds} interleaved rounds")
-        results = throughput.compare_loader_to_decode(
-            root,
-            "train",
-            workers,
-            settings.loader_batch,
-            settings.loader_batches,
-            settings.cache_rounds,
-            cfg=cfg,
-            source="cache",
-            deadline=settings.deadline,
-            log=log,
-        )
-        assert all(r["source"] == "frame cache" for r in results["loader"]), results["loader"][0]
         rows.append(
-            loader_vs_decode_row(
-                "cache", f"{DEFAULT_FORMAT} {size[0]}x{size[1]}", settings.loader_batch, results,
-                f"{workers} worker(s)",
+            loader_vs_decode(
+                settings, log, str(root), cfg, workers, rounds=settings.cache_rounds, suite="cache",
+                setup=f"{DEFAULT_FORMAT} {size[0]}x{size[1]}", describe=f"{workers} worker(s)", source="cache",
             )
         )  # fmt: skip
 

@@ -187,20 +187,48 @@ def _rows_vs_baseline(
     return rows
 
 
-def loader_vs_decode_row(
-    suite: str, setup: str, batch: int, results: dict[str, list[dict[str, Any]]], describe: str
+def loader_vs_decode(
+    settings: Settings,
+    log: Log,
+    root: str,
+    cfg: dict[str, Any],
+    workers: int,
+    *,
+    rounds: int,
+    suite: str,
+    setup: str,
+    describe: str,
+    source: str = "jpeg",
 ) -> Row:
-    """The row of a :func:`~moedrive.data.bench2drive.throughput.compare_loader_to_decode` result: loader vs
-    decode bound in samples per CPU-second of the producing processes (wall time where no CPU time was read),
-    the median of per-round ratios; the note adds ``describe``, the rounds and the wall-clock ratio."""
+    """The loader against its decode bound on ``root`` (:func:`~moedrive.data.bench2drive.throughput.
+    compare_loader_to_decode`, ``rounds`` rounds of ``settings.loader_batches`` batches, ``workers``): the
+    rates are samples per CPU-second of the producing processes (workers, or this one; wall time where no CPU
+    time was read), the work done, which the scheduler of a shared machine does not change; the ratio is the
+    median of per-round ratios, and the note adds ``describe``, the rounds and the wall-clock ratio."""
+    from moedrive.data.bench2drive import throughput
+
+    results = throughput.compare_loader_to_decode(
+        root,
+        "train",
+        workers,
+        settings.loader_batch,
+        settings.loader_batches,
+        rounds,
+        cfg=cfg,
+        source=source,
+        deadline=settings.deadline,
+        log=log,
+    )
+    expected = "frame cache" if source == "cache" else "jpeg"
+    assert all(r["source"] == expected for r in results["loader"]), results["loader"][0]
     timings = Timings.from_rates(results)
-    wall = {case: [r["samples_per_s"] for r in rounds] for case, rounds in results.items()}
+    wall = {case: [r["samples_per_s"] for r in rounds_] for case, rounds_ in results.items()}
     clock = "CPU time" if results["loader"][-1]["samples_per_cpu_s"] else "wall time"
     wall_ratio = statistics.median(a / b for a, b in zip(wall["loader"], wall["decode_bound"]))
     return Row(
         suite,
         setup,
-        batch,
+        settings.loader_batch,
         "loader",
         "decode_bound",
         1.0 / timings.median("loader"),
@@ -509,7 +537,6 @@ def train_suite(settings: Settings, log: Log) -> list[Row]:
 # ---------------------------------------------------------------------------------------------------------------
 def loader_suite(settings: Settings, log: Log) -> list[Row]:
     """(d) Bench2Drive loader on generated clips vs decoding + resizing the same JPEGs, same worker count."""
-    from moedrive.data.bench2drive import throughput
     from moedrive.data.bench2drive.generator import write_dataset
     from moedrive.scenarios import SCENARIO_TYPE_SUBSETS
     from moedrive.training.datamodule import auto_workers
@@ -532,25 +559,16 @@ def loader_suite(settings: Settings, log: Log) -> list[Row]:
             image_size=settings.loader_source_size,
             image_frames=range(n_frames - 26),
         )
-        cfg = {"cache": False, "image_size": list(PAPER.image_size)}
-        # samples per CPU-second of the processes producing them (workers, or this one): the work done, which
-        # the scheduler of a shared machine does not change; wall-clock rates are kept for the note
-        results = throughput.compare_loader_to_decode(
-            root,
-            "train",
-            workers,
-            settings.loader_batch,
-            settings.loader_batches,
-            settings.loader_rounds,
-            cfg=cfg,
-            deadline=settings.deadline,
-            log=log,
+        describe = (
+            f"{workers} worker(s), {settings.loader_source_size[0]}x{settings.loader_source_size[1]} JPEG -> "
+            f"{PAPER.image_size[0]}x{PAPER.image_size[1]}, batch {settings.loader_batch}"
         )
-    describe = (
-        f"{workers} worker(s), {settings.loader_source_size[0]}x{settings.loader_source_size[1]} JPEG -> "
-        f"{PAPER.image_size[0]}x{PAPER.image_size[1]}, batch {settings.loader_batch}"
-    )
-    return [loader_vs_decode_row("loader", "bench2drive generated", settings.loader_batch, results, describe)]
+        cfg = {"cache": False, "image_size": list(PAPER.image_size)}
+        row = loader_vs_decode(
+            settings, log, root, cfg, workers, rounds=settings.loader_rounds, suite="loader",
+            setup="bench2drive generated", describe=describe,
+        )  # fmt: skip
+    return [row]
 
 
 # ---------------------------------------------------------------------------------------------------------------
