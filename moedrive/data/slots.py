@@ -175,9 +175,8 @@ class _SlotBatch:
         self, slot: _Slot, layout: Layout, others: dict[str, Any], order: list[str], *, copied: bool
     ) -> None:
         self.slot, self.layout, self.others, self.order = slot, layout, others, order
-        self.copied = (
-            copied  # the first tensor was stacked into the segment (else: the dataset decoded it there)
-        )
+        # True: the tensors were stacked into the segment; False: the dataset decoded the images there
+        self.copied = copied
         slot.hold(self)
 
     def __setitem__(self, key: str, value: Any) -> None:  # a collate that wraps this one may add values

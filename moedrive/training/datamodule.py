@@ -88,17 +88,23 @@ class DrivingDataModule(L.LightningDataModule):
         for split in needed.get(stage or "fit", ("train", "val")):
             self.dataset(split)
 
+    def _worker_options(self) -> dict[str, Any]:
+        """The ``DataLoader`` keywords every split shares: workers, their init, pinning, the collate."""
+        return {
+            "num_workers": self.num_workers,
+            "worker_init_fn": worker_init if self.num_workers > 0 else None,
+            "pin_memory": self.pin_memory,
+            "persistent_workers": self.num_workers > 0,
+            "collate_fn": loader_collate(self.num_workers),
+            "drop_last": False,
+        }
+
     def _loader(self, split: str, shuffle: bool, batch_size: int) -> DataLoader:
         return StopsWorkersAtExit(
             self.dataset(split),
             batch_size=batch_size,
             shuffle=shuffle,
-            num_workers=self.num_workers,
-            worker_init_fn=worker_init if self.num_workers > 0 else None,
-            pin_memory=self.pin_memory,
-            persistent_workers=self.num_workers > 0,
-            collate_fn=loader_collate(self.num_workers),
-            drop_last=False,
+            **self._worker_options(),
             generator=torch.Generator().manual_seed(self.seed),
         )
 
@@ -113,12 +119,7 @@ class DrivingDataModule(L.LightningDataModule):
             sampler=ResumableSampler(
                 dataset, num_replicas=world_size, rank=rank, shuffle=True, seed=self.seed
             ),
-            num_workers=self.num_workers,
-            worker_init_fn=worker_init if self.num_workers > 0 else None,
-            pin_memory=self.pin_memory,
-            persistent_workers=self.num_workers > 0,
-            collate_fn=loader_collate(self.num_workers),
-            drop_last=False,
+            **self._worker_options(),
         )
         loader.trainer = trainer
         return loader
