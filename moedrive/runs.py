@@ -1,7 +1,9 @@
 """Run folders that survive crashes and refuse to be shared: atomic writes, a folder lock, attempt records.
 
-* :func:`atomic_write_bytes` / :func:`atomic_write_text` / :func:`write_json`: write to a temporary file in the
-  target's own folder, flush and fsync it, then ``os.replace`` it over the target. A reader (or a re-run after a
+* :func:`atomic_open` (the one writer; :func:`atomic_write_bytes` / :func:`atomic_write_text` / :func:`write_json`
+  use it): write to a temporary file in the target's own folder, flush and fsync it, then ``os.replace`` it over
+  the target. A failed write (a full disk...) removes the temporary file, keeps the previous file and raises
+  :class:`FileWriteError`, one line naming the file. A reader (or a re-run after a
   crash, a full disk or ``kill -9``) sees either the previous complete file or the new complete file, never a
   truncated one. The temporary file lives in the same folder because a rename is only atomic within one
   filesystem (a temp folder on another filesystem would turn the rename into a copy).
@@ -21,12 +23,14 @@ import errno
 import json
 import math
 import os
+import re
 import socket
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 LOCK_NAME = ".lock"
 ATTEMPTS_NAME = "attempts.json"
@@ -43,6 +47,84 @@ class RunFolderLocked(RunError):
 
 
 # -- atomic writes ----------------------------------------------------------------------------------------------
+#: ``errno`` values that mean "the disk (or the user's quota) is full".
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+#: The names :func:`temp_path_for` gives: ``.<target name>.<random characters>.tmp``.
+TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]+\.tmp$")
+
+
+class FileWriteError(RunError, OSError):
+    """A file could not be written (full disk, quota, I/O error). The previous version of the file is kept and
+    no temporary file is left; the message is one line naming the file. ``errno`` is the underlying error's
+    (``ENOSPC`` for a full disk, also when torch's zip writer reported it as a ``RuntimeError``)."""
+
+    def __init__(self, message: str, path: Path, disk_full: bool = False, errno_: int | None = None) -> None:
+        RunError.__init__(self, message)
+        self.path = path
+        self.disk_full = disk_full
+        self.errno = errno_
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+def _error_chain(exc: BaseException) -> list[BaseException]:
+    chain: list[BaseException] = []
+    current: BaseException | None = exc
+    while current is not None and current not in chain and len(chain) < 16:
+        chain.append(current)
+        current = current.__cause__ or current.__context__
+    return chain
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` (or an error it was raised from) says the disk or the quota is full.
+
+    torch's zip writer turns the ``OSError`` of the file it writes to into a ``RuntimeError``, keeping the
+    ``OSError`` as its context; writing by path, it says ``file write failed`` only.
+    """
+    for error in _error_chain(exc):
+        if isinstance(error, FileWriteError) and error.disk_full:
+            return True
+        if isinstance(error, OSError) and error.errno in DISK_FULL_ERRNOS:
+            return True
+    return False
+
+
+def _is_write_failure(exc: BaseException) -> bool:
+    """An error that a failing disk or filesystem raises while writing (not a bug of the caller's)."""
+    for error in _error_chain(exc):
+        if isinstance(error, OSError):
+            return True
+        if isinstance(error, RuntimeError) and "write failed" in str(error):  # torch's zip writer
+            return True
+    return False
+
+
+def _reason(exc: BaseException) -> str:
+    if is_disk_full(exc):
+        return os.strerror(errno.ENOSPC)
+    for error in _error_chain(exc):
+        if isinstance(error, OSError) and error.strerror:
+            return error.strerror
+    text = str(exc).strip()
+    return text.splitlines()[0][:200] if text else type(exc).__name__
+
+
+def write_failure(path: Path, exc: BaseException, what: str = "", error: type[FileWriteError] | None = None):
+    """The one-line :class:`FileWriteError` for a failed write of ``path`` (which still holds its previous
+    version, if it had one)."""
+    kept = f"the previous {path.name} is kept" if path.exists() else "no earlier file existed"
+    label = f"{what} {path}" if what else str(path)
+    errnos = [e.errno for e in _error_chain(exc) if isinstance(e, OSError) and e.errno is not None]
+    return (error or FileWriteError)(
+        f"could not write {label}: {_reason(exc)}; {kept}",
+        path=path,
+        disk_full=is_disk_full(exc),
+        errno_=errnos[0] if errnos else None,
+    )
+
+
 def _fsync_dir(folder: Path) -> None:
     """Make a rename durable (the directory entry), where the OS allows opening a directory."""
     with contextlib.suppress(OSError):
@@ -70,6 +152,21 @@ def temp_path_for(path: Path) -> Path:
     return Path(name)
 
 
+def remove_stale_temp_files(folder: str | Path) -> list[Path]:
+    """Remove the temporary files (:data:`TEMP_NAME`) that writes interrupted by a kill left in ``folder``.
+
+    Only for a folder whose lock this process holds: nobody else writes there, so none of them is live.
+    """
+    removed = []
+    folder = Path(folder)
+    for temp in folder.glob(".*.tmp") if folder.is_dir() else []:
+        if TEMP_NAME.match(temp.name) and temp.is_file():
+            with contextlib.suppress(OSError):
+                temp.unlink()
+                removed.append(temp)
+    return removed
+
+
 def commit_temp(temp: Path, path: Path) -> None:
     """fsync ``temp`` and rename it over ``path`` (atomic); removes ``temp`` and re-raises on failure."""
     try:
@@ -83,26 +180,57 @@ def commit_temp(temp: Path, path: Path) -> None:
     _fsync_dir(path.parent)
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically: the previous file stays intact if anything fails midway."""
+@contextlib.contextmanager
+def atomic_open(
+    path: str | Path,
+    what: str = "",
+    before_commit: Callable[[], Any] | None = None,
+    error: type[FileWriteError] | None = None,
+) -> Iterator[BinaryIO]:
+    """The one writer of moedrive: ``with atomic_open(path) as handle: handle.write(...)``.
+
+    The body writes to a temporary file in ``path``'s own folder; when it ends, the file is flushed, fsynced
+    and renamed over ``path`` (``before_commit`` runs just before the rename, e.g. to keep the previous
+    version under another name). If anything fails -- the body, the fsync, the rename, a full disk (an
+    ``OSError``, or torch's zip writer's ``RuntimeError``), a signal -- the temporary file is removed and
+    ``path`` is left as it was. A write failure is raised as :class:`FileWriteError` (``error``), one line
+    naming ``what`` and the file; any other exception (a bug, ``KeyboardInterrupt``) is re-raised unchanged.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = temp_path_for(path)
+    temp: Path | None = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temp = temp_path_for(path)
         with open(temp, "wb") as handle:
-            handle.write(data)
+            yield handle
             handle.flush()
             os.fsync(handle.fileno())
-    except BaseException:
-        with contextlib.suppress(OSError):
-            temp.unlink()
-        raise
-    commit_temp(temp, path)
+        if before_commit is not None:
+            before_commit()
+        os.replace(temp, path)
+        temp = None
+    except BaseException as exc:
+        if temp is not None:
+            with contextlib.suppress(OSError):
+                temp.unlink()
+        if isinstance(exc, FileWriteError) or not isinstance(exc, Exception) or not _is_write_failure(exc):
+            raise
+        raise write_failure(path, exc, what, error) from exc
+    _fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, what: str = "") -> Path:
+    """Write ``data`` to ``path`` atomically: the previous file stays intact if anything fails midway
+    (:func:`atomic_open`; a failure raises :class:`FileWriteError`, one line naming the file)."""
+    path = Path(path)
+    with atomic_open(path, what) as handle:
+        handle.write(data)
     return path
 
 
-def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> Path:
-    return atomic_write_bytes(path, text.encode(encoding))
+def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8", what: str = "") -> Path:
+    """:func:`atomic_write_bytes` of ``text`` encoded."""
+    return atomic_write_bytes(path, text.encode(encoding), what)
 
 
 def strict_json_value(value: Any) -> Any:
@@ -123,9 +251,9 @@ def dumps_strict(data: Any, indent: int | None = 2) -> str:
     return json.dumps(strict_json_value(data), indent=indent, allow_nan=False)
 
 
-def write_json(path: str | Path, data: Any) -> Path:
-    """Strict JSON, written atomically."""
-    return atomic_write_text(path, dumps_strict(data) + "\n")
+def write_json(path: str | Path, data: Any, what: str = "") -> Path:
+    """Strict JSON, written atomically (:func:`atomic_open`)."""
+    return atomic_write_text(path, dumps_strict(data) + "\n", what=what)
 
 
 # -- the folder lock --------------------------------------------------------------------------------------------
@@ -285,7 +413,8 @@ def begin_attempt(run_dir: str | Path, command: str, **details: Any) -> int:
 
 
 def end_attempt(run_dir: str | Path, number: int, outcome: str, **details: Any) -> None:
-    """Record how attempt ``number`` ended (``finished``, ``preempted``, ``diverged``, ``failed``)."""
+    """Record how attempt ``number`` ended (``finished``, ``preempted``, ``interrupted``, ``diverged``,
+    ``failed: disk full``, ``failed``)."""
     run_dir = Path(run_dir)
     attempts = read_attempts(run_dir)
     for attempt in attempts:
@@ -328,21 +457,39 @@ def mark_handed_over() -> None:
 
 
 def outcome_of(exc: BaseException | None) -> str:
+    """How an attempt ended, for ``attempts.json``: ``finished``, ``preempted`` (a scheduler's signal),
+    ``interrupted`` (Ctrl-C), ``diverged``, ``failed: disk full`` or ``failed``."""
     if exc is None:
         return "finished"
     if isinstance(exc, SystemExit) and _CURRENT.get("handed_over"):
         return "preempted"
-    name = type(exc).__name__
-    return {"Preempted": "preempted", "Diverged": "diverged", "KeyboardInterrupt": "interrupted"}.get(
-        name, "failed"
-    )
+    if is_disk_full(exc):
+        return "failed: disk full"
+    names = [type(exc).__name__] + [base.__name__ for base in type(exc).__mro__]
+    for name in names:
+        outcome = {"Interrupted": "interrupted", "KeyboardInterrupt": "interrupted"}.get(name)
+        outcome = outcome or {"Preempted": "preempted", "Diverged": "diverged"}.get(name)
+        if outcome:
+            return outcome
+    return "failed"
+
+
+def _record_end(run_dir: Path, number: int, outcome: str, **details: Any) -> None:
+    """:func:`end_attempt`, which must not hide the error that ended the attempt when it cannot write either
+    (the same full disk): then one line says that ``attempts.json`` could not record it."""
+    try:
+        end_attempt(run_dir, number, outcome, **details)
+    except OSError as exc:
+        print(f"[moedrive] {exc} (attempt {number} ended: {outcome})", file=sys.stderr, flush=True)
 
 
 @contextlib.contextmanager
 def run_guard(run_dir: str | Path, command: str, keep_logs: bool = True):
     """Own ``run_dir`` for one attempt: the folder lock, earlier logs archived, the attempt recorded.
 
-    Only the rank-0 process of a distributed run does any of this (the other ranks run in the same folder).
+    Temporary files that a killed earlier attempt left (``.metrics.json.*.tmp``, ``.last-prev.ckpt.*.tmp``...)
+    are removed once the lock is held. Only the rank-0 process of a distributed run does any of this (the
+    other ranks run in the same folder).
     """
     run_dir = Path(run_dir)
     if process_rank() != 0:
@@ -356,6 +503,8 @@ def run_guard(run_dir: str | Path, command: str, keep_logs: bool = True):
                 f"on {lock.previous.get('host')}, which is no longer running",
                 file=sys.stderr,
             )
+        for folder in (run_dir, run_dir / "checkpoints", run_dir / ".hydra"):
+            remove_stale_temp_files(folder)
         if keep_logs:
             archive_logs(run_dir)
         number = begin_attempt(run_dir, command)
@@ -364,7 +513,7 @@ def run_guard(run_dir: str | Path, command: str, keep_logs: bool = True):
             yield number
         except BaseException as exc:
             reason = str(exc).splitlines()[0][:300] if str(exc) else type(exc).__name__
-            end_attempt(run_dir, number, outcome_of(exc), error=reason)
+            _record_end(run_dir, number, outcome_of(exc), error=reason)
             raise
         else:
             end_attempt(run_dir, number, "finished")

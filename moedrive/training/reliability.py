@@ -41,7 +41,14 @@ from lightning.fabric.plugins import TorchCheckpointIO
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
-from moedrive.runs import RunError, commit_temp, mark_handed_over, temp_path_for
+from moedrive.runs import (
+    FileWriteError,
+    RunError,
+    atomic_open,
+    mark_handed_over,
+    remove_stale_temp_files,
+    temp_path_for,
+)
 
 log = logging.getLogger("moedrive")
 
@@ -65,7 +72,7 @@ class Preempted(RunError):
         self.exit_code = 128 + int(signum)
 
 
-class CheckpointWriteError(RunError, OSError):
+class CheckpointWriteError(FileWriteError):
     """A checkpoint could not be written (full disk, quota, I/O error); the previous file is kept."""
 
 
@@ -466,22 +473,11 @@ class AtomicCheckpointIO(TorchCheckpointIO):
                 f"refusing to write {path}: non-finite weights at step {checkpoint.get('global_step')} "
                 f"({', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''})"
             )
-        path.parent.mkdir(parents=True, exist_ok=True)
-        temp = temp_path_for(path)
-        try:
-            with open(temp, "wb") as handle:
-                torch.save(checkpoint, handle)
-                handle.flush()
-                os.fsync(handle.fileno())
-            if path.name == LAST:
-                _keep_previous(path)
-            commit_temp(temp, path)
-        except OSError as exc:
-            with contextlib.suppress(OSError):
-                temp.unlink()
-            reason = exc.strerror or str(exc)
-            kept = f"the previous {path.name} is kept" if path.exists() else "no earlier file existed"
-            raise CheckpointWriteError(f"could not write checkpoint {path}: {reason}; {kept}") from exc
+        keep_previous = (lambda: _keep_previous(path)) if path.name == LAST else None
+        with atomic_open(
+            path, "checkpoint", before_commit=keep_previous, error=CheckpointWriteError
+        ) as handle:
+            torch.save(checkpoint, handle)
 
 
 @dataclass(frozen=True)
@@ -511,13 +507,6 @@ def inspect_checkpoint(path: str | Path, for_resume: bool = False) -> Checkpoint
     if bad:
         raise DamagedCheckpoint(f"checkpoint {path} holds non-finite weights ({', '.join(bad[:3])})")
     return CheckpointInfo(path, int(checkpoint.get("global_step", -1)), int(checkpoint.get("epoch", -1)))
-
-
-def remove_stale_temp_files(folder: Path) -> None:
-    """Temporary files of writes that a kill interrupted (only the lock holder writes here, so none is live)."""
-    for temp in folder.glob(".*.tmp"):
-        with contextlib.suppress(OSError):
-            temp.unlink()
 
 
 def resume_checkpoint(checkpoints: str | Path, first: str | Path | None = None) -> CheckpointInfo | None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import io
 import json
 import logging
 
@@ -135,3 +136,84 @@ def test_failed_json_write_keeps_the_previous_file(tmp_path, monkeypatch):
     assert path.read_text() == '{"l2_avg": 1.0}\n' and [p.name for p in tmp_path.iterdir()] == [
         "metrics.json"
     ]
+
+
+def full_disk_after(limit: int):
+    """An ``open`` for moedrive.runs whose files raise ENOSPC once ``limit`` bytes are written: a full disk."""
+
+    class FullDisk(io.FileIO):
+        written = 0
+
+        def write(self, data):
+            if FullDisk.written + len(data) > limit:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            FullDisk.written += len(data)
+            return super().write(data)
+
+    def fake_open(path, mode="r", *args, **kwargs):
+        assert mode == "wb", mode
+        return FullDisk(path, "wb")
+
+    return fake_open
+
+
+def test_full_disk_inside_torchs_zip_writer_keeps_the_previous_checkpoint_in_one_line(tmp_path, monkeypatch):
+    """torch's zip writer turns the file's OSError into a RuntimeError: still a one-line write error."""
+    io_ = AtomicCheckpointIO()
+    last = tmp_path / "last.ckpt"
+    io_.save_checkpoint(checkpoint(5), last)
+    io_.save_checkpoint(checkpoint(6), last)
+    before, prev_before = last.read_bytes(), (tmp_path / "last-prev.ckpt").read_bytes()
+    monkeypatch.setattr(runs, "open", full_disk_after(4096), raising=False)
+    with pytest.raises(RuntimeError) as raw:  # what torch itself raises (the reason of the issue)
+        torch.save(checkpoint(7), runs.open(tmp_path / "probe", "wb"))
+    assert not isinstance(raw.value, OSError)
+    (tmp_path / "probe").unlink()
+    with pytest.raises(CheckpointWriteError) as caught:
+        io_.save_checkpoint(checkpoint(7), last)
+    error = caught.value
+    assert (
+        str(error)
+        == f"could not write checkpoint {last}: No space left on device; the previous last.ckpt is kept"
+    )
+    assert error.disk_full and error.errno == errno.ENOSPC and error.path == last
+    assert runs.outcome_of(error) == "failed: disk full"
+    assert last.read_bytes() == before and (tmp_path / "last-prev.ckpt").read_bytes() == prev_before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last-prev.ckpt", "last.ckpt"]  # no temp file
+
+
+def test_atomic_open_keeps_the_previous_file_on_any_failure_and_reraises_bugs_unchanged(tmp_path):
+    path = atomic_write_text(tmp_path / "report.md", "old\n")
+    with pytest.raises(ZeroDivisionError), runs.atomic_open(path) as handle:  # a bug: not a write error
+        handle.write(b"new, half")
+        1 / 0  # noqa: B018
+    with pytest.raises(KeyboardInterrupt), runs.atomic_open(path) as handle:
+        handle.write(b"new, half")
+        raise KeyboardInterrupt
+    with pytest.raises(runs.FileWriteError) as caught, runs.atomic_open(path, "report") as handle:
+        handle.write(b"new, half")
+        raise OSError(errno.EIO, "Input/output error")
+    assert (
+        str(caught.value)
+        == f"could not write report {path}: Input/output error; the previous report.md is kept"
+    )
+    assert not caught.value.disk_full and runs.outcome_of(caught.value) == "failed"
+    assert path.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["report.md"]
+    with runs.atomic_open(path) as handle:
+        handle.write(b"new\n")
+    assert path.read_text() == "new\n" and [p.name for p in tmp_path.iterdir()] == ["report.md"]
+
+
+def test_temp_files_of_killed_writes_are_removed_when_the_next_run_takes_the_folder(tmp_path):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    left = [run / ".metrics.json.k2j4x9_a.tmp", run / ".attempts.json.abcdefgh.tmp", run / ".config.yaml.q1w2e3r4.tmp",
+            run / "checkpoints" / ".last-prev.ckpt.zz9_yy8x.tmp"]  # fmt: skip
+    for path in left:
+        path.write_bytes(b"half a write")
+    kept = [run / "notes.tmp", run / ".hidden", run / "checkpoints" / "last.ckpt"]
+    for path in kept:
+        path.write_bytes(b"user file")
+    with runs.run_guard(run, "fit"):
+        assert not any(p.exists() for p in left) and all(p.exists() for p in kept)
+    assert sorted(p.name for p in run.iterdir() if p.name.endswith(".tmp")) == ["notes.tmp"]
