@@ -148,6 +148,23 @@ def _add_archive_commands(commands: argparse._SubParsersAction) -> None:
     extract.add_argument("archives", metavar="ARCHIVES_DIR", help="folder holding the <clip>.tar.gz archives")
     extract.add_argument("--clips", required=True, metavar="CLIPLIST.json", help=clips_help)
     extract.add_argument("--out", required=True, metavar="ROOT", help="data root to extract the clips into")
+    extract.add_argument(
+        "--max-expand-ratio",
+        type=float,
+        default=None,
+        metavar="R",
+        help="refuse an archive that expands past R times its listed size (its own size when the list gives "
+        "none; default: 20, at least 1 MiB)",
+    )
+    extract.add_argument(
+        "--max-bytes", type=int, metavar="N", help="refuse an archive that expands past N bytes (overrides R)"
+    )
+    extract.add_argument(
+        "--max-members",
+        type=int,
+        metavar="N",
+        help="refuse an archive of more than N members (default 200000)",
+    )
     extract.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -175,15 +192,42 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _extract(args: argparse.Namespace) -> int:
-    from moedrive.data.bench2drive.archives import ClipListError, extract_archives, load_clip_list
+    from moedrive.data.bench2drive.archives import (
+        DEFAULT_EXPAND_RATIO,
+        DEFAULT_MAX_MEMBERS,
+        ClipListError,
+        ExtractionInterrupted,
+        ExtractLimits,
+        extract_archives,
+        load_clip_list,
+    )
 
+    results: list = []
     try:
+        limits = ExtractLimits(
+            expand_ratio=DEFAULT_EXPAND_RATIO if args.max_expand_ratio is None else args.max_expand_ratio,
+            max_bytes=args.max_bytes,
+            max_members=DEFAULT_MAX_MEMBERS if args.max_members is None else args.max_members,
+        )
         entries = load_clip_list(args.clips)
         with _bar(len(entries), "verifying and extracting", args.no_progress) as bar:
-            results = extract_archives(args.archives, entries, args.out, progress=lambda _: bar.update(1))
-    except ClipListError as exc:
+
+            def done(result: object) -> None:
+                results.append(result)
+                bar.update(1)
+
+            extract_archives(args.archives, entries, args.out, progress=done, limits=limits)
+    except (ClipListError, ValueError) as exc:
         print(f"moedrive data extract: error: {exc}", file=sys.stderr)
         return 2
+    except (ExtractionInterrupted, KeyboardInterrupt) as exc:
+        what = "Ctrl-C" if isinstance(exc, KeyboardInterrupt) else str(exc)
+        print(
+            f"moedrive data extract: stopped ({what}) after {len(results)} archive(s); the unfinished clip's "
+            f"temp folder was removed, finished clips stay in {args.out} (a re-run skips them)",
+            file=sys.stderr,
+        )
+        return 130 if isinstance(exc, KeyboardInterrupt) else 128 + exc.signum
     counts = {s: sum(r.status == s for r in results) for s in ("extracted", "present", "refused", "failed")}
     for result in results:
         if result.status in ("refused", "failed"):
