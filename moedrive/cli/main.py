@@ -10,6 +10,7 @@ moedrive sim record ...                                  record expert clips in 
 moedrive drive ...                                       closed-loop evaluation in the embedded simulator
 moedrive bench [--out FILE]                              performance benchmarks (ratios)
 moedrive export --ckpt CKPT --expert NAME|routed --out F  the policy as a torch.export program (deployment)
+moedrive convert tcp ZOO.ckpt --out OUT.ckpt             Bench2DriveZoo TCP -> a SingleExpert checkpoint
 moedrive demo                                            the main job: record, train, evaluate, report
 moedrive study [--seeds 0,1,2] [--variants ...]          seeds x variants with 95% intervals (docs/study.md)
 moedrive --version                                       the installed version
@@ -70,6 +71,7 @@ TOOLS: dict[str, Callable[[list[str]], int]] = {
     "tau-sweep": _tool("moedrive.cli.tau_sweep"),
     "summary": _tool("moedrive.cli.summary"),
     "export": _tool("moedrive.export"),
+    "convert": _tool("moedrive.convert"),
 }
 
 
