@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import os
 
 import pytest
 
@@ -36,6 +37,52 @@ DEFECTS = [
     ("huge_value", 21, "x", "implausible", "anno/00021.json.gz, key 'x', value 1000000.0"),
     ("huge_value", 2, "speed", "implausible", "key 'speed', value 1000000.0"),
     ("huge_value", 0, "x_target", "implausible", "key 'x_target'"),
+    # hostile or broken file systems and values (issue 18: each aborted the whole index with a traceback)
+    (
+        "anno_symlink_loop",
+        0,
+        "theta",
+        "malformed_clip",
+        "cannot list anno/: a symlink loop (too many levels of symbolic links) (file anno)",
+    ),
+    ("camera_symlink_loop", 0, "theta", "malformed_clip", "symbolic links) (file camera/rgb_front)"),
+    ("anno_is_file", 0, "theta", "malformed_clip", "anno is a file, not a folder (file anno)"),
+    (
+        "image_is_folder",
+        2,
+        "theta",
+        "malformed_clip",
+        "image path is a folder (file camera/rgb_front/00002.jpg)",
+    ),
+    (
+        "huge_integer",
+        3,
+        "speed",
+        "bad_value",
+        "outside float range (file anno/00003.json.gz, key 'speed', value '~1e400')",
+    ),
+    ("huge_integer", 22, "x", "bad_value", "outside float range (file anno/00022.json.gz, key 'x'"),
+    (
+        "deep_json",
+        1,
+        "extra",
+        "corrupt_annotation",
+        "nested deeper than the parser allows (limit 64) (file anno/00001",
+    ),
+    (
+        "nested_json",
+        2,
+        "extra",
+        "corrupt_annotation",
+        "nested more than 64 levels deep (file anno/00002.json.gz",
+    ),
+    (
+        "huge_jpeg_header",
+        1,
+        "theta",
+        "corrupt_image",
+        "frame header says 30000x20000 pixels, more than the 67108864",
+    ),
 ]
 
 
@@ -191,3 +238,46 @@ def test_no_teacher_accepts_clips_without_expert_assessment(make_clip):
     make_clip(BAD, teacher=False)
     assert _index(make_clip.root, "--strict", "--no-teacher") == 0
     assert _index(make_clip.root, "--strict") == 1
+
+
+def test_a_clip_folder_that_is_a_symlink_loop_is_a_skipped_clip(make_clip, capsys):
+    make_clip(GOOD)
+    loop = make_clip.root / BAD
+    os.symlink(BAD, loop)  # the clip's folder points at itself
+    assert _index(make_clip.root) == 0
+    summary = _summary(make_clip.root)
+    assert [(s["clip"], s["reason"], s["file"]) for s in summary["skipped"]] == [(BAD, "malformed_clip", ".")]
+    assert "a symlink loop" in summary["skipped"][0]["detail"]
+    assert summary["totals"]["train"]["clips"] == 1 and summary["totals"]["train"]["samples"] == 4
+    capsys.readouterr()
+    assert _index(make_clip.root, "--strict") == 1
+    err = capsys.readouterr().err
+    assert f"clip {BAD}: malformed_clip: cannot open the clip folder: a symlink loop" in err
+    assert "Traceback" not in err
+
+
+def test_every_malformed_clip_is_skipped_and_the_good_ones_indexed_in_worker_processes(make_clip, capsys):
+    """All issue-18 clips at once, scanned by two worker processes (the errors cross the process boundary)."""
+    make_clip(GOOD)
+    defects = [
+        "anno_symlink_loop",
+        "anno_is_file",
+        "image_is_folder",
+        "huge_integer",
+        "deep_json",
+        "huge_jpeg_header",
+    ]
+    names = [f"HighwayExit_Town06_Route{k}_Weather3" for k in range(len(defects))]
+    for name, defect in zip(names, defects, strict=True):
+        break_clip(make_clip(name), defect, frame=1, key="speed" if defect == "huge_integer" else "extra")
+    assert main(["index", str(make_clip.root), "--workers", "2", "--no-progress"]) == 0
+    summary = _summary(make_clip.root)
+    assert [(s["clip"], s["reason"]) for s in summary["skipped"]] == [
+        (names[0], "malformed_clip"),
+        (names[1], "malformed_clip"),
+        (names[2], "malformed_clip"),
+        (names[3], "bad_value"),
+        (names[4], "corrupt_annotation"),
+        (names[5], "corrupt_image"),
+    ]
+    assert summary["totals"]["train"]["clips"] == 1 and summary["totals"]["train"]["samples"] == 4

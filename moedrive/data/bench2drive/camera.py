@@ -99,17 +99,54 @@ def prepare_camera(
     return np.asarray(_finish(image, image_size, None if box is None else (box[2], box[0], box[3], box[1])))
 
 
+MAX_FRAME_PIXELS = 1 << 26
+"""The largest camera frame accepted (67 MP, e.g. 8192x8192; Bench2Drive's are 1600x900): a header claiming more
+is refused before anything is decoded (a 30000x20000 header would make the decoder allocate 1.8 GB)."""
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame; not DHT, JPG, DAC
+
+
+def jpeg_header_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from a JPEG's start-of-frame segment, read from the bytes alone (``None`` when no
+    such segment comes before the first scan)."""
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+            continue
+        if marker in _SOF_MARKERS and i + 9 <= len(data):
+            return int.from_bytes(data[i + 7 : i + 9], "big"), int.from_bytes(data[i + 5 : i + 7], "big")
+        if marker == 0xDA:  # start of scan: no frame header before it
+            return None
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None
+
+
 def _open_jpeg(data: bytes) -> Image.Image:
     """Parse a JPEG header after checking its start/end markers (catches truncation even if
-    ``ImageFile.LOAD_TRUNCATED_IMAGES`` was switched on elsewhere)."""
+    ``ImageFile.LOAD_TRUNCATED_IMAGES`` was switched on elsewhere) and its dimensions
+    (:data:`MAX_FRAME_PIXELS`, checked before PIL sees the file)."""
     if not data.startswith(_JPEG_SOI):
         raise CorruptJpegError("not a JPEG (no start-of-image marker)")
     if _JPEG_EOI not in data[-64:]:
         raise CorruptJpegError("truncated JPEG (no end-of-image marker)")
+    size = jpeg_header_size(data)
+    if size is not None and size[0] * size[1] > MAX_FRAME_PIXELS:
+        raise CorruptJpegError(
+            f"frame header says {size[0]}x{size[1]} pixels, more than the {MAX_FRAME_PIXELS}-pixel limit "
+            "(not decoded)"
+        )
     try:
         image = Image.open(io.BytesIO(data))
-    except (OSError, SyntaxError, ValueError) as exc:
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
         raise CorruptJpegError(f"cannot read JPEG header: {exc}") from exc
+    if image.size[0] * image.size[1] > MAX_FRAME_PIXELS:  # a header our parser did not find
+        raise CorruptJpegError(
+            f"frame is {image.size[0]}x{image.size[1]} pixels, more than the {MAX_FRAME_PIXELS}-pixel limit"
+        )
     if image.format != "JPEG":
         raise CorruptJpegError(f"not a JPEG ({image.format})")
     return image

@@ -122,7 +122,11 @@ def list_clip_dirs(root: Path) -> list[str]:
         for entry in entries:
             if entry.name.startswith(".") or entry.name.startswith(_OWN_PREFIXES):
                 continue
-            if entry.is_dir():
+            try:
+                is_dir = entry.is_dir()
+            except OSError:  # a symlink loop, a name too long: the scan names it as a malformed clip
+                is_dir = True
+            if is_dir:
                 names.append(entry.name)
     return sorted(names)
 
@@ -132,6 +136,8 @@ def _mtime(path: Path) -> int:
         return os.stat(path).st_mtime_ns
     except FileNotFoundError:
         return -1
+    except OSError:  # a symlink loop, a path that is a file: the scan names the clip and skips it
+        return -2
 
 
 def tree_fingerprint(root: Path, clip_names: list[str], camera: str) -> str:

@@ -119,7 +119,7 @@ class MissingFrameError(ClipError):
 
 
 class CorruptAnnotationError(ClipError):
-    """An annotation is a truncated/corrupt gzip, not JSON, or not a JSON object."""
+    """An annotation is a truncated/corrupt gzip, not JSON, not a JSON object, or nested too deep."""
 
     reason = "corrupt_annotation"
 
@@ -131,7 +131,7 @@ class MissingKeyError(ClipError):
 
 
 class BadValueError(ClipError):
-    """A value that is not a finite number where one is needed."""
+    """A value that is not a finite number where one is needed (or an integer outside float range)."""
 
     reason = "bad_value"
 
@@ -160,6 +160,13 @@ class IncompleteClipError(ClipError):
     """A clip whose writing was interrupted: a 0-byte file, or (recorder clips) no completed recording."""
 
     reason = "incomplete_clip"
+
+
+class MalformedClipError(ClipError):
+    """The clip's files are not laid out as files and folders can be read: a symlink loop, ``anno/`` that is a
+    file, an image path that is a folder, a file the OS refuses to read."""
+
+    reason = "malformed_clip"
 
 
 class MissingImageError(ClipError):
@@ -199,6 +206,7 @@ SKIP_REASONS: tuple[str, ...] = tuple(
         NanHeadingError,
         ImplausibleValueError,
         IncompleteClipError,
+        MalformedClipError,
         MissingImageError,
         CorruptImageError,
         MissingTeacherError,

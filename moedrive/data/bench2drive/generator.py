@@ -54,6 +54,14 @@ DEFECTS = (
     "position_jump",
     "huge_value",
     "zeroed_jpeg",
+    "anno_symlink_loop",
+    "camera_symlink_loop",
+    "anno_is_file",
+    "image_is_folder",
+    "huge_integer",
+    "deep_json",
+    "nested_json",
+    "huge_jpeg_header",
 )
 """What :func:`break_clip` can do to a clip (too few frames and unknown types are made by naming/length)."""
 
@@ -301,6 +309,35 @@ def break_clip(
         np.savez(buffer, np.zeros(7, dtype=np.float32))
         _replace(npz, buffer.getvalue())
         return npz
+    elif defect == "anno_symlink_loop":  # anno -> anno.loop -> anno
+        shutil.rmtree(clip / ANNO_DIR)
+        os.symlink("anno.loop", clip / ANNO_DIR)
+        os.symlink(ANNO_DIR, clip / "anno.loop")
+        return clip / ANNO_DIR
+    elif defect == "camera_symlink_loop":
+        shutil.rmtree(image.parent)
+        os.symlink(image.parent.name, image.parent)
+        return image.parent
+    elif defect == "anno_is_file":
+        shutil.rmtree(clip / ANNO_DIR)
+        (clip / ANNO_DIR).write_bytes(b"not a folder")
+        return clip / ANNO_DIR
+    elif defect == "image_is_folder":
+        image.unlink()
+        image.mkdir()
+    elif defect == "huge_integer":  # valid JSON, but no float holds it
+        _rewrite_annotation(clip, frame, {key: 10**400})
+    elif defect in ("deep_json", "nested_json"):  # 100000 levels: past the parser; 100: past the limit
+        depth = 100_000 if defect == "deep_json" else 100
+        anno = json.loads(gzip.decompress(anno.read_bytes()))
+        anno[key] = "@"
+        text = json.dumps(anno).replace('"@"', "[" * depth + "]" * depth)
+        _replace(clip / anno_file(frame), gzip.compress(text.encode(), mtime=0))
+    elif defect == "huge_jpeg_header":  # a valid small JPEG whose frame header claims 30000x20000
+        data = bytearray(image.read_bytes())
+        sof = data.index(b"\xff\xc0")  # baseline start-of-frame: length (2), precision (1), height, width
+        data[sof + 5 : sof + 9] = (20000).to_bytes(2, "big") + (30000).to_bytes(2, "big")
+        _replace(image, bytes(data))
     else:
         raise ValueError(f"unknown defect {defect!r}; known: {', '.join(DEFECTS)}")
-    return image if "jpeg" in defect else anno
+    return image if "jpeg" in defect or "image" in defect else anno

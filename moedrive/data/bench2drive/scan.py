@@ -8,10 +8,14 @@ is being written, at the model size). Any problem raises the :class:`~moedrive.d
 
 from __future__ import annotations
 
+import errno
 import gzip
 import json
+import math
 import os
 import re
+import stat
+import sys
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -38,6 +42,7 @@ from moedrive.data.bench2drive.errors import (
     CorruptJpegError,
     CorruptTeacherError,
     IncompleteClipError,
+    MalformedClipError,
     MissingFrameError,
     MissingImageError,
     MissingKeyError,
@@ -60,6 +65,7 @@ from moedrive.types import TEACHER_FEATURE_DIM
 
 _ANNO_NAME = re.compile(r"^(\d{5})\.json\.gz$")
 TEACHER_ARRAY_SIZE = TEACHER_FEATURE_DIM + 2  # feature, value, action index
+_FLOAT_MAX = int(sys.float_info.max)
 
 
 @dataclass(frozen=True)
@@ -86,12 +92,48 @@ class ClipScan:
     image_stats: np.ndarray  # int64 [n, n_cameras, 2]: size and mtime (ns) of each sample's camera file(s)
 
 
+MAX_JSON_DEPTH = 64
+"""Deepest nesting of lists and objects an annotation may have (Bench2Drive's nest 5 deep)."""
+
+
+def _os_problem(exc: OSError) -> str:
+    """What an ``OSError`` says, in words (``[Errno 40] Too many levels of symbolic links`` -> a loop)."""
+    if exc.errno == errno.ELOOP:
+        return "a symlink loop (too many levels of symbolic links)"
+    return exc.strerror or str(exc)
+
+
+def _relative(clip_dir: Path, filename: object) -> str | None:
+    if not isinstance(filename, (str, os.PathLike)):
+        return None
+    try:
+        return Path(filename).relative_to(clip_dir).as_posix()
+    except ValueError:
+        return os.fspath(filename)
+
+
+def check_clip_folder(clip: str, clip_dir: Path) -> None:
+    """The clip path must be a folder that can be opened (not a symlink loop, not a file)."""
+    try:
+        st = os.stat(clip_dir)
+    except OSError as exc:
+        raise MalformedClipError(clip, f"cannot open the clip folder: {_os_problem(exc)}", path=".") from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise MalformedClipError(clip, "the clip path is not a folder", path=".")
+
+
 def count_annotations(clip: str, clip_dir: Path) -> int:
     """Number of annotation files, which must be numbered ``00000 .. N-1`` without gaps."""
     try:
         entries = {e.name: e for e in os.scandir(clip_dir / ANNO_DIR)}
     except FileNotFoundError:
         raise MissingFrameError(clip, "clip has no anno/ folder", path=ANNO_DIR) from None
+    except NotADirectoryError:
+        raise MalformedClipError(clip, "anno is a file, not a folder", path=ANNO_DIR) from None
+    except PermissionError:
+        raise
+    except OSError as exc:
+        raise MalformedClipError(clip, f"cannot list anno/: {_os_problem(exc)}", path=ANNO_DIR) from None
     found = sorted((int(m.group(1)), n) for n in entries if (m := _ANNO_NAME.match(n)))
     # a 0-byte annotation anywhere (also past the frames samples read) is a write that never finished
     empty = [frame for frame, name in found if entries[name].stat().st_size == 0]
@@ -116,15 +158,46 @@ def read_annotation(clip: str, clip_dir: Path, frame: int) -> dict:
             anno = json.loads(f.read())
     except PermissionError:
         raise
-    except (OSError, EOFError, zlib.error) as exc:
+    except IsADirectoryError:
+        raise MalformedClipError(clip, "annotation path is a folder, not a file", path=rel) from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise MalformedClipError(clip, _os_problem(exc), path=rel) from None
         raise CorruptAnnotationError(clip, f"corrupt or truncated gzip: {exc}", path=rel) from None
-    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+    except (EOFError, zlib.error) as exc:
+        raise CorruptAnnotationError(clip, f"corrupt or truncated gzip: {exc}", path=rel) from None
+    except RecursionError:
+        raise CorruptAnnotationError(
+            clip, f"JSON nested deeper than the parser allows (limit {MAX_JSON_DEPTH})", path=rel
+        ) from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, an integer of more than 4300 digits
         raise CorruptAnnotationError(clip, f"not valid JSON: {exc}", path=rel) from None
     if not isinstance(anno, dict):
         raise CorruptAnnotationError(
             clip, f"annotation is a JSON {type(anno).__name__}, not an object", path=rel
         )
+    depth = json_depth(anno, MAX_JSON_DEPTH)
+    if depth > MAX_JSON_DEPTH:
+        raise CorruptAnnotationError(
+            clip, f"JSON nested more than {MAX_JSON_DEPTH} levels deep", path=rel, value=f">{MAX_JSON_DEPTH}"
+        )
     return anno
+
+
+def json_depth(value: object, limit: int) -> int:
+    """Nesting depth of lists and objects in a parsed JSON value (a scalar is 0), counted up to ``limit + 1``
+    (no recursion: safe on any depth)."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else None
+        if children is None:
+            continue
+        deepest = max(deepest, depth)
+        if deepest > limit:
+            return deepest
+        stack.extend((child, depth + 1) for child in children if isinstance(child, (dict, list)))
+    return deepest
 
 
 def _number(clip: str, anno: dict, frame: int, key: str) -> object:
@@ -136,6 +209,14 @@ def _number(clip: str, anno: dict, frame: int, key: str) -> object:
         ) from None
     if key != "next_command" and (isinstance(value, bool) or not isinstance(value, (int, float))):
         raise BadValueError(clip, "value is not a number", path=anno_file(frame), key=key, value=value)
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > _FLOAT_MAX:
+        raise BadValueError(
+            clip,
+            "integer outside float range",
+            path=anno_file(frame),
+            key=key,
+            value=f"~1e{int(math.log10(abs(value)))}",
+        )
     return value
 
 
@@ -191,11 +272,19 @@ def _camera_listing(clip: str, clip_dir: Path, folder: str) -> set[str]:
     try:
         with os.scandir(clip_dir / rel_dir) as entries:
             for entry in entries:
+                if not entry.is_file():  # a folder, a looping or dangling link: named if a sample needs it
+                    continue
                 names.add(entry.name)
                 if entry.stat().st_size == 0:
                     empty.append(entry.name)
     except FileNotFoundError:
         raise MissingImageError(clip, f"clip has no {rel_dir}/ folder", path=rel_dir) from None
+    except NotADirectoryError:
+        raise MalformedClipError(clip, f"{rel_dir} is a file, not a folder", path=rel_dir) from None
+    except PermissionError:
+        raise
+    except OSError as exc:
+        raise MalformedClipError(clip, f"cannot list {rel_dir}/: {_os_problem(exc)}", path=rel_dir) from None
     empty.sort()
     if empty:
         raise IncompleteClipError(
@@ -227,6 +316,9 @@ def check_images(
             rels = [image_file(folder, int(frame)) for folder in folders]
             for k, (rel, listing) in enumerate(zip(rels, listings, strict=True)):
                 if rel.rsplit("/", 1)[1] not in listing:
+                    if os.path.lexists(clip_dir / rel):  # a folder, a symlink loop, a dangling link
+                        what = "a folder" if os.path.isdir(clip_dir / rel) else "not a readable file"
+                        raise MalformedClipError(clip, f"sample frame's image path is {what}", path=rel)
                     raise MissingImageError(clip, "sample frame has no camera image", path=rel)
                 st = os.stat(clip_dir / rel)
                 stats[row, k] = (st.st_size, st.st_mtime_ns)
@@ -275,6 +367,7 @@ def scan_clip(clip_dir: Path, options: ScanOptions, cache: CacheSpec | None = No
     """
     clip = clip_dir.name
     scenario_type, subsets = clip_subsets(clip, options.scenario_table)
+    check_clip_folder(clip, clip_dir)
     check_recording(clip, clip_dir, options.scenario_table)
     n_annotations = count_annotations(clip, clip_dir)
     length = clip_length(n_annotations)
@@ -299,7 +392,13 @@ def scan_clip(clip_dir: Path, options: ScanOptions, cache: CacheSpec | None = No
 
 def scan_clip_or_error(clip_dir: str, options: ScanOptions, cache: CacheSpec | None) -> ClipScan | ClipError:
     """:func:`scan_clip` for a worker pool: a clip problem comes back as a value, anything else raises."""
+    path = Path(clip_dir)
     try:
-        return scan_clip(Path(clip_dir), options, cache)
+        return scan_clip(path, options, cache)
     except ClipError as exc:
         return exc
+    except PermissionError:
+        raise  # the data tree is not ours to read: not one bad clip
+    except OSError as exc:  # any other file-system refusal inside one clip: that clip is skipped, named
+        rel = _relative(path, exc.filename)
+        return MalformedClipError(path.name, f"cannot read: {_os_problem(exc)}", path=rel)
