@@ -30,6 +30,7 @@ from moedrive.registry import register_encoder
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+NORMALIZE_ORDERS = ("scaled", "tcp")
 
 
 class ImageEncoder(nn.Module):
@@ -109,6 +110,17 @@ class TimmImageEncoderConfig:
     """Output size. TCP keeps ResNet's 1000-d classifier output as the feature; 0 uses pooled features."""
     normalize: bool = True
     """ImageNet mean/std normalisation of the uint8 input."""
+    normalize_order: str = "scaled"
+    """How the normalisation is computed in float32: ``scaled``, ``(x - 255 mean) / (255 std)`` (moedrive's
+    default); ``tcp``, TCP's order of operations, ``(x / 255 - mean) / std`` (torchvision's ``ToTensor`` then
+    ``Normalize``, as Bench2DriveZoo's TCP agent and loader do). The two differ by up to about 2.4e-7 per pixel;
+    a checkpoint converted from Bench2DriveZoo's TCP (``moedrive convert tcp``) uses ``tcp``."""
+
+    def __post_init__(self) -> None:
+        if self.normalize_order not in NORMALIZE_ORDERS:
+            raise ValueError(
+                f"model.image_encoder.normalize_order={self.normalize_order!r}: must be one of {list(NORMALIZE_ORDERS)}"
+            )
 
 
 def create_backbone(config: TimmImageEncoderConfig, pretrained: bool = False) -> nn.Module:
@@ -242,8 +254,9 @@ class TimmImageEncoder(ImageEncoder):
         if weights_path:
             self.load_weights(weights_path, config.strip_prefix)
         self.out_dim = self.backbone.num_classes or self.backbone.num_features
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
+        scale = 1.0 if config.normalize_order == "tcp" else 255.0
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * scale, persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * scale, persistent=False)
 
     def load_weights(self, path: str | Path, strip_prefix: str = "") -> None:
         state = load_state_dict_file(path)
@@ -281,6 +294,8 @@ class TimmImageEncoder(ImageEncoder):
     def forward(self, image: Tensor) -> Tensor:
         x = image.float()
         if self.config.normalize:
+            if self.config.normalize_order == "tcp":
+                x = x / 255.0  # torchvision's ToTensor (a true division), then Normalize: sub, div
             x = (x - self.mean) / self.std
         return self.backbone(x)
 
