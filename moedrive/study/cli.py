@@ -92,7 +92,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="routes of a chunk driven in lock-step, one batched network call per step (default 10; 1: one by one)",
     )
     parser.add_argument("--bins", type=int, default=10, help="U(x) bins of the reliability analysis")
-    parser.add_argument("--resamples", type=int, default=4999, help="bootstrap / permutation resamples")
+    parser.add_argument(
+        "--resamples",
+        type=int,
+        default=4999,
+        help="bootstrap resamples of the U(x) rank correlation (over clips)",
+    )
+    parser.add_argument(
+        "--plan",
+        action="store_true",
+        help="print the power of this design and the time estimate, then stop (nothing is trained)",
+    )
+    parser.add_argument(
+        "--plan-from",
+        metavar="DIR",
+        default=None,
+        help="with --plan: the variance components of a previous study's DIR/report.json (default: the README's)",
+    )
     parser.add_argument(
         "--fit-override",
         action="append",
@@ -466,9 +482,71 @@ def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
     return {"train": n_runs * fit / cores / 60, "closed loop": drive_cpu / cores / 60}
 
 
+def _fail(message: str) -> SystemExit:
+    """A one-line usage error (exit status 2, as argparse's)."""
+    print(f"moedrive study: error: {message}", file=sys.stderr)
+    return SystemExit(2)
+
+
+def plan_components(plan_from: str | None) -> tuple[dict[str, float], str]:
+    """The DS variance components a plan uses: a previous study's ``report.json``, else the defaults."""
+    from moedrive.study.stats import DEFAULT_COMPONENTS
+
+    if plan_from is None:
+        return dict(DEFAULT_COMPONENTS), "defaults (the first default study's split, docs/study.md)"
+    path = Path(plan_from) / "report.json"
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise SystemExit(
+            f"moedrive study: error: --plan-from {plan_from}: cannot read {path} ({exc})"
+        ) from None
+    comps = (report.get("components") or {}).get("driving_score")
+    keys = ("model", "route_x_variant", "residual")
+    if not isinstance(comps, dict) or any(not isinstance(comps.get(k), (int, float)) for k in keys):
+        raise _fail(
+            f"--plan-from {plan_from}: {path} has no components.driving_score with {', '.join(keys)} "
+            "(written by a study before issue 17?)"
+        )
+    return {k: float(v) for k, v in comps.items()}, str(path)
+
+
+def plan(args: argparse.Namespace) -> dict[str, Any]:
+    """The power of the planned design (seeds x routes) from the components, and the time estimate."""
+    from moedrive.study.stats import power_analysis
+
+    comps, source = plan_components(args.plan_from)
+    n_seeds, routes = len(args.seed_list), 10 * args.routes_per_type
+    if n_seeds < 2:
+        raise _fail("--plan needs 2+ --seeds (one seed has no seed variance)")
+    power = power_analysis(comps, n_seeds, routes, 10 if args.routes_per_type > 1 else 1,
+                           n_var=max(2, len(args.variant_list)))  # fmt: skip
+    return {"components": comps, "source": source, "power": power, "estimate_min": estimate_minutes(args)}
+
+
+def print_plan(p: dict[str, Any]) -> None:
+    from moedrive.study.report import power_text
+
+    c = p["components"]
+    print(
+        f"[study] plan from {p['source']}: DS^2 components model {c['model']:.1f}, route x variant "
+        f"{c['route_x_variant']:.1f}, residual {c['residual']:.1f}",
+        flush=True,
+    )
+    print(f"[study] power: {power_text(p['power']).replace('**', '')}", flush=True)
+    est = p["estimate_min"]
+    print(
+        f"[study] estimate on an idle machine: train ~{est['train']:.0f} min, closed loop ~{est['closed loop']:.0f} min",
+        flush=True,
+    )
+
+
 # -- main -----------------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.plan:
+        print_plan(plan(args))
+        return 0
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
     from moedrive.sim.recorder import record_dataset
     from moedrive.study import report as study_report
@@ -486,12 +564,16 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
 
-    est = estimate_minutes(args)
-    print(
-        f"[study] estimate on an idle machine: train ~{est['train']:.0f} min, closed loop ~{est['closed loop']:.0f} min "
-        "(the progress bars below give the time left as measured)",
-        flush=True,
-    )
+    if len(args.seed_list) > 1:
+        print_plan(plan(args))  # the power of this design, then the time estimate
+    else:
+        est = estimate_minutes(args)
+        print(
+            f"[study] estimate on an idle machine: train ~{est['train']:.0f} min, closed loop "
+            f"~{est['closed loop']:.0f} min",
+            flush=True,
+        )
+    print("[study] (the progress bars below give the time left as measured)", flush=True)
 
     # 1. demonstrations ---------------------------------------------------------------------------------------
     t = time.perf_counter()
@@ -529,7 +611,9 @@ def main(argv: list[str] | None = None) -> int:
     uncertainty = None
     if geminus_runs:
         uncertainty = reliability(
-            [folder / "checkpoints" / "last.ckpt" for folder in geminus_runs.values()], bins=args.bins
+            [folder / "checkpoints" / "last.ckpt" for folder in geminus_runs.values()],
+            bins=args.bins,
+            n_resamples=args.resamples,
         )
     timings["U(x) analysis"] = time.perf_counter() - t
 
@@ -570,7 +654,6 @@ def main(argv: list[str] | None = None) -> int:
         taus_default=taus_default,
         uncertainty=uncertainty,
         settings=settings,
-        resamples=args.resamples,
     )
     timings["statistics"] = time.perf_counter() - t
     report["settings"]["timings_s"] = {**timings, "total": time.perf_counter() - start}

@@ -94,26 +94,99 @@ def model_matrices(
     return {k: np.vstack(v) for k, v in rows.items()}, official, first
 
 
-def summarize(
-    matrices: Mapping[str, np.ndarray], route_records: Sequence[Mapping[str, Any]], resamples: int
-) -> dict:
-    """Means and intervals of DS, SR, MultiAbility mean and each ability; seed spread of DS."""
-    ds, success = matrices["ds"], matrices["success"]
+METRICS = {"ds": "driving_score", "success": "success_rate", "ma": "multi_ability_mean"}
+
+
+def _interval(entry: Mapping[str, Any]) -> dict[str, Any]:
+    """The fields of one analysed estimate the report keeps (mean, interval, df, method, components)."""
+    keep = ("mean", "lo", "hi", "se", "df", "method", "components", "own_components")
+    return {k: entry[k] for k in keep if k in entry}
+
+
+def _stack(matrices: Mapping[str, Mapping[str, np.ndarray]], variants: Sequence[str], key: str) -> np.ndarray:
+    return np.stack([matrices[v][key] for v in variants])
+
+
+def analyse_metrics(
+    matrices: Mapping[str, Mapping[str, np.ndarray]],
+    variants: Sequence[str],
+    route_records: Sequence[Mapping[str, Any]],
+) -> dict[str, Any]:
+    """:func:`stats.analyse` of DS, SR and the MultiAbility mean over ``variants``, and per ability of SR (each
+    variant against SingleExpert when it is one of them)."""
+    strata = [r["scenario_name"] for r in route_records]
     out: dict[str, Any] = {
-        "driving_score": stats.mean_interval(ds, n_resamples=resamples).as_dict(),
-        "success_rate": stats.mean_interval(success, n_resamples=resamples).as_dict(),
-        "multi_ability_mean": stats.mean_interval(matrices["ma"], n_resamples=resamples).as_dict(),
-        "abilities": {},
-        "seeds": int(ds.shape[0]),
-        "routes": int(ds.shape[1]),
-        "seed_spread": {"driving_score": stats.seed_spread(ds), "success_rate": stats.seed_spread(success)},
+        name: stats.analyse(_stack(matrices, variants, key), variants, strata)
+        for key, name in METRICS.items()
     }
+    reference = "single_expert" if "single_expert" in variants and len(variants) > 1 else None
+    out["abilities"] = {}
     for ability in SUBSETS:
         mask = ability_mask(route_records, ability)
-        out["abilities"][ability] = (
-            stats.mean_interval(success[:, mask], n_resamples=resamples).as_dict() if mask.any() else None
-        )
+        if mask.any():
+            y = _stack(matrices, variants, "success")[:, :, mask]
+            out["abilities"][ability] = stats.analyse(
+                y,
+                variants,
+                [s for s, m in zip(strata, mask) if m],
+                reference=reference,
+                contrasts={},
+                power=False,
+            )
+        else:
+            out["abilities"][ability] = None
     return out
+
+
+def summarize(analysis: Mapping[str, Any], variant: str, matrices: Mapping[str, np.ndarray]) -> dict:
+    """One variant's row: DS, SR, MultiAbility mean and each ability's SR with their intervals; seed spread."""
+    ds, success = matrices["ds"], matrices["success"]
+    out: dict[str, Any] = {name: _interval(analysis[name]["variants"][variant]) for name in METRICS.values()}
+    out["abilities"] = {
+        a: None if entry is None else _interval(entry["variants"][variant])
+        for a, entry in analysis["abilities"].items()
+    }
+    out.update(
+        seeds=int(ds.shape[0]),
+        routes=int(ds.shape[1]),
+        seed_spread={"driving_score": stats.seed_spread(ds), "success_rate": stats.seed_spread(success)},
+    )
+    return out
+
+
+def _pair_entry(ds: Mapping[str, Any], sr: Mapping[str, Any]) -> dict[str, Any]:
+    """A pair of report.json: the DS test at the top level (mean, lo, hi, df, p, p_holm, significant, method),
+    the SR one under ``success_rate``, and the keys of earlier reports (``ds_diff``, ``p_value``, ...)."""
+    keep = ("mean", "lo", "hi", "se", "df", "p", "p_holm", "significant", "method", "components")
+    return {
+        **{k: ds[k] for k in keep},
+        "success_rate": {k: sr[k] for k in keep},
+        "ds_diff": {k: ds[k] for k in ("mean", "lo", "hi")},
+        "p_value": ds["p"],
+        "ds_diff_width": ds["hi"] - ds["lo"],
+        "sr_diff": {k: sr[k] for k in ("mean", "lo", "hi")},
+        "sr_p_value": sr["p"],
+        "sr_p_holm": sr["p_holm"],
+        "sr_significant": sr["significant"],
+    }
+
+
+def tau_point(
+    matrix: Mapping[str, np.ndarray],
+    trained: Mapping[str, np.ndarray],
+    route_records: Sequence[Mapping[str, Any]],
+    is_trained: bool,
+) -> dict[str, Any]:
+    """One tau: GEMINUS's DS / SR there (:func:`stats.analyse` of that row) and the paired difference against
+    the trained tau on the same routes and seeds (:func:`stats.paired_difference`)."""
+    strata = [r["scenario_name"] for r in route_records]
+    point: dict[str, Any] = {}
+    for key, name in (("ds", "driving_score"), ("success", "success_rate")):
+        row = stats.analyse(matrix[key][None], ["geminus"], strata, contrasts={}, power=False)
+        point[name] = _interval(row["variants"]["geminus"])
+        if not is_trained:
+            point[f"{name}_vs_trained"] = stats.paired_difference(matrix[key], trained[key], strata)
+    return point
 
 
 # -- open loop ------------------------------------------------------------------------------------------------
@@ -169,12 +242,18 @@ def ordering_statement(
         sign = 1.0 if key.startswith(f"{better}-") else -1.0
         diff = sign * pair["ds_diff"]["mean"]
         verdict = (
-            "reproduced (significant)" if pair["significant"] and diff > 0
-            else "reversed (significant)" if pair["significant"] and diff < 0
-            else "not resolved (not significant)"
+            "reproduced (significant after Holm)" if pair["significant"] and diff > 0
+            else "reversed (significant after Holm)" if pair["significant"] and diff < 0
+            else "not resolved (not significant after Holm)"
         )  # fmt: skip
         claims.append(
-            {"claim": f"{better} > {worse}", "ds_diff": diff, "p_value": pair["p_value"], "verdict": verdict}
+            {
+                "claim": f"{better} > {worse}",
+                "ds_diff": diff,
+                "p_value": pair["p"],
+                "p_holm": pair["p_holm"],
+                "verdict": verdict,
+            }
         )
     reproduced = measured == present
     return {
@@ -191,6 +270,16 @@ def ordering_statement(
     }
 
 
+def _holm_tau(curve: list[dict[str, Any]]) -> None:
+    """Holm across the tau points' differences from the trained tau (one family per metric)."""
+    for name in ("driving_score", "success_rate"):
+        entries = [p[f"{name}_vs_trained"] for p in curve if f"{name}_vs_trained" in p]
+        if entries:
+            for e, ph in zip(entries, stats.holm([e["p"] for e in entries])):
+                e["p_holm"] = float(ph)
+                e["significant"] = bool(ph < stats.ALPHA)
+
+
 def build_report(
     *,
     records: Mapping[str, Sequence[Mapping[str, Any]]],
@@ -204,44 +293,51 @@ def build_report(
     taus_default: Mapping[int, float],
     uncertainty: Mapping[str, Any] | None,
     settings: Mapping[str, Any],
-    resamples: int = stats.N_RESAMPLES,
 ) -> dict[str, Any]:
     """Everything ``report.json`` holds (see docs/study.md for the keys)."""
     from moedrive.study.stats import model_label
 
-    matrices, summary, route_records = {}, {}, None
+    matrices, scorer, route_records = {}, {}, None
     for v in variants:
         m, official, first = model_matrices(records, [model_label(v, s) for s in seeds])
         route_records = route_records or first
         matrices[v] = m
-        summary[v] = summarize(m, first, resamples)
-        summary[v]["scorer"] = {
+        scorer[v] = {
             "driving_score_per_seed": [o["driving_score"] for o in official],
             "success_rate_per_seed": [o["success_rate"] for o in official],
         }
+    analysis = analyse_metrics(matrices, variants, route_records)
+    summary = {v: {**summarize(analysis, v, matrices[v]), "scorer": scorer[v]} for v in variants}
     references = {}
     for label in ("expert", "zero_policy"):
         if label in records:
             m, _, first = model_matrices(records, [label])
-            references[label] = summarize(m, first, resamples)
-    pairs = {}
-    for a, b in stats.pair_keys(variants):
-        ds = stats.paired_comparison(matrices[a]["ds"], matrices[b]["ds"], n_resamples=resamples)
-        sr = stats.paired_comparison(matrices[a]["success"], matrices[b]["success"], n_resamples=resamples)
-        pairs[f"{a}-{b}"] = {
-            "ds_diff": ds.diff.as_dict(),
-            "p_value": ds.p_value,
-            "significant": ds.significant,
-            "sr_diff": sr.diff.as_dict(),
-            "sr_p_value": sr.p_value,
-            "sr_significant": sr.significant,
-            "ds_diff_width": ds.diff.width,
+            references[label] = summarize(analyse_metrics({label: m}, [label], first), label, m)
+    ds_an, sr_an = analysis["driving_score"], analysis["success_rate"]
+    pairs = {key: _pair_entry(ds_an["pairs"][key], sr_an["pairs"][key]) for key in ds_an["pairs"]}
+    contrasts = {
+        name: {**_pair_entry(entry, sr_an["contrasts"][name]), "weights": entry["weights"]}
+        for name, entry in ds_an["contrasts"].items()
+    }
+    abilities = {
+        a: None
+        if entry is None
+        else {
+            "routes": int(entry["design"]["routes"]),
+            "pairs": {
+                k: {x: p[x] for x in ("mean", "lo", "hi", "df", "p", "p_holm", "significant", "method")}
+                for k, p in entry["pairs"].items()
+            },
         }
+        for a, entry in analysis["abilities"].items()
+    }
     tau_curve = []
     tau_seeds = list(seeds if tau_seeds is None else tau_seeds)
     if "geminus" in variants:
         default = sorted(set(taus_default.values()))
         points = sorted({*taus, *default})
+        trained_labels = [model_label("geminus", s) for s in tau_seeds]
+        trained, _, _ = model_matrices(records, trained_labels)
         for tau in points:
             labels = [
                 model_label("geminus", s) if math.isclose(tau, taus_default.get(s, float("nan")))
@@ -249,15 +345,16 @@ def build_report(
                 for s in tau_seeds
             ]  # fmt: skip
             m, _, first = model_matrices(records, labels)
+            is_trained = labels == trained_labels
             tau_curve.append(
                 {
                     "tau": tau,
                     "default": any(math.isclose(tau, d) for d in default),
                     "seeds": len(tau_seeds),
-                    "driving_score": stats.mean_interval(m["ds"], n_resamples=resamples).as_dict(),
-                    "success_rate": stats.mean_interval(m["success"], n_resamples=resamples).as_dict(),
+                    **tau_point(m, trained, first, is_trained),
                 }
             )
+        _holm_tau(tau_curve)
     utilization = None
     if "geminus" in variants:
         pooled = [r for s in seeds for r in records[model_label("geminus", s)]]
@@ -266,6 +363,11 @@ def build_report(
         "variants": summary,
         "references": references,
         "pairs": pairs,
+        "contrasts": contrasts,
+        "abilities": abilities,
+        "components": {name: analysis[name]["components"] for name in METRICS.values()},
+        "design": ds_an["design"],
+        "power": ds_an.get("power"),
         "tau_curve": tau_curve,
         "open_loop": {v: open_loop_summary(open_loop, v, seeds) for v in variants},
         "closed_loop_utilization": utilization,
@@ -277,12 +379,17 @@ def build_report(
         },
         "ordering": ordering_statement(summary, pairs),
         "method": {
-            "interval": "95% two-way (seeds x routes) bootstrap of the per-route scores, scipy.stats.bootstrap "
-            "(BCa; percentile where BCa is undefined)",
-            "paired_test": "paired permutation test over routes (per-route scores averaged over seeds), "
-            "scipy.stats.permutation_test(permutation_type='samples'), two-sided",
-            "significant": "p < 0.05 and the 95% interval of the difference excludes 0",
-            "resamples": resamples,
+            "model": "y = variant + type + variant x type + route(type) + route x variant + model(variant) + "
+            "residual; variants, types and their interaction fixed; the four variance components by REML (the "
+            "closed form of the balanced design, truncated at zero)",
+            "interval": "95% t interval with Satterthwaite degrees of freedom (Wilson score interval for a row at "
+            "0% or 100%); route-only, conditional on the trained model, where there is one seed",
+            "paired_test": "t test of the model's contrast with its Satterthwaite df, two-sided",
+            "multiplicity": "Holm across the pairs of each metric (p_holm); Holm across the two pre-registered "
+            "contrasts; per ability, Holm across the comparisons with SingleExpert",
+            "significant": "p_holm < 0.05",
+            "primary": "scenario_routed = (GEMINUS + ScenarioMoE) / 2 - (SingleExpert + VanillaMoE) / 2, fixed "
+            "before the data (issue 17), then the headline GEMINUS - SingleExpert",
         },
         "runs": dict(runs),
         "route_ids": [r.route_id for r in routes],
@@ -402,18 +509,107 @@ def table_iii(report: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _short(name: str) -> str:
+    return VARIANT_TITLES.get(name, name).split(" (")[0]
+
+
+def _pair_title(key: str) -> str:
+    a, b = key.split("-", 1)
+    return f"{_short(a)} - {_short(b)}"
+
+
+def _p(value: float | None) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.4f}" if value >= 1e-4 else f"{value:.1e}"
+
+
+def _test_cells(entry: Mapping[str, Any]) -> str:
+    sig = "**yes**" if entry["significant"] else "no"
+    return f"{ci(entry)} | {entry['df']:.1f} | {_p(entry['p'])} | {_p(entry['p_holm'])} | {sig}"
+
+
 def pairs_table(report: Mapping[str, Any]) -> str:
     lines = [
-        "| A - B | DS diff [95% CI] | p (DS) | significant | SR diff [95% CI] | p (SR) | significant |",
-        "|---|---:|---:|:---:|---:|---:|:---:|",
+        "| A - B | DS diff [95% CI] | df | p (DS) | p Holm | significant | SR diff [95% CI] | df | p (SR) | p Holm "
+        "| significant |",
+        "|---|---:|---:|---:|---:|:---:|---:|---:|---:|---:|:---:|",
     ]
     for key, p in report["pairs"].items():
-        a, b = key.split("-", 1)
+        lines.append(f"| {_pair_title(key)} | {_test_cells(p)} | {_test_cells(p['success_rate'])} |")
+    return "\n".join(lines)
+
+
+CONTRAST_TITLES = {
+    "scenario_routed": "(GEMINUS + ScenarioMoE) / 2 - (SingleExpert + VanillaMoE) / 2 (primary)",
+    "geminus-single_expert": "GEMINUS - SingleExpert (the paper's headline)",
+}
+
+
+def contrasts_table(report: Mapping[str, Any]) -> str:
+    lines = [
+        "| contrast | DS [95% CI] | df | p | p Holm | significant | SR [95% CI] | df | p | p Holm | significant |",
+        "|---|---:|---:|---:|---:|:---:|---:|---:|---:|---:|:---:|",
+    ]
+    for name, c in report["contrasts"].items():
         lines.append(
-            f"| {VARIANT_TITLES.get(a, a).split(' (')[0]} - {VARIANT_TITLES.get(b, b).split(' (')[0]} | "
-            f"{ci(p['ds_diff'])} | {p['p_value']:.4f} | {'**yes**' if p['significant'] else 'no'} | "
-            f"{ci(p['sr_diff'])} | {p['sr_p_value']:.4f} | {'**yes**' if p['sr_significant'] else 'no'} |"
+            f"| {CONTRAST_TITLES.get(name, name)} | {_test_cells(c)} | {_test_cells(c['success_rate'])} |"
         )
+    return "\n".join(lines)
+
+
+def components_text(report: Mapping[str, Any]) -> str:
+    c = report["components"]["driving_score"]
+    d = report["design"]
+    return (
+        f"Variance components of the Driving Score (REML, DS^2): trained model (seed) {c['model']:.1f}, route "
+        f"within its scenario type {c['route']:.1f}, route x variant {c['route_x_variant']:.1f}, residual "
+        f"{c['residual']:.1f}; {d['seeds']} seeds x {d['routes']} routes"
+        + (f" in {d['types']} scenario types" if d.get("types") else "")
+        + f". Basis: {d['basis']}."
+    )
+
+
+def power_text(power: Mapping[str, Any] | None) -> str:
+    if not power:
+        return "No power analysis (it needs 2+ seeds and 2+ variants)."
+    need = power["seeds_needed"]
+
+    def seeds(x: str) -> str:
+        return (
+            "more than 200 seeds (the route x variant term caps it)"
+            if need[x] is None
+            else f"{need[x]} seeds"
+        )
+
+    return (
+        f"With {power['seeds']} seeds x {power['routes']} routes a pairwise DS difference has standard error "
+        f"{power['pair_se']:.2f} ({power['pair_df']:.1f} df): the smallest difference detected with "
+        f"{100 * power['power']:.0f}% power (two-sided {100 * power['alpha']:.0f}%) is "
+        f"**{power['detectable_difference']:.1f} DS**. At {power['routes']} routes a 3 DS difference needs "
+        f"{seeds('3')}, a 5 DS difference {seeds('5')}."
+    )
+
+
+def abilities_table(report: Mapping[str, Any]) -> str:
+    """Each ability's success per variant with its interval, and the Holm-adjusted test against SingleExpert."""
+    names = list(report["variants"])
+    lines = [
+        "| Ability | routes | " + " | ".join(_short(v) for v in names) + " |",
+        "|---|---:|" + "---:|" * len(names),
+    ]
+    for ability in SUBSETS:
+        entry = (report.get("abilities") or {}).get(ability)
+        if entry is None:
+            continue
+        cells = []
+        for v in names:
+            cell = ci(report["variants"][v]["abilities"][ability], 0)
+            pair = entry["pairs"].get(f"{v}-single_expert")
+            if pair is not None:
+                cell += f" (p Holm {_p(pair['p_holm'])}{', **sig.**' if pair['significant'] else ''})"
+            cells.append(cell)
+        lines.append(f"| {SUBSET_TITLES[ability]} | {entry['routes']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -444,12 +640,20 @@ def paper_table(report: Mapping[str, Any]) -> str:
 
 
 def tau_table(report: Mapping[str, Any]) -> str:
-    lines = ["| tau | Seeds | Driving Score [95% CI] | Success Rate [95% CI] |", "|---:|---:|---:|---:|"]
+    lines = [
+        "| tau | Seeds | Driving Score [95% CI] | DS - trained tau [95% CI] | p Holm | Success Rate [95% CI] "
+        "| SR - trained tau [95% CI] | p Holm |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for p in report["tau_curve"]:
         mark = " (trained default)" if p["default"] else ""
-        lines.append(
-            f"| {p['tau']:g}{mark} | {p.get('seeds', '-')} | {ci(p['driving_score'])} | {ci(p['success_rate'])} |"
-        )
+        cells = []
+        for name in ("driving_score", "success_rate"):
+            diff = p.get(f"{name}_vs_trained")
+            cells.append(ci(p[name]))
+            cells.append("-" if diff is None else ci(diff))
+            cells.append("-" if diff is None else _p(diff.get("p_holm")))
+        lines.append(f"| {p['tau']:g}{mark} | {p.get('seeds', '-')} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -514,14 +718,22 @@ def uncertainty_section(analysis: Mapping[str, Any] | None) -> list[str]:
             f"{_num(b.get('l2_label_expert'))} | {_num(b.get('router_accuracy'), 1, 100)} | "
             f"{100 * b['global_better_share']:.0f}% |"
         )
-    corr = analysis.get("spearman_u_vs_gap")
-    if corr:
+    corr = analysis.get("spearman_u_vs_gap") or {}
+    per = corr.get("per_checkpoint") or []
+    if per:
         lines += [
             "",
-            f"Spearman correlation of U(x) with (router's scene expert L2 - Global L2): rho = {corr['rho']:.3f} "
-            f"(p = {corr['p_value']:.2g}). Positive: the more uncertain the router, the more its scene expert "
-            "loses to the Global Expert (U(x) is a useful signal); near zero: it is not.",
+            "Spearman rho of U(x) with (router's scene expert L2 - Global L2), per checkpoint, with a 95% "
+            "percentile bootstrap over its validation clips (no pooled p-value: the checkpoints decode the same "
+            "frames and the frames of a clip are not independent). Positive: the more uncertain the router, the "
+            "more its scene expert loses to the Global Expert (U(x) is a useful signal); near zero: it is not.",
+            "",
+            "| checkpoint | frames | clips | rho [95% CI] |",
+            "|---:|---:|---:|---:|",
         ]
+        for k, c in enumerate(per):
+            interval = "" if c.get("lo") is None else f" [{c['lo']:.3f}, {c['hi']:.3f}]"
+            lines.append(f"| {k + 1} | {c['frames']} | {c['clips']} | {c['rho']:.3f}{interval} |")
     return [*lines, "", "![U(x) reliability](uncertainty_reliability.png)", ""]
 
 
@@ -537,18 +749,42 @@ def markdown(report: Mapping[str, Any]) -> str:
         f"{s['routes']} held-out routes ({s['routes_per_type']} per scenario type, indices from {s['first_index']}, "
         f"disjoint from the recorded ones). Embedded simulator, not Bench2Drive. Every number comes from these runs.",
         "",
-        f"**Method.** Intervals: {report['method']['interval']}. Paired test: {report['method']['paired_test']}. "
-        f"Significant: {report['method']['significant']}. ({report['method']['resamples']} resamples; see docs/study.md.)",
+        f"**Method.** Model: {report['method']['model']}. Intervals: {report['method']['interval']}. Tests: "
+        f"{report['method']['paired_test']}. Multiplicity: {report['method']['multiplicity']}. Significant: "
+        f"{report['method']['significant']}. See docs/study.md.",
         "",
+        components_text(report),
+        "",
+    ]
+    if report.get("contrasts"):
+        lines += [
+            "## The pre-registered questions (stated before the data)",
+            "",
+            f"Primary: {report['method']['primary']}.",
+            "",
+            contrasts_table(report),
+            "",
+        ]
+    lines += [
         "## Closed loop: Table III with 95% intervals",
         "",
         table_iii(report),
         "",
+        "Rows with one seed (the reference policies) are route-only: conditional on that one model.",
+        "",
         "![DS per variant](ds_per_variant.png)",
         "",
-        "## Pairwise comparisons (identical seeds and routes)",
+        "## Pairwise comparisons (identical routes; mixed model, Holm within each metric)",
         "",
         pairs_table(report),
+        "",
+        "## Power",
+        "",
+        power_text(report.get("power")),
+        "",
+        "## Success per ability (95% intervals; Holm-adjusted test against SingleExpert)",
+        "",
+        abilities_table(report),
         "",
         "## The paper side by side",
         "",
@@ -560,8 +796,17 @@ def markdown(report: Mapping[str, Any]) -> str:
         "",
     ]
     if report["tau_curve"]:
+        one_seed = report["tau_curve"][0].get("seeds") == 1
         lines += [
             "## GEMINUS against tau (closed loop)",
+            "",
+            "Each tau against the trained tau on the same routes and seeds (paired; Holm across the taus)"
+            + (
+                ": **one seed, so conditional on that trained model** (route-only), not a statement about GEMINUS "
+                "trained again."
+                if one_seed
+                else "."
+            ),
             "",
             tau_table(report),
             "",

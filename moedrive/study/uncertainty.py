@@ -4,7 +4,10 @@ For each GEMINUS checkpoint the validation clips it was trained with (its own sa
 *every* expert (``DrivingPolicy.forward(batch, all_experts=True)``), and each frame keeps ``U(x)``
 (``routing.uncertainty``, the normalised entropy of the scene router), the L2 of each expert's waypoints against
 the expert driver's (mean over the K waypoints, metres), the scene expert the router ranks first, and the
-scene expert of the frame's own subset (its label). Frames of all seeds are pooled and binned by U(x).
+scene expert of the frame's own subset (its label), and the validation clip it comes from. Frames of all seeds
+are pooled and binned by U(x) (a description); the rank correlation of U(x) with the scene expert's excess L2 is
+given per checkpoint, with a bootstrap over the validation clips (frames of one clip, and five checkpoints
+decoding the same frames, are not independent: no pooled iid p-value).
 
 A good signal shows the chosen scene expert's L2 rising with U(x) past the Global Expert's: then the frames the
 router is unsure of are the ones where scene experts err, and handing them to the Global Expert (U >= tau) pays.
@@ -17,6 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from moedrive.study import stats
+from moedrive.study.stats import N_RESAMPLES
 
 
 def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
@@ -38,6 +44,7 @@ def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
     dataset = build_dataset(dict(dataset_cfg), "val")
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
     offset = names.index("global") + 1 if names[0] == "global" else 0
+    clip_of = getattr(dataset, "_clip", None)  # the validation clip of each sample (bench2drive-format data)
     u_all, l2_all, top_all, label_all = [], [], [], []
     with torch.inference_mode():
         for batch in loader:
@@ -51,8 +58,11 @@ def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
             top_all.append(out.routing.probs.argmax(-1).numpy() + offset)
             label_all.append(batch[SCENARIO].long().numpy() + offset if SCENARIO in batch else None)
     labels = None if any(x is None for x in label_all) else np.concatenate(label_all)
+    n = sum(len(u) for u in u_all)
+    clips = np.asarray(clip_of)[:n] if clip_of is not None and len(clip_of) == n else None
     return {
         "experts": names,
+        "clip": clips,
         "uncertainty": np.concatenate(u_all),
         "l2": np.concatenate(l2_all),
         "top": np.concatenate(top_all),
@@ -60,8 +70,31 @@ def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
     }
 
 
-def bin_errors(frames: Sequence[dict[str, Any]], bins: int = 10) -> dict[str, Any]:
-    """Pool per-frame errors of several checkpoints and bin them by U(x) on [0, 1] (normalised entropy)."""
+def u_gap_correlation(frame: dict[str, Any], n_resamples: int = N_RESAMPLES, seed: int = 0) -> dict[str, Any]:
+    """Spearman's rho of U(x) with (router's scene expert L2 - Global L2) over one checkpoint's frames, with a
+    percentile bootstrap over its validation clips (every frame its own clip when the clips are unknown, and
+    the method says so)."""
+    l2 = frame["l2"]
+    rows = np.arange(len(l2))
+    gap = l2[rows, frame["top"]] - l2[:, frame["experts"].index("global")]
+    clips = frame.get("clip")
+    out = stats.clustered_spearman(
+        frame["uncertainty"],
+        gap,
+        np.arange(len(gap)) if clips is None else clips,
+        n_resamples=n_resamples,
+        seed=seed,
+    )
+    if clips is None:
+        out["method"] = f"{out.get('method', '')} (clips unknown: frames resampled, too narrow)"
+    return out
+
+
+def bin_errors(
+    frames: Sequence[dict[str, Any]], bins: int = 10, n_resamples: int = N_RESAMPLES
+) -> dict[str, Any]:
+    """Pool per-frame errors of several checkpoints and bin them by U(x) on [0, 1] (normalised entropy); the
+    rank correlation per checkpoint (:func:`u_gap_correlation`)."""
     names = frames[0]["experts"]
     if any(f["experts"] != names for f in frames):
         raise ValueError("the checkpoints of a U(x) analysis must have the same experts")
@@ -89,13 +122,13 @@ def bin_errors(frames: Sequence[dict[str, Any]], bins: int = 10) -> dict[str, An
                 entry["router_accuracy"] = float((top[mask] == labels[mask]).mean())
             entry["global_better_share"] = float((l2[mask, global_index] < top_l2[mask]).mean())
         table.append(entry)
-    corr = None
-    if len(u) > 2 and np.ptp(u) > 0:
-        from scipy.stats import spearmanr
-
-        gap = top_l2 - l2[:, global_index]
-        corr = spearmanr(u, gap)
-        corr = {"rho": float(corr.statistic), "p_value": float(corr.pvalue)}
+    per_checkpoint = [u_gap_correlation(f, n_resamples=n_resamples) for f in frames]
+    corr = {
+        "per_checkpoint": per_checkpoint,
+        "median_rho": float(np.nanmedian([c["rho"] for c in per_checkpoint])) if per_checkpoint else None,
+        "method": "Spearman rho per checkpoint, percentile bootstrap over its validation clips; no pooled p-value "
+        "(the checkpoints decode the same frames, the frames of a clip are not independent)",
+    }
     return {
         "experts": names,
         "frames": int(len(u)),
@@ -107,6 +140,8 @@ def bin_errors(frames: Sequence[dict[str, Any]], bins: int = 10) -> dict[str, An
     }
 
 
-def reliability(ckpts: Sequence[str | Path], bins: int = 10) -> dict[str, Any]:
+def reliability(
+    ckpts: Sequence[str | Path], bins: int = 10, n_resamples: int = N_RESAMPLES
+) -> dict[str, Any]:
     """:func:`bin_errors` over the validation frames of every checkpoint in ``ckpts``."""
-    return bin_errors([frame_errors(c) for c in ckpts], bins=bins)
+    return bin_errors([frame_errors(c) for c in ckpts], bins=bins, n_resamples=n_resamples)

@@ -37,8 +37,12 @@ def _records(completion: np.ndarray) -> list[dict]:
 def _report(shift: float = 20.0) -> dict:
     rng = np.random.default_rng(0)
     records = {}
+    difficulty = rng.choice([40.0, 100.0], size=len(ROUTES))  # a route property, shared by every model
     for seed in SEEDS:
-        base = rng.choice([40.0, 100.0], size=len(ROUTES))
+        base = difficulty.copy()
+        base[rng.choice(len(ROUTES), size=2, replace=False)] = (
+            70.0  # each trained model differs on two routes
+        )
         records[model_label("single_expert", seed)] = _records(base)
         better = np.minimum(base + shift, 100.0)
         records[model_label("geminus", seed)] = _records(better)
@@ -68,7 +72,6 @@ def _report(shift: float = 20.0) -> dict:
             "routes_per_type": 2,
             "first_index": 2000,
         },  # fmt: skip
-        resamples=199,
     )
 
 
@@ -78,30 +81,64 @@ def test_report_json_keys_and_numbers(tmp_path):
     for v in VARIANTS:
         row = report["variants"][v]
         assert row["seeds"] == 3 and row["routes"] == len(ROUTES)
-        assert set(row["driving_score"]) == {"mean", "lo", "hi"} and set(row["success_rate"]) == {
-            "mean",
-            "lo",
-            "hi",
-        }
+        for key in ("driving_score", "success_rate", "multi_ability_mean"):
+            entry = row[key]
+            assert set(entry) >= {"mean", "lo", "hi", "df", "method", "components"}
+            assert entry["lo"] < entry["hi"] and entry["df"] > 1 and "Satterthwaite" in entry["method"]
+            assert set(entry["components"]) == {"model", "route", "route_x_variant", "residual"}
         assert set(row["abilities"]) == set(SUBSETS)
+        for ability in SUBSETS:
+            interval = row["abilities"][ability]
+            assert interval["hi"] > interval["lo"]  # never zero width, also at 0% or 100%
     single = report["variants"]["single_expert"]["driving_score"]["mean"]
     geminus = report["variants"]["geminus"]["driving_score"]["mean"]
     assert geminus > single
     pair = report["pairs"]["geminus-single_expert"]
-    assert set(pair) >= {"ds_diff", "p_value", "sr_diff", "significant"}
-    assert pair["ds_diff"]["mean"] == pytest.approx(geminus - single)
-    assert pair["ds_diff"]["lo"] > 0 and pair["p_value"] < 0.05 and pair["significant"]
+    assert set(pair) >= {
+        "ds_diff",
+        "p_value",
+        "sr_diff",
+        "significant",
+        "mean",
+        "lo",
+        "hi",
+        "df",
+        "p",
+        "p_holm",
+    }
+    assert pair["mean"] == pair["ds_diff"]["mean"] == pytest.approx(geminus - single)
+    assert pair["lo"] > 0 and pair["p"] < 0.05 and pair["p_holm"] < 0.05 and pair["significant"]
+    assert "Satterthwaite" in pair["method"] and pair["success_rate"]["p_holm"] >= pair["success_rate"]["p"]
+    # two variants: one pair, Holm changes nothing; the headline contrast is that pair
+    assert pair["p_holm"] == pytest.approx(pair["p"])
+    assert set(report["contrasts"]) == {"geminus-single_expert"}
+    assert report["contrasts"]["geminus-single_expert"]["mean"] == pytest.approx(pair["mean"])
+    assert report["power"]["detectable_difference"] > 0 and report["power"]["seeds"] == 3
+    assert set(report["abilities"]["merging"]["pairs"]) == {"geminus-single_expert"}
     # the trained tau (0.5) is the geminus row; tau 0 is the base policy again
     assert [p["tau"] for p in report["tau_curve"]] == [0.0, 0.5]
     assert report["tau_curve"][0]["driving_score"]["mean"] == pytest.approx(single)
     assert report["tau_curve"][1]["driving_score"]["mean"] == pytest.approx(geminus)
+    # tau 0 against the trained tau on the same seeds and routes: exactly minus the GEMINUS - SingleExpert shift
+    vs_trained = report["tau_curve"][0]["driving_score_vs_trained"]
+    assert vs_trained["mean"] == pytest.approx(single - geminus) and vs_trained["hi"] < 0
+    assert (
+        "paired on the same models" in vs_trained["method"]
+        and "driving_score_vs_trained" not in report["tau_curve"][1]
+    )
     assert report["open_loop"]["geminus"]["l2_avg"]["mean"] == pytest.approx(2.0)
-    assert report["references"]["expert"]["driving_score"]["mean"] == pytest.approx(100.0)
-    assert report["ordering"]["claims"][0]["verdict"] == "reproduced (significant)"
+    expert = report["references"]["expert"]["driving_score"]
+    assert expert["mean"] == pytest.approx(100.0) and expert["hi"] == 100.0
+    assert (
+        "Wilson" in expert["method"] and 80.0 < expert["lo"] < 86.0
+    )  # 20 routes, no variance: never [100, 100]
+    assert report["ordering"]["claims"][0]["verdict"] == "reproduced (significant after Holm)"
     path = study_report.write(tmp_path, report)
     text = path.read_text()
     assert "| GEMINUS (1+2+3) - SingleExpert-E2E |" not in text  # the pair row uses the short titles
     assert "GEMINUS - SingleExpert-E2E" in text and "**yes**" in text
+    assert "The pre-registered questions" in text and "p Holm" in text and "## Power" in text
+    assert "one seed" not in text.split("## GEMINUS against tau")[1].split("\n\n")[1]  # 3 tau seeds
     assert json.loads((tmp_path / "report.json").read_text())["pairs"]["geminus-single_expert"]["significant"]
     assert (tmp_path / "ds_per_variant.png").exists() and (tmp_path / "ds_vs_tau.png").exists()
 

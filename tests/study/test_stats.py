@@ -1,85 +1,226 @@
-"""The study's statistics on hand-made score matrices: known means, covering intervals, paired tests."""
+"""``moedrive.study.stats.analyse`` on hand-made score arrays: known numbers, REML against statsmodels, the
+degenerate rows, Holm, power, the U(x) clip bootstrap."""
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 import pytest
 
 from moedrive.study import stats
 
-R = 300  # resamples: enough for these checks, fast
+NAMES = ["single_expert", "vanilla_moe", "scenario_moe", "geminus"]
 
 
-def test_mean_and_interval_of_a_matrix():
-    rng = np.random.default_rng(0)
-    matrix = rng.normal(60.0, 10.0, size=(3, 80))
-    interval = stats.mean_interval(matrix, n_resamples=R)
-    assert interval.mean == pytest.approx(matrix.mean())
-    assert interval.lo < interval.mean < interval.hi
-    assert "two-way" in interval.method
-    # the route-only standard error is 10 / sqrt(240) ~ 0.65: a 95% interval a few points wide, not tens
-    assert 0.5 < interval.width < 8.0
+def _design(rng, v=4, s=5, r=40, t=4, model=4.0, route=100.0, rv=20.0, res=50.0, shift=None):
+    codes = np.repeat(np.arange(t), r // t)
+    shift = np.zeros(v) if shift is None else np.asarray(shift, float)
+    y = (
+        60.0
+        + shift[:, None, None]
+        + 5.0 * codes[None, None, :]
+        + rng.normal(0, np.sqrt(route), (1, 1, r))
+        + rng.normal(0, np.sqrt(rv), (v, 1, r))
+        + rng.normal(0, np.sqrt(model), (v, s, 1))
+        + rng.normal(0, np.sqrt(res), (v, s, r))
+    )
+    return y, codes
 
 
-def test_seed_variation_widens_the_interval():
-    """Seeds that disagree must widen the interval: resampling the routes alone would hide them."""
-    rng = np.random.default_rng(1)
-    base = rng.normal(50.0, 5.0, size=(1, 60)).repeat(3, axis=0)
-    shifted = base + np.array([[-10.0], [0.0], [10.0]])
-    narrow = stats.mean_interval(base, n_resamples=R)
-    wide = stats.mean_interval(shifted, n_resamples=R)
-    assert wide.mean == pytest.approx(narrow.mean)
-    assert wide.width > 3 * narrow.width
+def test_analyse_returns_the_documented_dict():
+    y, codes = _design(np.random.default_rng(0), shift=[0, 0, 0, -6])
+    out = stats.analyse(y, NAMES, codes)
+    assert set(out) == {"variants", "pairs", "contrasts", "components", "design", "power"}
+    assert set(out["pairs"]) == {f"{a}-{b}" for a, b in stats.pair_keys(NAMES)}
+    for name, row in out["variants"].items():
+        assert row["mean"] == pytest.approx(y[NAMES.index(name)].mean())
+        assert row["lo"] < row["mean"] < row["hi"] and row["df"] > 1
+        assert set(row["components"]) == {"model", "route", "route_x_variant", "residual"}
+        assert "Satterthwaite" in row["method"] and "within scenario types" in row["method"]
+    pair = out["pairs"]["geminus-single_expert"]
+    assert set(pair) >= {"mean", "lo", "hi", "df", "p", "p_holm", "significant", "method"}
+    assert pair["mean"] == pytest.approx(y[3].mean() - y[0].mean())
+    assert pair["p_holm"] >= pair["p"] and pair["significant"] == (pair["p_holm"] < 0.05)
+    primary = out["contrasts"]["scenario_routed"]
+    assert primary["mean"] == pytest.approx((y[2].mean() + y[3].mean() - y[0].mean() - y[1].mean()) / 2)
+    assert set(out["contrasts"]) == {"scenario_routed", "geminus-single_expert"}
+    assert out["contrasts"]["geminus-single_expert"]["mean"] == pytest.approx(pair["mean"])
+    assert out["design"]["stratified"] and out["design"]["types"] == 4
+    assert out["power"]["detectable_difference"] > 0
 
 
-def test_one_seed_resamples_routes_and_constant_is_degenerate():
-    one_seed = stats.mean_interval([10.0, 20.0, 30.0, 40.0], n_resamples=R)
-    assert one_seed.mean == pytest.approx(25.0)
-    assert "one seed" in one_seed.method
-    assert 10.0 <= one_seed.lo < 25.0 < one_seed.hi <= 40.0
-    constant = stats.mean_interval(np.full((3, 5), 100.0), n_resamples=R)
-    assert (constant.mean, constant.lo, constant.hi) == (100.0, 100.0, 100.0)
+def test_pair_variance_is_the_closed_form_of_the_mean_squares():
+    """Var(a - b) = 2 (MS_model + MS_rv - MS_res) / (S R), Satterthwaite df from those three."""
+    y, codes = _design(np.random.default_rng(1))
+    ms = stats.design_mean_squares(y, codes)
+    (m, dm), (rv, drv), (e, de) = ms["model"], ms["rv"], ms["res"]
+    assert (dm, drv, de) == (4 * 4, 3 * 36, 4 * 4 * 39)
+    assert m > e and rv > e  # no truncation in this draw
+    var = 2 * (m + rv - e) / (5 * 40)
+    df = (m + rv - e) ** 2 / (m**2 / dm + rv**2 / drv + e**2 / de)
+    pair = stats.analyse(y, NAMES, codes)["pairs"]["geminus-single_expert"]
+    assert pair["se"] == pytest.approx(np.sqrt(var)) and pair["df"] == pytest.approx(df)
+    from scipy.stats import t
+
+    q = t.ppf(0.975, df)
+    assert (pair["lo"], pair["hi"]) == pytest.approx(
+        (pair["mean"] - q * pair["se"], pair["mean"] + q * pair["se"])
+    )
 
 
-def test_success_matrix_interval_stays_in_range():
-    success = np.array([[100.0, 0.0, 100.0, 100.0, 0.0], [100.0, 100.0, 0.0, 100.0, 0.0]])
-    interval = stats.mean_interval(success, n_resamples=R)
-    assert interval.mean == pytest.approx(60.0)
-    assert 0.0 <= interval.lo <= 60.0 <= interval.hi <= 100.0
-
-
-def test_bad_matrices_are_refused():
-    with pytest.raises(ValueError, match="scores: holds NaN"):
-        stats.mean_interval([[1.0, float("nan")]])
-    with pytest.raises(ValueError, match="non-empty"):
-        stats.mean_interval(np.zeros((0, 3)))
-    with pytest.raises(ValueError, match="equal"):
-        stats.paired_comparison(np.zeros((2, 3)), np.zeros((2, 4)))
-
-
-def test_constant_shift_is_significant_and_no_shift_is_not():
-    rng = np.random.default_rng(2)
-    b = rng.normal(60.0, 15.0, size=(3, 50))
-    noise = rng.normal(0.0, 1.0, size=b.shape)
-    shifted = stats.paired_comparison(b + 5.0 + noise, b, n_resamples=R)
-    assert shifted.diff.mean == pytest.approx(5.0 + noise.mean())
-    assert shifted.diff.lo > 0.0 and shifted.p_value < 0.01 and shifted.significant
-    same = stats.paired_comparison(b + noise, b, n_resamples=R)
-    assert same.diff.lo < 0.0 < same.diff.hi
-    assert same.p_value > 0.05 and not same.significant
-    identical = stats.paired_comparison(b, b, n_resamples=R)
-    assert identical.p_value == 1.0 and identical.diff.mean == 0.0
-
-
-def test_pairing_removes_the_route_variation():
-    """Route difficulty varies a lot, the shift is small: only a paired comparison resolves it."""
+def test_components_match_statsmodels_reml():
+    """The closed form of the balanced design equals statsmodels' MixedLM REML fit of the same model."""
+    pd = pytest.importorskip("pandas")
+    smf = pytest.importorskip("statsmodels.formula.api")
     rng = np.random.default_rng(3)
-    difficulty = rng.uniform(0.0, 100.0, size=(1, 100)).repeat(3, axis=0)
-    a = difficulty + 2.0 + rng.normal(0, 0.5, size=difficulty.shape)
-    paired = stats.paired_comparison(a, difficulty, n_resamples=R)
-    assert paired.significant
-    assert paired.diff.width < 1.0
-    assert stats.mean_interval(difficulty, n_resamples=R).width > 6.0  # SE ~2.9: width ~11
+    v, s, r, t = 3, 3, 12, 2
+    y, codes = _design(rng, v=v, s=s, r=r, t=t, model=9.0, route=64.0, rv=16.0, res=25.0, shift=[0, 3, -2])
+    vi, si, ri = np.meshgrid(range(v), range(s), range(r), indexing="ij")
+    frame = pd.DataFrame(
+        {
+            "y": y.ravel(), "variant": vi.ravel(), "model": (vi * s + si).ravel(), "route": ri.ravel(),
+            "rv": (vi * r + ri).ravel(), "type": codes[ri.ravel()], "g": 1,
+        }
+    )  # fmt: skip
+    vc = {"route": "0 + C(route)", "rv": "0 + C(rv)", "model": "0 + C(model)"}
+    fit = smf.mixedlm("y ~ C(variant) * C(type)", frame, groups="g", re_formula="0", vc_formula=vc)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = fit.fit(reml=True, method=["lbfgs"])
+    reml = dict(zip(fit.exog_vc.names, result.vcomp))
+    ours = stats.analyse(y, ["a", "b", "c"], codes)["components"]
+    assert min(reml.values()) > 0.5  # an interior solution: REML and the truncated moments coincide
+    assert ours["model"] == pytest.approx(reml["model"], rel=1e-3)
+    assert ours["route"] == pytest.approx(reml["route"], rel=1e-3)
+    assert ours["route_x_variant"] == pytest.approx(reml["rv"], rel=1e-3)
+    assert ours["residual"] == pytest.approx(result.scale, rel=1e-3)
+    # the one-matrix fit (a variant's own components, the tau curve's differences) against MixedLM too
+    one = frame[frame.variant == 0]
+    fit1 = smf.mixedlm(
+        "y ~ C(type)",
+        one,
+        groups="g",
+        re_formula="0",
+        vc_formula={"route": "0 + C(route)", "model": "0 + C(model)"},
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result1 = fit1.fit(reml=True, method=["lbfgs"])
+    reml1 = dict(zip(fit1.exog_vc.names, result1.vcomp))
+    own = stats.fit(y[0], codes)
+    assert float(own["seed"]) == pytest.approx(reml1["model"], rel=1e-3, abs=1e-3)
+    assert float(own["route"]) == pytest.approx(reml1["route"], rel=1e-3)
+    assert float(own["residual"]) == pytest.approx(result1.scale, rel=1e-3)
+
+
+def test_a_negative_component_is_truncated_and_widens_nothing_to_zero():
+    rng = np.random.default_rng(4)
+    y, codes = _design(rng, model=0.0, rv=0.0)
+    y[:, :, :] -= y.mean(axis=2, keepdims=True) - y.mean()  # no model effect at all: MS_model = 0 < MS_res
+    out = stats.analyse(y, NAMES, codes)
+    assert out["components"]["model"] == 0.0
+    for row in [*out["variants"].values(), *out["pairs"].values()]:
+        assert row["hi"] - row["lo"] > 0
+
+
+def test_one_seed_is_route_only_and_labelled_conditional():
+    rng = np.random.default_rng(5)
+    y, codes = _design(rng, s=1)
+    out = stats.analyse(y, NAMES, codes)
+    assert out["design"]["basis"].startswith("route-only")
+    row = out["pairs"]["geminus-single_expert"]
+    assert "conditional on these trained models" in row["method"]
+    assert row["df"] == pytest.approx(3 * 36)  # the route x variant mean square alone
+    assert "power" not in out
+
+
+def test_rows_at_0_or_100_percent_get_a_wilson_interval_never_zero_width():
+    rng = np.random.default_rng(6)
+    codes = np.repeat([0, 1], 10)
+    success = 100.0 * (rng.random((3, 5, 20)) < 0.6)
+    success[0] = 100.0  # every route succeeds for every seed
+    success[1] = 0.0
+    out = stats.analyse(success, ["all", "none", "some"], codes)
+    full, empty = out["variants"]["all"], out["variants"]["none"]
+    assert full["mean"] == 100.0 and full["hi"] == 100.0 and "Wilson" in full["method"]
+    assert (
+        full["lo"] == pytest.approx(stats.wilson(100.0, 20)[0]) and 80.0 < full["lo"] < 86.0
+    )  # n = 20 routes
+    assert empty["lo"] == 0.0 and 14.0 < empty["hi"] < 20.0
+    some = out["variants"]["some"]
+    assert 0.0 <= some["lo"] < some["mean"] < some["hi"] <= 100.0 and "Satterthwaite" in some["method"]
+    for row in out["pairs"].values():
+        assert row["hi"] > row["lo"]
+    # every row constant: the pair has no variance of its own and takes the MOVER interval of the two Wilsons
+    both = stats.analyse(np.stack([np.full((2, 20), 100.0), np.full((2, 20), 100.0)]), ["a", "b"], codes)
+    pair = both["pairs"]["b-a"]
+    assert pair["mean"] == 0.0 and pair["p"] == 1.0 and "MOVER" in pair["method"]
+    assert pair["lo"] == pytest.approx(-(100.0 - stats.wilson(100.0, 20)[0])) and pair["hi"] > 0
+
+
+def test_holm_adjustment():
+    adjusted = stats.holm([0.01, 0.04, 0.03, 0.5])
+    assert adjusted == pytest.approx([0.04, 0.09, 0.09, 0.5])
+    batch = stats.holm(np.array([[0.01, 0.02], [0.2, 0.01]]))
+    assert batch == pytest.approx(np.array([[0.02, 0.02], [0.2, 0.02]]))
+
+
+def test_reference_pairs_and_custom_contrasts():
+    y, codes = _design(np.random.default_rng(7))
+    out = stats.analyse(
+        y, NAMES, codes, reference="single_expert", contrasts={"g-v": {"geminus": 1, "vanilla_moe": -1}}
+    )
+    assert set(out["pairs"]) == {
+        "vanilla_moe-single_expert",
+        "scenario_moe-single_expert",
+        "geminus-single_expert",
+    }
+    assert set(out["contrasts"]) == {"g-v"}
+    with pytest.raises(ValueError, match="reference 'nope'"):
+        stats.analyse(y, NAMES, codes, reference="nope")
+
+
+def test_bad_input_is_refused_naming_it():
+    with pytest.raises(ValueError, match=r"\[variant, seed, route\]"):
+        stats.analyse(np.zeros((3, 4)), ["a", "b", "c"])
+    with pytest.raises(ValueError, match="NaN"):
+        stats.analyse(np.full((1, 2, 3), np.nan), ["a"])
+    with pytest.raises(ValueError, match="variants"):
+        stats.analyse(np.zeros((2, 2, 3)), ["a"])
+    with pytest.raises(ValueError, match="unequal routes per scenario type"):
+        stats.analyse(np.random.default_rng(0).random((2, 2, 5)), ["a", "b"], [0, 0, 0, 1, 1])
+
+
+def test_power_from_the_components():
+    comps = stats.DEFAULT_COMPONENTS
+    plan = stats.power_analysis(comps, 5, 100, 10)
+    # at the detectable difference the power is 80%, and more seeds lower it
+    assert stats.power_of(plan["detectable_difference"], plan["pair_se"], plan["pair_df"]) == pytest.approx(
+        0.8
+    )
+    assert stats.power_analysis(comps, 10, 100, 10)["detectable_difference"] < plan["detectable_difference"]
+    need5 = plan["seeds_needed"]["5"]
+    assert need5 is not None and need5 >= 2
+    assert stats.power_of(5.0, *stats._pair_se_df(comps, need5, 100, 10)) >= 0.8
+    assert stats.power_of(5.0, *stats._pair_se_df(comps, need5 - 1, 100, 10)) < 0.8
+    # the route x variant term does not shrink with seeds: a tiny difference is out of reach
+    assert stats.power_analysis(comps, 5, 100, 10, targets=(0.5,))["seeds_needed"]["0.5"] is None
+
+
+def test_rank_correlation_bootstraps_clips_not_frames():
+    rng = np.random.default_rng(8)
+    clips = np.repeat(np.arange(10), 50)
+    clip_effect = rng.normal(0, 1, 10)[clips]  # frames of a clip share a value: 10 independent units, not 500
+    x = clip_effect + rng.normal(0, 0.1, 500)
+    y = clip_effect + rng.normal(0, 0.1, 500)
+    out = stats.clustered_spearman(x, y, clips, n_resamples=300)
+    assert out["rho"] > 0.8 and out["clips"] == 10 and "p_value" not in out
+    assert 0.5 < out["lo"] < out["hi"] <= 1.0
+    unrelated = rng.normal(0, 1, 10)[clips] + rng.normal(0, 0.1, 500)  # clustered too, independent of x
+    independent = stats.clustered_spearman(x, unrelated, clips, n_resamples=300)
+    # a frame-level interval would be ~+-0.09; clips make it far wider
+    assert independent["hi"] - independent["lo"] > 0.3
 
 
 def test_seed_spread_and_pair_keys():

@@ -39,8 +39,8 @@ def test_report_structure_and_numbers_from_the_runs(study):
     for variant, row in report["variants"].items():
         assert row["seeds"] == 2 and row["routes"] == 10
         for key in ("driving_score", "success_rate"):
-            assert set(row[key]) == {"mean", "lo", "hi"}
-            assert row[key]["lo"] <= row[key]["mean"] <= row[key]["hi"]
+            assert set(row[key]) >= {"mean", "lo", "hi", "df", "method", "components"}
+            assert row[key]["lo"] <= row[key]["mean"] <= row[key]["hi"] and row[key]["lo"] < row[key]["hi"]
         assert set(row["abilities"]) == set(SUBSETS)
         # the numbers are the closed-loop results files' numbers (mean over the seeds of the scorer's DS)
         per_seed = []
@@ -60,6 +60,12 @@ def test_report_structure_and_numbers_from_the_runs(study):
         )
     pair = report["pairs"]["geminus-single_expert"]
     assert set(pair["ds_diff"]) == {"mean", "lo", "hi"} and 0.0 <= pair["p_value"] <= 1.0
+    assert set(pair) >= {"mean", "lo", "hi", "df", "p", "p_holm", "significant", "method"}
+    assert pair["p_holm"] == pytest.approx(pair["p"]) and pair["significant"] == (pair["p_holm"] < 0.05)
+    assert report["contrasts"]["geminus-single_expert"]["mean"] == pytest.approx(pair["mean"])
+    assert set(report["components"]["driving_score"]) == {"model", "route", "route_x_variant", "residual"}
+    assert report["power"]["seeds"] == 2 and report["power"]["routes"] == 10
+    assert not report["design"]["stratified"]  # one route per type: the route term holds the type effects
     diff = (
         report["variants"]["geminus"]["driving_score"]["mean"]
         - report["variants"]["single_expert"]["driving_score"]["mean"]
@@ -78,9 +84,14 @@ def test_report_structure_and_numbers_from_the_runs(study):
     assert report["open_loop"]["geminus"]["l2_avg"]["mean"] == pytest.approx(sum(l2) / 2)
     u = report["uncertainty"]
     assert u["checkpoints"] == 2 and sum(b["frames"] for b in u["bins"]) == u["frames"] > 0
+    per = u["spearman_u_vs_gap"]["per_checkpoint"]
+    assert len(per) == 2 and sum(c["frames"] for c in per) == u["frames"]
+    assert all("p_value" not in c for c in per)  # no pooled iid p-value
+    vs_trained = report["tau_curve"][0]["driving_score_vs_trained"]  # tau 0 against the trained 0.5, paired
+    assert vs_trained["lo"] < vs_trained["hi"] and 0.0 <= vs_trained["p_holm"] <= 1.0
     assert report["settings"]["seeds"] == [0, 1] and report["settings"]["routes"] == 10
     text = (study / "report.md").read_text()
-    assert "Pairwise comparisons" in text and "65.39" in text and "Ordering" in text
+    assert "Pairwise comparisons" in text and "65.39" in text and "Ordering" in text and "## Power" in text
     for png in (
         "ds_per_variant.png",
         "ds_vs_tau.png",
