@@ -4,6 +4,12 @@ Each job writes its ``metrics.json`` with the sweep's id (``sweep_id``, set by `
 multirun) and its own overrides; the table keeps exactly the rows of the sweep that just ran, whatever else
 the sweep folder holds, with the swept keys as columns. When ``seed`` is swept, each group of jobs that differ
 only in their seed also gets its mean and sample standard deviation.
+
+A job that fails (an exception, a config refused by its checks) writes ``failed.json`` instead
+(:func:`record_failed_job`): it is one row marked ``failed`` with its error line, every other job keeps its row,
+and the multirun exits non-zero (:func:`sweep_failures`). A fit returns its monitored validation metric
+(:func:`objective`, ``checkpoint.monitor``), the value Hydra's optimising sweepers (Optuna, Nevergrad, Ax)
+minimise; a failed job returns NaN, which Optuna records as a failed trial.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ import json
 import math
 import os
 import statistics
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +26,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from moedrive.cli.run_config import SWEEP_ID_ENV, swept_keys
+from moedrive.errors import UserError
 from moedrive.runs import atomic_write_text, write_json
 from moedrive.types import HORIZONS
 
@@ -38,21 +46,73 @@ def _figures(run: dict[str, Any]) -> dict[str, float | None]:
     return out
 
 
+FAILED_FILE = "failed.json"
+#: the jobs of the last multirun that failed (set by AblationTable in the launching process)
+_last_failures: list[dict[str, Any]] = []
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if isinstance(exc, UserError) else f"{type(exc).__name__}: {text}"
+
+
+def record_failed_job(run_dir: Path, experiment: str, exc: BaseException) -> dict[str, Any]:
+    """Write ``<run_dir>/failed.json`` for a multirun job that failed: its sweep id, overrides and error line."""
+    from moedrive.cli.hydra_app import job_identity
+
+    record = {"status": "failed", "error": _one_line(exc), "experiment": experiment, "run_dir": str(run_dir)}
+    record.update(job_identity())
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(run_dir / FAILED_FILE, record)
+    return record
+
+
+def objective(metrics: dict[str, Any] | None, monitor: str) -> float | None:
+    """The fit's monitored validation figure (``checkpoint.monitor``, e.g. ``val/l2_avg`` -> ``l2_avg``)."""
+    if not metrics:
+        return None
+    key = monitor.split("/", 1)[1] if monitor.startswith(("val/", "test/")) else monitor
+    value = metrics.get(key)
+    return float(value) if isinstance(value, (int, float)) else None
+
+
 def collect_runs(sweep_dir: Path, sweep_id: str | None) -> list[dict[str, Any]]:
-    """The jobs of sweep ``sweep_id`` under ``sweep_dir`` (all jobs with figures when the id is unknown)."""
+    """The jobs of sweep ``sweep_id`` under ``sweep_dir`` (all jobs with figures when the id is unknown).
+
+    A job of this sweep with a ``failed.json`` is a failed row (``status: failed``, ``error``), even when a
+    ``metrics.json`` of the same sweep exists (it failed after measuring).
+    """
     runs = []
-    for path in sorted(sweep_dir.glob("*/metrics.json")):
+    for folder in sorted(p for p in sweep_dir.iterdir() if p.is_dir()) if sweep_dir.is_dir() else []:
+        failed = folder / FAILED_FILE
+        if failed.is_file() and sweep_id is not None:
+            data = json.loads(failed.read_text())
+            if data.get("sweep_id") == sweep_id:
+                runs.append({**data, "_dir": folder.name})
+                continue
+        path = folder / "metrics.json"
+        if not path.is_file():
+            continue
         data = json.loads(path.read_text())
         if "l2" in data and (sweep_id is None or data.get("sweep_id") == sweep_id):
-            runs.append({**data, "_dir": path.parent.name})
+            runs.append({**data, "_dir": folder.name})
     return runs
+
+
+def is_failed(run: dict[str, Any]) -> bool:
+    return run.get("status") == "failed"
+
+
+def sweep_failures() -> list[dict[str, Any]]:
+    """The failed jobs of the multirun that just ended in this process (empty when none, or none ran)."""
+    return list(_last_failures)
 
 
 def seed_groups(runs: list[dict[str, Any]], keys: list[str]) -> list[dict[str, Any]]:
     """Mean and sample standard deviation of each figure over jobs that differ only in ``seed``."""
     others = [k for k in keys if k != "seed"]
     groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
-    for run in runs:
+    for run in (r for r in runs if not is_failed(r)):
         overrides = run.get("overrides") or {}
         groups.setdefault(tuple(str(overrides.get(k)) for k in others), []).append(run)
     out = []
@@ -70,17 +130,27 @@ def seed_groups(runs: list[dict[str, Any]], keys: list[str]) -> list[dict[str, A
 
 
 def ablation_table(runs: list[dict[str, Any]], keys: list[str] | None = None) -> str:
-    """Markdown table of open-loop figures, one row per job, the swept keys as columns."""
+    """Markdown table of open-loop figures, one row per job, the swept keys as columns.
+
+    When a job failed, a last column ``Status`` says ``ok`` or ``failed: <its error line>``.
+    """
     keys = keys or []
+    any_failed = any(is_failed(r) for r in runs)
     head = ["Run", *keys] + [f"L2 {h}s" for h in HORIZONS] + ["Avg L2", "Router acc %", "Global %", "Samples"]
+    head += ["Status"] if any_failed else []
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for run in runs:
         util = run.get("expert_utilization") or {}
         overrides = run.get("overrides") or {}
         cells = [str(run.get("_dir", run.get("experiment")))]
         cells += [str(overrides.get(k, "-")) for k in keys]
-        cells += [f"{run['l2'][h]:.3f}" for h in HORIZONS] + [f"{run['l2_avg']:.3f}"]
-        cells += [_pct(run.get("router_accuracy")), _pct(util.get("global")), str(run.get("num_samples"))]
+        if is_failed(run):
+            cells += ["-"] * (len(HORIZONS) + 4)
+            cells.append("failed: " + str(run.get("error", "")).replace("|", "\\|"))
+        else:
+            cells += [f"{run['l2'][h]:.3f}" for h in HORIZONS] + [f"{run['l2_avg']:.3f}"]
+            cells += [_pct(run.get("router_accuracy")), _pct(util.get("global")), str(run.get("num_samples"))]
+            cells += ["ok"] if any_failed else []
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -106,19 +176,45 @@ def seed_table(groups: list[dict[str, Any]]) -> str:
 class AblationTable(Callback):
     """Writes ``ablation.md`` / ``ablation.json`` in the sweep folder and prints the table."""
 
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        _last_failures.clear()
+
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(str(config.hydra.sweep.dir))
         keys = swept_keys(list(config.hydra.overrides.task))
+        params = (config.hydra.get("sweeper") or {}).get(
+            "params"
+        ) or {}  # an optimising sweeper's search space
+        keys += [str(k) for k in params if str(k) not in keys]
         sweep_id = os.environ.get(SWEEP_ID_ENV)
         runs = collect_runs(sweep_dir, sweep_id)
+        _last_failures[:] = [r for r in runs if is_failed(r)]
         if not runs:
             return
         table = ablation_table(runs, keys)
         groups = seed_groups(runs, keys) if "seed" in keys else []
-        text = f"# Ablation ({config.command}, {len(runs)} runs)\n\n{table}\n"
+        failed = f", {len(_last_failures)} failed" if _last_failures else ""
+        text = f"# Ablation ({config.command}, {len(runs)} runs{failed})\n\n{table}\n"
         if groups:
             text += f"\n## Mean and standard deviation over seeds\n\n{seed_table(groups)}\n"
         atomic_write_text(sweep_dir / "ablation.md", text)
         report = {"sweep_id": sweep_id, "swept_keys": keys, "runs": runs, "seed_groups": groups}
         write_json(sweep_dir / "ablation.json", report)  # atomic, strict (null for a non-finite figure)
         print(f"\n{text}\n[moedrive] ablation table: {sweep_dir / 'ablation.md'}")
+        for run in _last_failures:
+            print(f"moedrive: error: job {run['_dir']} failed: {run.get('error')}", file=sys.stderr)
+
+
+def sweep_objective(metrics: dict[str, Any] | None, cfg: DictConfig) -> float | None:
+    """What a job returns to Hydra's sweeper: the monitored metric (``checkpoint.monitor``) of its metrics."""
+    monitor = str((cfg.get("checkpoint") or {}).get("monitor") or "val/l2_avg")
+    return objective(metrics, monitor)
+
+
+def failed_job(cfg: DictConfig, exc: BaseException) -> float:
+    """Record a failed multirun job (``failed.json`` in its folder) and return NaN (a failed trial)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    record_failed_job(run_dir, str(cfg.get("experiment_name", "")), exc)
+    return math.nan

@@ -177,3 +177,72 @@ def test_evaluation_needs_no_imagenet_file_the_checkpoint_has_every_weight(tmp_p
     assert "test done" in out.stdout
     refused = run_moedrive("fit", "experiment=single_expert", *TINY, *pretrained, cwd=tmp_path, check=False)
     assert refused.returncode == 2 and str(weights) in refused.stderr  # a fresh fit does need the file
+
+
+def test_a_failed_job_is_one_marked_row_and_the_multirun_exits_nonzero(tmp_path):
+    sweep = tmp_path / "sweep"
+    result = run_moedrive(
+        "fit", "-m", "experiment=single_expert", "data.batch_size=16,0", f"hydra.sweep.dir={sweep}", *TINY,
+        check=False,
+    )  # fmt: skip
+    assert result.returncode == 1, result.stderr[-2000:]
+    good, bad = (
+        sweep / "experiment=single_expert,data.batch_size=16",
+        sweep / "experiment=single_expert,data.batch_size=0",
+    )
+    assert read_metrics(good)["l2_avg"] > 0 and not (bad / "metrics.json").exists()
+    failed = json.loads((bad / "failed.json").read_text())
+    assert failed["status"] == "failed" and failed["error"] == "data.batch_size=0: must be a positive integer"
+    report = json.loads((sweep / "ablation.json").read_text())
+    rows = {r["_dir"]: r for r in report["runs"]}
+    assert set(rows) == {good.name, bad.name}
+    assert rows[good.name]["l2_avg"] == read_metrics(good)["l2_avg"] and rows[bad.name]["status"] == "failed"
+    table = (sweep / "ablation.md").read_text()
+    assert "2 runs, 1 failed" in table
+    bad_row = next(line for line in table.splitlines() if line.startswith(f"| {bad.name} |"))
+    assert bad_row.endswith("| failed: data.batch_size=0: must be a positive integer |")
+    good_row = next(line for line in table.splitlines() if line.startswith(f"| {good.name} |"))
+    assert f"{read_metrics(good)['l2_avg']:.3f}" in good_row and good_row.endswith("| ok |")
+    assert f"job {bad.name} failed: data.batch_size=0" in result.stderr
+
+
+def test_the_objective_is_the_monitored_metric():
+    from moedrive.cli.callbacks import objective
+
+    assert objective({"l2_avg": 1.5, "router_accuracy": 0.2}, "val/l2_avg") == 1.5
+    assert objective({"l2_avg": 1.5, "router_accuracy": 0.2}, "val/router_accuracy") == 0.2
+    assert objective(None, "val/l2_avg") is None and objective({"l2_avg": None}, "val/l2_avg") is None
+
+
+def test_optuna_minimises_the_fits_monitored_metric(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper", reason="hydra-optuna-sweeper not installed")
+    import yaml
+
+    sweep = tmp_path / "optuna"
+    result = run_moedrive(
+        "fit", "-m", "experiment=geminus", "optimizer.lr=interval(1e-4,1e-2)", "hydra/sweeper=optuna",
+        "hydra.sweeper.n_trials=3", "hydra.sweeper.sampler.seed=0", f"hydra.sweep.dir={sweep}", *TINY,
+    )  # fmt: skip
+    trials = sorted(p.parent for p in sweep.glob("*/metrics.json"))
+    assert len(trials) == 3
+    values = {read_metrics(t)["l2_avg"]: t for t in trials}
+    best = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
+    assert best["best_value"] == pytest.approx(min(values))  # what each fit returned: its val/l2_avg
+    lr = float(values[min(values)].name.rpartition("optimizer.lr=")[2])
+    assert best["best_params"]["optimizer.lr"] == pytest.approx(lr) and 1e-4 <= lr <= 1e-2
+    assert "Best value" in result.stdout + result.stderr
+    assert len(json.loads((sweep / "ablation.json").read_text())["runs"]) == 3
+
+
+def test_the_shipped_optuna_example_composes_lr_and_tau(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper", reason="hydra-optuna-sweeper not installed")
+    from moedrive.cli.hydra_app import compose, register_parts_with_hydra
+
+    register_parts_with_hydra()
+    cfg = compose(["+sweep=optuna_lr_tau", "experiment=geminus", "data=synthetic"])
+    sweeper = cfg.hydra.sweeper
+    assert sweeper._target_.endswith("OptunaSweeper") and sweeper.direction == "minimize"
+    assert dict(sweeper.params) == {
+        "optimizer.lr": "tag(log, interval(1e-4, 1e-2))",
+        "model.router.tau": "interval(0.1, 0.9)",
+    }
