@@ -385,12 +385,16 @@ def known_groups() -> list[str]:
 def _first_of_sweeps(overrides: list[str]) -> list[str]:
     """Each sweep override replaced by its first value: one concrete job to validate before launching."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import IntervalSweep
 
     parser = OverridesParser.create()
     out = []
     for override in overrides:
         parsed = parser.parse_overrides([override])[0]
         if parsed.is_sweep_override():
+            if isinstance(parsed.value(), IntervalSweep):  # interval(a,b): an optimising sweeper's range
+                out.append(f"{override.partition('=')[0]}={parsed.value().start}")
+                continue
             first = next(iter(parsed.sweep_string_iterator()), None)
             if first is None:
                 continue
@@ -540,14 +544,23 @@ def main(verb: str, overrides: list[str], reinvoked: bool = False) -> int:
     extra = [] if reinvoked else naming_overrides(positional, multirun)
 
     @hydra.main(config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config", version_base="1.3")
-    def _app(cfg: DictConfig) -> None:
-        try:
-            run_verb(cfg)
+    def _app(cfg: DictConfig) -> float | None:
+        from moedrive.cli.callbacks import failed_job, sweep_objective
+
+        try:  # the monitored metric: what an optimising sweeper (hydra/sweeper=optuna) minimises
+            return sweep_objective(run_verb(cfg), cfg)
         except UserError as exc:
             if debug:
                 traceback.print_exc()
             print(f"moedrive: error: {exc}", file=sys.stderr, flush=True)
+            if multirun:  # one failed row in the sweep's table; the other jobs go on
+                return failed_job(cfg, exc)
             raise SystemExit(2) from None
+        except Exception as exc:
+            if not multirun:
+                raise
+            traceback.print_exc()
+            return failed_job(cfg, exc)
 
     command = [] if reinvoked else [f"++command={verb}"]
     # flags last: `--info` with no argument must not swallow the first override
@@ -556,4 +569,6 @@ def main(verb: str, overrides: list[str], reinvoked: bool = False) -> int:
         _app()
     except SystemExit as exc:  # Hydra exits on its own errors; pass the code through
         return int(exc.code or 0)
-    return 0
+    from moedrive.cli.callbacks import sweep_failures
+
+    return 1 if multirun and sweep_failures() else 0  # a failed job: its row is marked in the table
