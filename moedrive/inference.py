@@ -257,6 +257,11 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         ) from None
     if not isinstance(checkpoint, dict):
         raise CheckpointError(f"{path}: expected a checkpoint dict, got {type(checkpoint).__name__}")
+    from moedrive.training.integrity import content_problem  # torch only, no Lightning
+
+    problem = content_problem(checkpoint)  # the content hash moedrive writes with every checkpoint
+    if problem:
+        raise CheckpointError(f"{path}: the checkpoint is damaged: {problem}")
     return checkpoint
 
 

@@ -100,3 +100,36 @@ class HoldAtStep(L.Callback):
         deadline = time.monotonic() + self.timeout_s
         while time.monotonic() < deadline and not any(cb.received is not None for cb in preemption):
             time.sleep(0.01)
+
+
+class HoldInValidation(L.Callback):
+    """Holds ``fit`` at the start of the first validation batch of epoch ``epoch`` (not the sanity check), once,
+    after touching ``marker``: the end-of-epoch validation is under way, and every checkpoint of the epoch's
+    training (the step-wise ``last.ckpt`` of its last batch) is on disk.
+
+    As :class:`HoldAtStep`, a test waits for ``marker`` and then signals the process, which is at exactly that
+    point however loaded the machine is. The hold ends when a preemption signal was received (the validation
+    then runs to its end) or after ``timeout_s``. From the command line:
+    ``+callbacks.hold._target_=moedrive.testing.HoldInValidation +callbacks.hold.epoch=1
+    +callbacks.hold.marker=/tmp/held``.
+    """
+
+    def __init__(self, epoch: int, marker: str | Path, timeout_s: float = 300.0) -> None:
+        self.epoch, self.marker, self.timeout_s = int(epoch), Path(marker), float(timeout_s)
+        self.held = False
+
+    def on_validation_batch_start(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, idx: int, dataloader_idx: int = 0
+    ) -> None:
+        if self.held or trainer.sanity_checking or trainer.current_epoch != self.epoch:
+            return
+        if trainer.state.fn != "fit":
+            return
+        self.held = True
+        self.marker.write_text(str(self.epoch))
+        from moedrive.training.reliability import PreemptionCheckpoint
+
+        preemption = [cb for cb in trainer.callbacks if isinstance(cb, PreemptionCheckpoint)]
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline and not any(cb.received is not None for cb in preemption):
+            time.sleep(0.01)

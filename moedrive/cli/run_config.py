@@ -155,10 +155,14 @@ def plain(cfg: DictConfig | Mapping[str, Any]) -> dict[str, Any]:
 
 
 def resume_decision(run_dir: Path, cfg: Mapping[str, Any], resume: bool) -> Path | None:
-    """The checkpoint ``fit`` resumes from, or None to start fresh; raises when the folder holds another run."""
-    last = run_dir / "checkpoints" / "last.ckpt"
+    """The checkpoint ``fit`` resumes from (``checkpoints/last.ckpt``; when it is missing or damaged,
+    :func:`moedrive.training.reliability.resume_checkpoint` picks ``last-prev.ckpt`` or ``best.ckpt`` and says
+    so), or None to start fresh: only when the folder holds no checkpoint at all or ``resume=false``. Raises when
+    the folder holds another run."""
+    checkpoints = run_dir / "checkpoints"
+    last = checkpoints / "last.ckpt"
     saved_path = run_dir / "config.yaml"
-    if not resume or not last.exists():
+    if not resume or not (last.exists() or (checkpoints.is_dir() and any(checkpoints.glob("*.ckpt")))):
         return None
     if not saved_path.exists():
         raise RunConfigError(

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import copy
 import logging
 import os
 import random
@@ -49,6 +50,7 @@ from moedrive.runs import (
     remove_stale_temp_files,
     temp_path_for,
 )
+from moedrive.training.integrity import add_content_hash, content_problem
 
 log = logging.getLogger("moedrive")
 
@@ -324,6 +326,13 @@ class DivergenceGuard(L.Callback):
 
 # -- preemption -------------------------------------------------------------------------------------------------
 PREEMPTION_SIGNALS: tuple[int, ...] = (signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2)
+#: Ctrl-C: the same save-and-stop as a scheduler's signal, exit status 130; a second Ctrl-C stops at once.
+INTERRUPT_SIGNALS: tuple[int, ...] = (signal.SIGINT,)
+
+
+class Interrupted(Preempted):
+    """Ctrl-C (SIGINT) during ``fit``: a resumable ``last.ckpt`` was written (exit status 130), or, before
+    training started or at a second Ctrl-C, the run stopped at once."""
 
 
 def _handler_module(handler: Any) -> str:
@@ -333,39 +342,86 @@ def _handler_module(handler: Any) -> str:
 
 
 class PreemptionCheckpoint(L.Callback):
-    """SIGTERM / SIGUSR1 / SIGUSR2 -> ``last.ckpt`` at the current step, then :class:`Preempted` (exit 128+sig).
+    """SIGTERM / SIGUSR1 / SIGUSR2 / Ctrl-C -> ``last.ckpt`` at the current step, then :class:`Preempted`
+    (exit status 128 + signal: 143 for SIGTERM, 130 for Ctrl-C, as :class:`Interrupted`).
 
     The handler only records the signal; the checkpoint is written at the next batch end (or epoch end), a
-    point where Lightning's loop state is consistent and the resumed run continues exactly. Under DDP the
-    ranks agree on the flag every batch (any rank signalled -> all stop). When the previous handler of the
-    signal belongs to submitit (``moedrive fit -m +launcher=slurm``), it is called after the checkpoint, so
-    submitit requeues the job; the requeued job runs the same command, which resumes from ``last.ckpt``. Under
-    plain SLURM (``sbatch --signal=USR1@120 --requeue``) the job is requeued with ``scontrol requeue``.
+    point where Lightning's loop state is consistent and the resumed run continues exactly. A signal during
+    validation is acted on after it: at the epoch's end, once the checkpoint callbacks have decided
+    ``best.ckpt`` (they are run first), so the saved ``last.ckpt`` never skips a validation or a best-checkpoint
+    decision. Under DDP the ranks agree on the flag every batch (any rank signalled -> all stop). When the
+    previous handler of the signal belongs to submitit (``moedrive fit -m +launcher=slurm``), it is called after
+    the checkpoint, so submitit requeues the job; the requeued job runs the same command, which resumes from
+    ``last.ckpt``. Under plain SLURM (``sbatch --signal=USR1@120 --requeue``) the job is requeued with
+    ``scontrol requeue``.
+
+    Ctrl-C is handled from ``setup`` on (Lightning installs no SIGINT handler of its own): before the first
+    training batch there is nothing to save and the run stops at once, as it does on a second Ctrl-C. A process
+    started with SIGINT ignored (``nohup``, a background job) keeps ignoring it.
     """
 
-    def __init__(self, last_path: str | Path, signals: tuple[int, ...] = PREEMPTION_SIGNALS) -> None:
+    def __init__(
+        self,
+        last_path: str | Path,
+        signals: tuple[int, ...] = PREEMPTION_SIGNALS,
+        interrupt_signals: tuple[int, ...] = INTERRUPT_SIGNALS,
+    ) -> None:
         self.last_path = Path(last_path)
         self.signals = signals
+        self.interrupt_signals = interrupt_signals
         self.received: int | None = None
         self._previous: dict[int, Any] = {}
+        self._training = False
+        self._trainer: L.Trainer | None = None
+
+    def _interrupt_now(self, why: str) -> Interrupted:
+        note = (
+            last_checkpoint_note(self._trainer) if self._trainer is not None else "no checkpoint was written"
+        )
+        note = note.replace(
+            "no checkpoint was written at this step; the last one is", "the last checkpoint is"
+        )
+        return Interrupted(f"Ctrl-C (SIGINT) received {why}: stopped without saving; {note}", signal.SIGINT)
 
     def _handle(self, signum: int, frame: Any) -> None:
+        if signum in self.interrupt_signals:
+            if not self._training:
+                raise self._interrupt_now("before training started")
+            if self.received in self.interrupt_signals:
+                raise self._interrupt_now("twice")
         if self.received is None:
             self.received = signum
+            again = " (Ctrl-C again to stop at once)" if signum in self.interrupt_signals else ""
             log.warning(
-                "received %s: saving a checkpoint at the end of this batch", signal.Signals(signum).name
+                "received %s: saving a checkpoint at the end of this batch%s",
+                signal.Signals(signum).name,
+                again,
             )
+
+    def _install(self, signals: tuple[int, ...]) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for signum in signals:
+            if signum in self._previous:
+                continue
+            if signum in self.interrupt_signals and signal.getsignal(signum) == signal.SIG_IGN:
+                continue  # started with Ctrl-C ignored (nohup, a background job): keep it so
+            with contextlib.suppress(ValueError, OSError):
+                self._previous[signum] = signal.signal(signum, self._handle)
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        if stage == "fit":
+            self._trainer = trainer
+            self._install(self.interrupt_signals)
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         # after Lightning registered its own handlers (Trainer._run), so ours take precedence; a SIGTERM that
         # Lightning's handler caught before (during setup or the sanity check) counts as ours
+        self._trainer = trainer
+        self._training = True
         if getattr(trainer, "received_sigterm", False) and self.received is None:
             self.received = signal.SIGTERM
-        if threading.current_thread() is not threading.main_thread():
-            return
-        for signum in self.signals:
-            with contextlib.suppress(ValueError, OSError):
-                self._previous[signum] = signal.signal(signum, self._handle)
+        self._install(self.signals + self.interrupt_signals)
 
     def _restore_handlers(self) -> None:
         if threading.current_thread() is not threading.main_thread():
@@ -377,21 +433,25 @@ class PreemptionCheckpoint(L.Callback):
 
     def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         self._restore_handlers()
+        self._training = False
 
-    def _maybe_stop(self, trainer: L.Trainer) -> None:
+    def _stop_requested(self, trainer: L.Trainer) -> bool:
         if getattr(trainer, "received_sigterm", False) and self.received is None:
             self.received = signal.SIGTERM  # Lightning's own handler (e.g. re-installed by other code)
-        if not trainer.strategy.reduce_boolean_decision(self.received is not None, all=False):
-            return
+        return bool(trainer.strategy.reduce_boolean_decision(self.received is not None, all=False))
+
+    def _stop(self, trainer: L.Trainer) -> None:
         signum = self.received or signal.SIGTERM
         trainer.save_checkpoint(self.last_path)
-        name = signal.Signals(signum).name
+        name = "Ctrl-C (SIGINT)" if signum in self.interrupt_signals else signal.Signals(signum).name
         message = (
             f"{name} received: saved {self.last_path} at step {int(trainer.global_step)} "
             f"(epoch {int(trainer.current_epoch)}); re-run the same command to resume"
         )
         previous = self._previous.get(signum)
         self._restore_handlers()
+        if signum in self.interrupt_signals:
+            raise Interrupted(message, signum)
         if callable(previous) and _handler_module(previous).startswith("submitit"):
             log.warning("%s; handing over to submitit (requeue)", message)
             mark_handed_over()
@@ -401,10 +461,128 @@ class PreemptionCheckpoint(L.Callback):
         raise Preempted(message, signum)
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
-        self._maybe_stop(trainer)
+        if self._stop_requested(trainer):
+            self._stop(trainer)
 
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self._maybe_stop(trainer)
+        if not self._stop_requested(trainer):
+            return
+        # Lightning calls the checkpoint callbacks' epoch end after ours: run them first, so that this epoch's
+        # validation is judged (best.ckpt) before the run stops
+        for callback in trainer.checkpoint_callbacks:
+            if callback is not self:
+                callback.on_train_epoch_end(trainer, pl_module)
+        self._stop(trainer)
+
+
+# -- validation state -------------------------------------------------------------------------------------------
+def _epoch_trained(trainer: L.Trainer) -> bool:
+    """Whether every training batch of the current epoch has run (the end-of-epoch validation comes next)."""
+    progress = trainer.fit_loop.epoch_loop.batch_progress
+    total = trainer.num_training_batches
+    return bool(progress.is_last_batch or (total != float("inf") and progress.current.processed >= total))
+
+
+def _validation_due(trainer: L.Trainer) -> bool:
+    """Whether this epoch ends with a validation (a validation loader with batches, ``check_val_every_n_epoch``)."""
+    if not trainer.enable_validation:
+        return False
+    due = getattr(trainer.fit_loop.epoch_loop, "_should_check_val_epoch", None)
+    return bool(due()) if callable(due) else True
+
+
+def _progress(ready: int, started: int, processed: int, completed: int) -> dict[str, int]:
+    return {"ready": ready, "started": started, "processed": processed, "completed": completed}
+
+
+def rewind_to_validation_start(loops: dict[str, Any]) -> bool:
+    """Turn the loop state of a checkpoint taken after an epoch's last training batch, before that epoch's
+    validation ended, into Lightning's "restarted at the start of the validation" state: the resumed ``fit``
+    runs the whole validation (and the best-checkpoint decision) first, then goes on with the next epoch.
+    Returns whether the state was recognised and changed."""
+    fit = loops.get("fit_loop") if isinstance(loops, dict) else None
+    if not isinstance(fit, dict):
+        return False
+    batches = fit.get("epoch_loop.batch_progress")
+    val = fit.get("epoch_loop.val_loop.batch_progress")
+    if not isinstance(batches, dict) or not isinstance(val, dict):
+        return False
+    for part in ("total", "current"):  # the last batch's on_train_batch_end has run
+        batches[part]["completed"] = batches[part]["processed"]
+    done = int(val["total"]["completed"])
+    val["total"] = _progress(
+        done + 1, done + 1, done, done
+    )  # a first validation batch under way: rerun it all
+    val["current"] = _progress(1, 1, 0, 0)
+    val["is_last_batch"] = False
+    return True
+
+
+class ValidationState(L.Callback):
+    """Records in every checkpoint whether the epoch's validation (and the best-checkpoint decision) completed,
+    and the figures of the last validation; a resume from a checkpoint taken between an epoch's last training
+    batch and the end of its validation runs that validation first.
+
+    Without it, Lightning resumes such a checkpoint (the step-wise ``last.ckpt`` of the epoch's last batch, then
+    a kill during validation) past the validation: ``best.ckpt`` misses that epoch and ``metrics.json`` comes
+    from a later validation. Restoring the last validation's figures lets a resumed run that has nothing left to
+    train report exactly what the uninterrupted run reported (epoch and step included).
+    """
+
+    def __init__(self) -> None:
+        self._trainer: L.Trainer | None = None
+        self._validated_step: int | None = None  # global step of the last fit validation that ended
+        self.resumed_pending: dict[str, Any] | None = None
+
+    @property
+    def state_key(self) -> str:
+        return "ValidationState"
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        self._trainer = trainer
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.sanity_checking and trainer.state.fn == "fit":
+            self._validated_step = int(trainer.global_step)
+
+    def validation_pending(self, trainer: L.Trainer) -> bool:
+        if trainer.state.fn != "fit" or trainer.sanity_checking:
+            return False
+        if not _epoch_trained(trainer) or not _validation_due(trainer):
+            return False
+        return self._validated_step != int(trainer.global_step)
+
+    def state_dict(self) -> dict[str, Any]:
+        trainer = self._trainer
+        if trainer is None:
+            return {}
+        module = trainer.lightning_module
+        last = getattr(module, "last_metrics", {}).get("val") if module is not None else None
+        return {
+            "epoch": int(trainer.current_epoch),
+            "global_step": int(trainer.global_step),
+            "validation_pending": self.validation_pending(trainer),
+            "last_validation": copy.deepcopy(last) if isinstance(last, dict) else None,
+        }
+
+    def on_load_checkpoint(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]
+    ) -> None:
+        state = (checkpoint.get("callbacks") or {}).get(self.state_key) or {}
+        last = state.get("last_validation")
+        if isinstance(last, dict) and isinstance(getattr(pl_module, "last_metrics", None), dict):
+            pl_module.last_metrics["val"] = copy.deepcopy(last)
+        if state.get("validation_pending") and rewind_to_validation_start(checkpoint.get("loops") or {}):
+            self.resumed_pending = dict(state)
+            log.warning(
+                "the checkpoint was saved at step %s before epoch %s's validation ended: running that validation "
+                "first",
+                state.get("global_step"),
+                state.get("epoch"),
+            )
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        pass  # all of it is read in on_load_checkpoint (it needs the whole checkpoint)
 
 
 def requeue_slurm_job() -> None:
@@ -438,9 +616,32 @@ def _zip_intact(path: Path) -> bool:
         return False
 
 
+_DAMAGED: set[tuple[int, int, int, int]] = (
+    set()
+)  # files this process found damaged: (dev, inode, size, mtime)
+
+
+def _identity(path: Path) -> tuple[int, int, int, int] | None:
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def _note_damaged(path: Path) -> None:
+    identity = _identity(path)
+    if identity is not None:
+        _DAMAGED.add(identity)
+
+
 def _keep_previous(path: Path) -> None:
-    """Keep the current ``last.ckpt`` as ``last-prev.ckpt`` (hard link, else copy) before it is replaced."""
-    if not path.exists() or not _zip_intact(path):
+    """Keep the current ``last.ckpt`` as ``last-prev.ckpt`` (hard link, else copy) before it is replaced.
+
+    Not a damaged one: a truncated file, or one that the resume found damaged (its tensors zeroed, say) -- the
+    intact ``last-prev.ckpt`` it resumed from stays the fallback.
+    """
+    if not path.exists() or not _zip_intact(path) or _identity(path) in _DAMAGED:
         return
     prev = path.with_name(LAST_PREV)
     temp = temp_path_for(prev)
@@ -473,6 +674,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
                 f"refusing to write {path}: non-finite weights at step {checkpoint.get('global_step')} "
                 f"({', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''})"
             )
+        add_content_hash(checkpoint)  # verified by every load (inspect_checkpoint, moedrive.inference)
         keep_previous = (lambda: _keep_previous(path)) if path.name == LAST else None
         with atomic_open(
             path, "checkpoint", before_commit=keep_previous, error=CheckpointWriteError
@@ -500,6 +702,9 @@ def inspect_checkpoint(path: str | Path, for_resume: bool = False) -> Checkpoint
         raise DamagedCheckpoint(f"checkpoint {path} is damaged ({size} bytes, {first[:160]})") from None
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise DamagedCheckpoint(f"{path} is not a Lightning checkpoint (no state_dict)")
+    problem = content_problem(checkpoint)
+    if problem:
+        raise DamagedCheckpoint(f"checkpoint {path} is damaged: {problem}")
     missing = [k for k in RESUME_KEYS if k not in checkpoint] if for_resume else []
     if missing:
         raise DamagedCheckpoint(f"checkpoint {path} cannot resume training: it has no {', '.join(missing)}")
@@ -511,13 +716,21 @@ def inspect_checkpoint(path: str | Path, for_resume: bool = False) -> Checkpoint
 
 def resume_checkpoint(checkpoints: str | Path, first: str | Path | None = None) -> CheckpointInfo | None:
     """The checkpoint ``fit`` resumes from: ``first`` (default ``last.ckpt``) when intact, else the intact one
-    with the highest step among ``last-prev.ckpt`` and ``best.ckpt``. Each damaged file is named in one
-    warning line. None when the folder has no checkpoint; :class:`DamagedCheckpoint` when none is intact."""
+    with the highest step among ``last-prev.ckpt`` and ``best.ckpt``. A damaged file (truncated, its tensors
+    not matching their content hash, non-finite weights) or a missing ``first`` is named in one warning line,
+    and so is the checkpoint used instead. None when the folder has no checkpoint; :class:`DamagedCheckpoint`
+    (one line) when it has checkpoints but none to resume from -- never a silent restart over them."""
     folder = Path(checkpoints)
     remove_stale_temp_files(folder)
     first = Path(first) if first is not None else folder / LAST
     fallbacks = [p for p in (folder / LAST_PREV, folder / BEST) if p != first and p.exists()]
     if not first.exists() and not fallbacks:
+        others = sorted(p.name for p in folder.glob("*.ckpt")) if folder.is_dir() else []
+        if others:
+            raise DamagedCheckpoint(
+                f"{folder} holds checkpoints ({', '.join(others[:4])}) but no {first.name}, {LAST_PREV} or {BEST} "
+                f"to resume from; resume one with ckpt_path=..., or start over with resume=false"
+            )
         return None
     problems: list[str] = []
     if first.exists():
@@ -525,13 +738,18 @@ def resume_checkpoint(checkpoints: str | Path, first: str | Path | None = None) 
             return inspect_checkpoint(first, for_resume=True)
         except DamagedCheckpoint as exc:
             problems.append(str(exc))
+            _note_damaged(first)
             log.warning("%s", exc)
+    else:
+        problems.append(f"checkpoint {first} is missing")
+        log.warning("checkpoint %s is missing", first)
     intact = []
     for path in fallbacks:
         try:
             intact.append(inspect_checkpoint(path, for_resume=True))
         except DamagedCheckpoint as exc:
             problems.append(str(exc))
+            _note_damaged(path)
             log.warning("%s", exc)
     if not intact:
         raise DamagedCheckpoint(
@@ -544,5 +762,6 @@ def resume_checkpoint(checkpoints: str | Path, first: str | Path | None = None) 
 
 
 def reliability_callbacks(last_path: str | Path) -> list[L.Callback]:
-    """The callbacks every ``fit`` gets: RNG state in checkpoints, divergence guard, preemption checkpoint."""
-    return [RandomStateCheckpoint(), DivergenceGuard(), PreemptionCheckpoint(last_path)]
+    """The callbacks every ``fit`` gets: RNG state in checkpoints, divergence guard, the validation state in
+    checkpoints, preemption (and Ctrl-C) checkpoint."""
+    return [RandomStateCheckpoint(), DivergenceGuard(), ValidationState(), PreemptionCheckpoint(last_path)]
