@@ -29,7 +29,9 @@ The file carries its metadata (expert names, image size, crop, chosen path) as `
 from __future__ import annotations
 
 import argparse
+import io
 import json
+import math
 import sys
 import warnings
 from dataclasses import dataclass
@@ -190,8 +192,6 @@ def export_policy(
         **(metadata or {}),
     }
     fallback_reason = None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
     with torch.no_grad():
         if method in ("export", "auto"):
             try:
@@ -206,8 +206,9 @@ def export_policy(
             else:
                 diffs = check_parity(program.module(), module, image_size, atol, device)
                 meta["method"] = "export"
-                torch.export.save(program, tmp, extra_files={METADATA: json.dumps(meta)})
-                tmp.replace(out)
+                buffer = io.BytesIO()
+                torch.export.save(program, buffer, extra_files={METADATA: json.dumps(meta)})
+                _write_program(out, buffer)
                 return ExportResult(out, "export", diffs)
         with (
             warnings.catch_warnings()
@@ -219,11 +220,24 @@ def export_policy(
         meta["method"] = "torchscript"
         if fallback_reason:
             meta["fallback_reason"] = fallback_reason
+        buffer = io.BytesIO()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)
-            torch.jit.save(traced, str(tmp), _extra_files={METADATA: json.dumps(meta)})
-        tmp.replace(out)
+            torch.jit.save(traced, buffer, _extra_files={METADATA: json.dumps(meta)})
+        _write_program(out, buffer)
         return ExportResult(out, "torchscript", diffs, fallback_reason)
+
+
+def _write_program(out: Path, buffer: io.BytesIO) -> None:
+    """The serialized program, written through moedrive's one atomic writer.
+
+    torch's zip writer only ever writes to memory here: writing by path, a full disk made it abort the
+    process (exit 134) and leave a partial file; now a failed write raises
+    :class:`moedrive.runs.FileWriteError` (one line naming ``out``; an earlier ``out`` is kept).
+    """
+    from moedrive.runs import atomic_write_bytes
+
+    atomic_write_bytes(out, buffer.getvalue(), what="exported policy")
 
 
 def load_exported(path: str | Path, device: str = "cpu") -> tuple[Any, dict[str, Any]]:
@@ -267,10 +281,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--atol", type=float, default=1e-5, help="largest allowed |exported - eager| (m)")
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
+    from moedrive.runs import FileWriteError
 
+    try:
+        return _export(args)
+    except FileWriteError as exc:  # a full disk: one line naming the file, the earlier one kept
+        print(f"moedrive export: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _export(args: argparse.Namespace) -> int:
     from moedrive.inference import load_policy
 
-    policy, checkpoint = load_policy(args.ckpt, {"tau": args.tau} if args.tau is not None else None)
+    ckpt = Path(args.ckpt).expanduser()
+    if not ckpt.exists():
+        raise ExportError(f"--ckpt {args.ckpt}: no such file")
+    if not ckpt.is_file():
+        raise ExportError(f"--ckpt {args.ckpt}: not a file (a checkpoint such as RUN/checkpoints/last.ckpt)")
+    if not math.isfinite(args.atol) or args.atol < 0:
+        raise ExportError(f"--atol {args.atol}: must be a finite number >= 0")
+    if args.tau is not None and not math.isfinite(args.tau):
+        raise ExportError(f"--tau {args.tau}: must be a finite number")
+    out = Path(args.out)
+    if out.is_dir():
+        raise ExportError(f"--out {args.out}: is a folder; give a file name such as {out / 'policy.pt2'}")
+    try:
+        policy, checkpoint = load_policy(args.ckpt, {"tau": args.tau} if args.tau is not None else None)
+    except (FileNotFoundError, IsADirectoryError) as exc:
+        raise ExportError(f"--ckpt {args.ckpt}: {exc}") from None
     dataset = (checkpoint.get("datamodule_hyper_parameters") or {}).get("dataset") or {}
     if dataset.get("image_size") is None:
         raise ExportError(f"{args.ckpt}: records no data.dataset.image_size")

@@ -11,7 +11,6 @@ unless ``--routes-total`` says otherwise; it is printed beside the scores and wr
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -81,9 +80,22 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _json_out(text: str | None) -> Path | None:
+    """``--json OUT``, checked before any scoring: a file path, not a folder."""
+    if not text:
+        return None
+    out = Path(text).expanduser()
+    if out.is_dir():
+        raise ResultsFormatError(
+            f"--json {text}: is a folder; give a file name such as {out / 'scores.json'}"
+        )
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
+        out = _json_out(args.json)
         files = results_files(args.results)
         parts = [(str(f), load_results(f)) for f in files]
         data = merge_results(parts)
@@ -100,6 +112,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ResultsFormatError, ValueError) as exc:
         print(f"moedrive b2d-score: error: {exc}", file=sys.stderr)
         return 2
+    except (TypeError, KeyError, IndexError, AttributeError, OverflowError, RecursionError) as exc:
+        # a file of the right outline whose values have shapes the checks did not foresee: still one line
+        where = files[0] if len(files) == 1 else f"{len(files)} files"
+        print(
+            f"moedrive b2d-score: error: {where}: not a Bench2Drive results file "
+            f"({type(exc).__name__}: {str(exc)[:200]})",
+            file=sys.stderr,
+        )
+        return 2
     result["sources"] = [str(f) for f in files]
     print(format_report(result, source))
     warnings = warnings_for(result)
@@ -110,10 +131,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     for warning in warnings:
         print(f"moedrive b2d-score: warning: {warning}", file=sys.stderr)
-    if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    if out is not None:
+        from moedrive.runs import FileWriteError, write_json
+
+        try:  # atomically: a full disk keeps the previous OUT intact
+            write_json(out, result, what="scores")
+        except FileWriteError as exc:
+            print(f"moedrive b2d-score: error: {exc}", file=sys.stderr)
+            return 1
     return 0
 
 

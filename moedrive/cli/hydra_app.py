@@ -7,6 +7,7 @@ the resolved ``config.yaml``, ``checkpoints/{last,best}.ckpt`` and ``metrics.jso
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import json
 import logging
@@ -142,6 +143,45 @@ def prepare_run(cfg: DictConfig, verb: str, run_dir: Path) -> tuple[DictConfig, 
     return cfg, resume_from
 
 
+#: Set (through ``hydra.job.env_set``) when moedrive, not Hydra, writes the job's ``.hydra/`` files.
+HYDRA_SUBDIR_ENV = "MOEDRIVE_HYDRA_SUBDIR"
+HYDRA_SUBDIR = ".hydra"
+
+
+def hydra_subdir_overrides(positional: list[str]) -> list[str]:
+    """Hydra overrides that move the writing of ``<run>/.hydra/`` from Hydra into the job, after its checks.
+
+    Hydra writes ``.hydra/config.yaml`` (and ``hydra.yaml``, ``overrides.yaml``) into the run folder before the
+    task starts, so a command refused by the job's checks (another config in a finished run's folder, a folder
+    in use) would still replace a finished run's record. moedrive turns that off (``hydra.output_subdir=null``)
+    and writes the same three files itself once the checks have passed (:func:`save_hydra_files`). An explicit
+    ``hydra.output_subdir=...`` on the command line is left to Hydra.
+    """
+    if any(o.lstrip("+~").startswith("hydra.output_subdir=") for o in positional):
+        return []
+    return ["hydra.output_subdir=null", f"++hydra.job.env_set.{HYDRA_SUBDIR_ENV}={HYDRA_SUBDIR}"]
+
+
+def save_hydra_files(cfg: DictConfig, run_dir: Path) -> None:
+    """Write what Hydra would have written to ``<run>/.hydra/`` (the composed config, Hydra's node, the task
+    overrides), atomically, from the rank-0 process only (see :func:`hydra_subdir_overrides`)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from moedrive.runs import atomic_write_text, process_rank
+
+    subdir = os.environ.get(HYDRA_SUBDIR_ENV)
+    if not subdir or process_rank() != 0 or HydraConfig.get().output_subdir is not None:
+        return
+    hydra_cfg = HydraConfig.instance().cfg
+    hydra_node = OmegaConf.create(OmegaConf.to_container(hydra_cfg, resolve=False))
+    with contextlib.suppress(Exception):  # the record says where the files are, as Hydra's own would
+        hydra_node.hydra.output_subdir = subdir
+    folder = run_dir / subdir
+    atomic_write_text(folder / "config.yaml", OmegaConf.to_yaml(cfg))
+    atomic_write_text(folder / "hydra.yaml", OmegaConf.to_yaml(hydra_node))
+    atomic_write_text(folder / "overrides.yaml", OmegaConf.to_yaml(HydraConfig.get().overrides.task))
+
+
 def weights_from_checkpoint(verb: str, cfg: DictConfig, resume_from: Path | None) -> Any:
     """A context in which image encoders skip ImageNet weights, when a checkpoint is about to supply every weight.
 
@@ -233,8 +273,10 @@ def _run_verb_in_folder(cfg: DictConfig) -> dict[str, Any] | None:
         raise ConfigSelectionError(f"command={verb!r}; use one of {VERBS}")
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     route_library_logs()  # each Lightning log line once (Hydra's console + moedrive.log), see moedrive.cli.logs
+    composed = cfg
     cfg, resume_from = prepare_run(cfg, verb, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    save_hydra_files(composed, run_dir)  # only now: a refused command leaves the folder's .hydra/ as it was
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
     with weights_from_checkpoint(verb, cfg, resume_from):
@@ -539,22 +581,32 @@ def main(verb: str, overrides: list[str], reinvoked: bool = False) -> int:
     multirun = "-m" in flags or "--multirun" in flags
     register_parts_with_hydra()
     register_resolvers()
+    if not reinvoked:
+        from moedrive.cli.checks import check_config_sources
+
+        check_config_sources(flags)  # a user's -cd/-cp folder: no Python tags, before Hydra reads a file
     if not reinvoked and not {"--help", "-h", "--hydra-help", "--info", "-i", "--cfg", "-c"} & set(flags):
         positional = [*positional, *preflight(verb, positional, multirun)]
-    extra = [] if reinvoked else naming_overrides(positional, multirun)
+    extra = (
+        [] if reinvoked else [*naming_overrides(positional, multirun), *hydra_subdir_overrides(positional)]
+    )
 
     @hydra.main(config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config", version_base="1.3")
     def _app(cfg: DictConfig) -> float | None:
+        import yaml
+
         from moedrive.cli.callbacks import failed_job, sweep_objective
+        from moedrive.cli.checks import yaml_error_line
 
         try:  # the monitored metric: what an optimising sweeper (hydra/sweeper=optuna) minimises
             return sweep_objective(run_verb(cfg), cfg)
-        except UserError as exc:
+        except (UserError, yaml.YAMLError) as exc:
             if debug:
                 traceback.print_exc()
-            print(f"moedrive: error: {exc}", file=sys.stderr, flush=True)
+            message = yaml_error_line(exc) if isinstance(exc, yaml.YAMLError) else str(exc)
+            print(f"moedrive: error: {message}", file=sys.stderr, flush=True)
             if multirun:  # one failed row in the sweep's table; the other jobs go on
-                return failed_job(cfg, exc)
+                return failed_job(cfg, UserError(message))
             raise SystemExit(2) from None
         except Exception as exc:
             if not multirun:

@@ -13,6 +13,7 @@ Everything is generated in memory from ``seed`` and the split, so two runs see i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,6 +47,8 @@ CUE_BOXES = {
 }
 _SPLIT_IDS = {"train": 0, "val": 1, "test": 2}
 LABEL_RULES = ("last", "first", "duplicate")
+MAX_NOISE = 255.0
+"""Largest per-pixel noise std (0-255 scale): beyond it the images are noise."""
 """``duplicate``: a train sample with two subsets appears once per label; val/test use ``last``."""
 
 
@@ -82,8 +85,10 @@ class SyntheticConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
                 raise ValueError(f"{key}.{name}={value!r}: must be in [0, 1]")
-        if not isinstance(self.noise, (int, float)) or self.noise < 0:
-            raise ValueError(f"{key}.noise={self.noise!r}: must be >= 0")
+        noise_ok = isinstance(self.noise, (int, float)) and not isinstance(self.noise, bool)
+        if not noise_ok or not math.isfinite(self.noise) or not 0.0 <= self.noise <= MAX_NOISE:
+            # NaN would pass a `< 0` test and turn every image into zeros (NaN cast to uint8)
+            raise ValueError(f"{key}.noise={self.noise!r}: must be a finite number in [0, {MAX_NOISE:g}]")
         if self.label_rule not in LABEL_RULES:
             raise ValueError(f"{key}.label_rule={self.label_rule!r}: must be one of {', '.join(LABEL_RULES)}")
         if not isinstance(self.augment, bool):

@@ -299,7 +299,12 @@ def route_abilities(scenario_name: str, table: str = "bench2drive") -> tuple[str
 
 
 def _number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int beyond float range (10**400)
+        return False
 
 
 def _validated_records(data: Any, source: str) -> list[dict[str, Any]]:
@@ -552,19 +557,85 @@ def score_results(
     }
 
 
+MAX_JSON_DEPTH = 64
+"""Deepest nesting of arrays/objects read from a results file (a leaderboard file nests 6 deep)."""
+MAX_INT_DIGITS = 30
+"""Longest integer read from a results file; beyond it a number is refused, not converted (10**400)."""
+_JSON_STRING_RE = re.compile(r'"(?:[^"\\]|\\.)*"')
+_JSON_BRACKETS_RE = re.compile(r"[\[\]{}]")
+
+
+def json_depth(text: str) -> int:
+    """The deepest nesting of arrays and objects in JSON ``text`` (brackets inside strings do not count)."""
+    depth = deepest = 0
+    for bracket in _JSON_BRACKETS_RE.findall(_JSON_STRING_RE.sub("", text)):
+        depth += 1 if bracket in "[{" else -1
+        deepest = max(deepest, depth)
+    return deepest
+
+
+def _refuse_number(source: str, text: str, why: str) -> Any:
+    shown = text if len(text) <= 24 else f"{text[:12]}...{text[-4:]} ({len(text)} characters)"
+    raise ResultsFormatError(f"{source}: number {shown} {why}")
+
+
+def parse_results_json(text: str, source: str = "results") -> dict[str, Any]:
+    """Strict JSON of a results file: a top-level object, nesting up to :data:`MAX_JSON_DEPTH`, finite numbers
+    only (no ``NaN``/``Infinity``, no float overflow such as ``1e400``), integers of at most
+    :data:`MAX_INT_DIGITS` digits. Anything else raises :class:`ResultsFormatError` naming ``source``."""
+    depth = json_depth(text)
+    if depth > MAX_JSON_DEPTH:
+        raise ResultsFormatError(
+            f"{source}: nested {depth} levels deep; a results file nests at most {MAX_JSON_DEPTH}"
+        )
+
+    def parse_int(digits: str) -> int:
+        if len(digits.lstrip("-")) > MAX_INT_DIGITS:
+            _refuse_number(source, digits, f"has more than {MAX_INT_DIGITS} digits")
+        return int(digits)
+
+    def parse_float(digits: str) -> float:
+        value = float(digits)
+        if not math.isfinite(value):
+            _refuse_number(source, digits, "is outside the range of a float")
+        return value
+
+    def parse_constant(name: str) -> Any:
+        raise ResultsFormatError(f"{source}: {name} is not a JSON number (the file must hold finite numbers)")
+
+    try:
+        data = json.loads(text, parse_int=parse_int, parse_float=parse_float, parse_constant=parse_constant)
+    except json.JSONDecodeError as exc:
+        raise ResultsFormatError(f"{source}: not valid JSON ({exc})") from exc
+    except RecursionError:  # deeper than Python's parser goes, despite the depth check (odd text)
+        raise ResultsFormatError(f"{source}: nested too deeply to read") from None
+    if not isinstance(data, Mapping):
+        raise ResultsFormatError(
+            f"{source}: a results file is a JSON object (with _checkpoint.records), got a JSON "
+            f"{_JSON_TYPE_NAMES.get(type(data), type(data).__name__)}"
+        )
+    return data
+
+
+_JSON_TYPE_NAMES = {list: "array", str: "string", int: "number", float: "number", bool: "boolean"}
+_JSON_TYPE_NAMES[type(None)] = "null"
+
+
 def load_results(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read one results JSON file.
+    """Read one results JSON file (:func:`parse_results_json`).
 
     Raises:
-        ResultsFormatError: unreadable or not JSON (the message names the path).
+        ResultsFormatError: unreadable, not JSON, or not a results object (the message names the path).
     """
+    source = os.fspath(path)
     try:
         with open(path, encoding="utf-8") as f:
-            return json.load(f)
+            text = f.read()
     except OSError as exc:
-        raise ResultsFormatError(f"{os.fspath(path)}: cannot read: {exc.strerror or exc}") from exc
-    except json.JSONDecodeError as exc:
-        raise ResultsFormatError(f"{os.fspath(path)}: not valid JSON ({exc})") from exc
+        raise ResultsFormatError(f"{source}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ResultsFormatError(f"{source}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+    return parse_results_json(text, source)
 
 
 def results_files(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:

@@ -6,6 +6,7 @@ expert logs); nothing is computed twice or filled in by hand.
 
 from __future__ import annotations
 
+import io
 import json
 from collections import Counter
 from collections.abc import Mapping, Sequence
@@ -14,7 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from moedrive.evaluation.figures import save_figure
 from moedrive.evaluation.tables import router_accuracy_table, utilization_table
+from moedrive.runs import atomic_write_bytes, atomic_write_text
 from moedrive.scenarios import EMBEDDED_SCENARIO_TYPE_SUBSETS, EXPERT_COLOURS, SUBSET_TITLES, SUBSETS
 
 _FALLBACK = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114, 178), (213, 94, 0)]
@@ -79,7 +82,7 @@ def plot_ds_vs_tau(points: Sequence[tuple[float, float, float]], path: Path) -> 
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -101,7 +104,7 @@ def plot_utilization_per_ability(
     ax.set_title("GEMINUS expert utilisation per ability (closed loop)")
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -160,7 +163,9 @@ def qualitative_grid(panels: Sequence[Any], experts: list[str], path: Path) -> N
         draw.rectangle([x, 4, x + 10, 14], fill=expert_colour(name, i))
         draw.text((x + 14, 3), name, fill=(0, 0, 0))
         x += 16 + 7 * len(name)
-    grid.save(path)
+    buffer = io.BytesIO()
+    grid.save(buffer, format=Path(path).suffix.lstrip(".").upper() or "PNG")
+    atomic_write_bytes(path, buffer.getvalue(), what="figure")
 
 
 # -- markdown / json -------------------------------------------------------------------------------------------
@@ -209,7 +214,7 @@ def open_loop_table(open_loop: Mapping[str, Mapping[str, Any]]) -> str:
 def write_report(out_dir: Path, report: Mapping[str, Any], geminus_metrics: Mapping[str, Any] | None) -> Path:
     """``report.md`` + ``report.json`` in ``out_dir`` from the collected figures."""
     out_dir = Path(out_dir)
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out_dir / "report.json", json.dumps(report, indent=2) + "\n", what="report")
     meta = report["meta"]
     lines = [
         "# moedrive demo: GEMINUS and its ablations in the embedded simulator",
@@ -265,5 +270,5 @@ def write_report(out_dir: Path, report: Mapping[str, Any], geminus_metrics: Mapp
         "",
     ]
     path = out_dir / "report.md"
-    path.write_text("\n".join(lines))
+    atomic_write_text(path, "\n".join(lines), what="report")
     return path

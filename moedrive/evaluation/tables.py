@@ -69,4 +69,6 @@ def write_tables(metrics: dict[str, Any], path: Path) -> None:
         utilization_table(metrics),
         "",
     ]
-    Path(path).write_text("\n".join(text))
+    from moedrive.runs import atomic_write_text
+
+    atomic_write_text(Path(path), "\n".join(text), what="tables")

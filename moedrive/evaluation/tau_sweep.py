@@ -37,6 +37,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from moedrive.evaluation.figures import save_figure
 from moedrive.models.routers import ThresholdRouter, normalized_entropy
 from moedrive.scenarios import EXPERT_COLOURS as SCENE_EXPERT_COLOURS
 from moedrive.scenarios import SUBSET_TITLES
@@ -421,8 +422,7 @@ def plot_metrics_vs_tau(results: Mapping[str, Mapping[str, Any]], path: str | Pa
     ax_route.grid(alpha=0.3)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
     return path
 
@@ -459,8 +459,7 @@ def plot_utilization_vs_tau(results: Mapping[str, Mapping[str, Any]], path: str 
     ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
     return path
 
@@ -477,8 +476,11 @@ def write_sweep(
         "metrics_plot": out / "metrics_vs_tau.png",
         "utilization_plot": out / "utilization_vs_tau.png",
     }
-    paths["json"].write_text(json.dumps(dict(results), indent=2) + "\n")
-    paths["markdown"].write_text(markdown_table(results, title))
+    from moedrive.runs import atomic_write_text
+
+    # each file atomically (moedrive.runs): a full disk keeps the previous one and raises FileWriteError
+    atomic_write_text(paths["json"], json.dumps(dict(results), indent=2) + "\n", what="tau sweep")
+    atomic_write_text(paths["markdown"], markdown_table(results, title), what="tau sweep table")
     plot_metrics_vs_tau(results, paths["metrics_plot"])
     plot_utilization_vs_tau(results, paths["utilization_plot"])
     return paths
