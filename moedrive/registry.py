@@ -138,13 +138,20 @@ def load_plugins(force: bool = False, strict: bool = True) -> list[str]:
             _skipped.append(ep.name)
             continue
         _loading_plugin = dist
+        before = {kind: set(reg._entries) for kind, reg in REGISTRIES.items()}
         try:
             ep.load()
+            shadowing = _shadowed_preset(before)
+            if shadowing:
+                raise RegistryError(shadowing)
         except Exception as exc:  # noqa: BLE001 - reported with the plugin's name
             _failures[ep.name] = (
                 f"moedrive plugin {ep.name!r} (from {dist}, entry point {ep.value!r}) failed to load: "
                 f"{type(exc).__name__}: {exc}"
             )
+            for kind, reg in REGISTRIES.items():  # none of a refused plugin's parts stays selectable
+                for name in set(reg._entries) - before[kind]:
+                    reg.unregister(name)
             continue
         finally:
             _loading_plugin = None
@@ -152,6 +159,54 @@ def load_plugins(force: bool = False, strict: bool = True) -> list[str]:
     if strict and _failures:
         raise _failure_error()
     return loaded
+
+
+#: The config groups of ``conf/`` (shipped as ``moedrive.conf``) whose YAML presets select a part of each
+#: registry: a plugin part of the same name as one of these presets would be listed but never used (the YAML
+#: wins in Hydra's group), so it is refused at discovery (:func:`_shadowed_preset`).
+PRESET_GROUPS: dict[str, tuple[str, ...]] = {
+    "encoders": ("model/image_encoder", "model/measurement_encoder"),
+    "routers": ("model/router",),
+    "experts": ("model/experts",),
+    "datasets": ("data",),
+}
+CONFIG_PACKAGE = "moedrive.conf"
+
+
+def builtin_presets(kind: str) -> dict[str, str]:
+    """``name -> conf/<group>/<name>.yaml`` of the YAML presets in the config groups of registry ``kind``."""
+    from importlib import resources
+
+    try:
+        root = resources.files(CONFIG_PACKAGE)
+    except ModuleNotFoundError:  # pragma: no cover - a build without its configs
+        return {}
+    presets: dict[str, str] = {}
+    for group in PRESET_GROUPS.get(kind, ()):
+        folder = root.joinpath(*group.split("/"))
+        if not folder.is_dir():
+            continue
+        for item in folder.iterdir():
+            if item.name.endswith(".yaml"):
+                presets.setdefault(item.name[: -len(".yaml")], f"conf/{group}/{item.name}")
+    return presets
+
+
+def _shadowed_preset(before: Mapping[str, set[str]]) -> str | None:
+    """The first part registered since ``before`` whose name is a built-in YAML preset's, as a message."""
+    for kind, reg in REGISTRIES.items():
+        added = sorted(set(reg._entries) - before[kind])
+        if not added:
+            continue
+        presets = builtin_presets(kind)
+        for name in added:
+            if name in presets:
+                entry = reg._entries[name]
+                return (
+                    f"{reg.kind} {name!r} ({entry.module}.{entry.cls.__qualname__}) has the name of moedrive's "
+                    f"built-in preset {presets[name]}, which would be used instead; rename the part"
+                )
+    return None
 
 
 def name_matches(name: str, pattern: str) -> bool:

@@ -82,3 +82,59 @@ def test_broken_plugin_fails_loudly_with_its_name(monkeypatch):
     assert "'broken'" in str(err.value) and "not_a_module_anywhere" in str(err.value)
     monkeypatch.undo()
     registry.load_plugins(force=True)  # restore the real plugins
+
+
+def _plugin_registering(kind: str, part_name: str):
+    """A fake ``moedrive.plugins`` entry point whose module registers one part (a temporary registration)."""
+
+    class ShadowPart:
+        def __init__(self, config):
+            self.config = config
+
+    class ShadowEntryPoint:
+        name = "shadow"
+        value = "shadow_plugin.parts"
+        dist = None
+
+        def load(self):
+            getattr(registry, f"register_{kind}")(part_name, config=_Cfg)(ShadowPart)
+            registry.register_router("shadow_extra", config=_Cfg)(ShadowPart)  # a second, harmless part
+
+    return ShadowEntryPoint()
+
+
+@pytest.mark.parametrize(
+    ("kind", "name", "builtin"),
+    [
+        ("encoder", "small", "conf/model/image_encoder/small.yaml"),
+        ("dataset", "embedded", "conf/data/embedded.yaml"),
+        ("router", "dual_aware", "moedrive.models.routers.DualAwareRouter"),
+        ("dataset", "synthetic", "moedrive.parts.synthetic"),
+    ],
+)
+def test_a_plugin_part_named_like_a_builtin_preset_or_part_is_refused_naming_both(
+    monkeypatch, kind, name, builtin
+):
+    kinds = {"encoder": registry.ENCODERS, "dataset": registry.DATASETS, "router": registry.ROUTERS}
+    builtin_before = kinds[kind]._entries.get(name)
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda group: [_plugin_registering(kind, name)])
+    try:
+        with pytest.raises(PluginLoadError) as err:
+            registry.load_plugins(force=True)
+        message = str(err.value)
+        assert "\n" not in message
+        assert message.startswith("moedrive plugin 'shadow' (from shadow, entry point 'shadow_plugin.parts')")
+        assert f"'{name}'" in message and builtin in message  # both: the plugin's part and the built-in
+        if builtin.startswith("conf/"):
+            assert f"{__name__}._plugin_registering.<locals>.ShadowPart" in message
+            assert "rename the part" in message
+        else:  # a built-in part's own name: the registry's duplicate check names both classes
+            assert "registered again by" in message and "ShadowPart" in message
+        # refused at discovery: none of the plugin's parts is selectable, the built-in is untouched
+        assert kinds[kind]._entries.get(name) is builtin_before
+        assert "shadow_extra" not in registry.ROUTERS._entries
+        assert "MOEDRIVE_DISABLE_PLUGINS=shadow" in message
+    finally:
+        monkeypatch.undo()
+        registry.load_plugins(force=True)  # the real plugins again
+    assert "random_routing" in registry.ROUTERS.list()
