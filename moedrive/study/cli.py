@@ -498,9 +498,7 @@ def plan_components(plan_from: str | None) -> tuple[dict[str, float], str]:
     try:
         report = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise SystemExit(
-            f"moedrive study: error: --plan-from {plan_from}: cannot read {path} ({exc})"
-        ) from None
+        raise _fail(f"--plan-from {plan_from}: cannot read {path} ({exc})") from None
     comps = (report.get("components") or {}).get("driving_score")
     keys = ("model", "route_x_variant", "residual")
     if not isinstance(comps, dict) or any(not isinstance(comps.get(k), (int, float)) for k in keys):

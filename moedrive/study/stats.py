@@ -372,8 +372,8 @@ def _estimate(
         se, df = f["se"], f["df"]
     else:
         # no variance of its own: Wilson for a single bounded row, MOVER over the rows otherwise
-        if single and design.bounded:
-            w = next(iter(used.values()))
+        w = next(iter(used.values()))
+        if single and (design.bounded or 0.0 <= w * mean <= 100.0):  # a percentage (the MultiAbility mean)
             wl, wh = wilson(w * mean, n_routes, confidence)
             lo, hi = (wl, wh) if w > 0 else (-wh, -wl)
             method = f"Wilson score interval, n = {n_routes} routes (a row without variance)"

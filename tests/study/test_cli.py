@@ -88,3 +88,30 @@ def test_a_run_is_reused_only_with_the_same_fit_overrides():
     assert cli._same_overrides(recorded, wanted)
     assert not cli._same_overrides({**recorded, "model/image_encoder": "test_resnet"}, wanted)
     assert not cli._same_overrides({**recorded, "data.dataset.max_samples": "300"}, wanted)
+
+
+def test_plan_prints_the_power_and_the_estimate_and_trains_nothing(tmp_path, capsys):
+    from moedrive.study import stats
+
+    assert cli.main(["--plan", "--out", str(tmp_path / "never")]) == 0
+    out = capsys.readouterr().out
+    expected = stats.power_analysis(stats.DEFAULT_COMPONENTS, 5, 100, 10)
+    assert f"is {expected['detectable_difference']:.1f} DS" in out and "defaults" in out
+    assert "estimate on an idle machine" in out and not (tmp_path / "never").exists()
+    # a previous study's components: a larger seed variance needs more seeds
+    comps = {"model": 40.0, "route": 500.0, "route_x_variant": 20.0, "residual": 200.0}
+    (tmp_path / "report.json").write_text(json.dumps({"components": {"driving_score": comps}}))
+    plan = cli.plan(cli.parse_args(["--plan", "--plan-from", str(tmp_path)]))
+    assert plan["components"] == comps and plan["source"].endswith("report.json")
+    assert plan["power"]["detectable_difference"] > expected["detectable_difference"]
+    assert plan["power"] == stats.power_analysis(comps, 5, 100, 10)
+
+
+def test_plan_from_a_folder_without_components_ends_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--plan", "--plan-from", str(tmp_path)])
+    assert exc.value.code == 2 and "cannot read" in capsys.readouterr().err
+    (tmp_path / "report.json").write_text(json.dumps({"variants": {}}))
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--plan", "--plan-from", str(tmp_path)])
+    assert exc.value.code == 2 and "has no components.driving_score" in capsys.readouterr().err

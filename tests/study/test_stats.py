@@ -232,3 +232,13 @@ def test_seed_spread_and_pair_keys():
         ("geminus", "single_expert"),
         ("geminus", "vanilla_moe"),
     ]
+
+
+def test_a_row_varying_only_by_type_is_no_zero_width_interval():
+    """The privileged expert's MultiAbility shares: 100% success, weights that differ by type only (some above
+    100): no variance within types, so no t interval; Wilson on the mean, which is a percentage."""
+    codes = np.repeat([0, 1], 10)
+    shares = np.where(codes == 0, 150.0, 50.0)[None, None, :]  # mean 100
+    row = stats.analyse(shares, ["expert"], codes)["variants"]["expert"]
+    assert row["mean"] == pytest.approx(100.0) and "Wilson" in row["method"]
+    assert row["lo"] == pytest.approx(stats.wilson(100.0, 20)[0]) and row["hi"] == pytest.approx(100.0)
