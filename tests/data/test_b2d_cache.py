@@ -210,7 +210,11 @@ def test_entry_that_decodes_wrong_is_named(tree: Path) -> None:
     frames.write_bytes(other + blob)
     entries[0, 1:4] = (0, len(other), zlib.crc32(other))
     np.save(cache.directory / "entries.npy", entries)
-    cache = FrameCache.open(index, SIZE, None)
+    with pytest.raises(
+        CacheEntryError, match=r"entries\.npy fails its content check"
+    ):  # opening sees the edit
+        FrameCache.open(index, SIZE, None)
+    cache = FrameCache(cache.directory, cache.clip_names, list(cache.clip_starts), cache.meta)  # past it
     with pytest.raises(CacheEntryError, match=f"entry 0 of clip .*decodes to {SIZE[1]}x{SIZE[0] + 1}"):
         cache.frame(0, 0)
 

@@ -24,7 +24,9 @@ sample, twice the source JPEG), ``png`` and ``webp`` (lossless: larger than the 
 Memory: a scan worker holds one frame at a time; a reader holds a file descriptor and the (memory-mapped) entry
 table, and reads one entry per sample with ``os.pread`` -- nothing per clip.
 
-Integrity: every entry has its length and CRC-32 in the entry table. A short read, a CRC mismatch or an entry
+Integrity: ``meta.json`` records the sha256 of ``entries.npy`` and of its own content, checked when the cache is
+opened (a mismatch is a :class:`CacheIntegrityError` naming the file); every entry has its length and CRC-32 in
+the entry table. A short read, a CRC mismatch or an entry
 that does not decode to the cached size raises :class:`CacheEntryError`, which names the cache file, the clip,
 the entry's row and byte offset and the source JPEG it replaces. It is an error, not a fallback to the JPEG: a
 corrupt cache is a broken disk or an interrupted copy, and training on silently mixed inputs would hide it.
@@ -51,7 +53,8 @@ import numpy as np
 from PIL import Image
 
 from moedrive.data.bench2drive.clips import CAMERA_DIR
-from moedrive.data.bench2drive.errors import IndexFormatError
+from moedrive.data.bench2drive.errors import IndexFormatError, IndexIntegrityError
+from moedrive.runs import atomic_write_text
 
 if TYPE_CHECKING:
     from moedrive.data.bench2drive.index import StoredIndex
@@ -64,12 +67,16 @@ DEFAULT_QUALITY = 90
 """JPEG quality of the cache. On the benchmark's photo-like 1600x900 frames the re-encoded 256x900 frame is a fifth
 of the source JPEG's bytes and differs from the decoded source by 5.4 grey levels RMS (4.4 at quality 95, for 45 %
 more bytes): the fine texture and sensor noise are what JPEG drops (docs/performance.md, "Frame cache")."""
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: meta.json records the sha256 of entries.npy and of itself
 ENTRY_COLUMNS = ("clip", "offset", "length", "crc32", "frame", "source_bytes")
 
 
 class CacheEntryError(IndexFormatError):
     """A cache entry is truncated, garbled or not the cached size (the message names the entry)."""
+
+
+class CacheIntegrityError(CacheEntryError, IndexIntegrityError):
+    """The cache's meta.json or entries.npy differs from the sha256 recorded when it was written."""
 
 
 def user_cache_base() -> Path:
@@ -255,6 +262,7 @@ def write_cache_meta(
     entries = np.concatenate(parts) if parts else np.zeros((0, len(ENTRY_COLUMNS)), np.int64)
     tmp = directory / f".entries.{os.getpid()}.tmp.npy"
     np.save(tmp, entries, allow_pickle=False)
+    entries_sha256 = _file_sha256(tmp)
     os.replace(tmp, directory / "entries.npy")
     meta = {
         "version": CACHE_VERSION,
@@ -270,11 +278,45 @@ def write_cache_meta(
         "source_jpeg_bytes": source_bytes,
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "clips": clips,
+        "entries_sha256": entries_sha256,
     }
-    tmp_meta = directory / f".meta.json.{os.getpid()}.tmp"
-    tmp_meta.write_text(json.dumps(meta, indent=1), encoding="utf-8")
-    os.replace(tmp_meta, directory / "meta.json")
+    meta["meta_sha256"] = _meta_digest(meta)
+    atomic_write_text(directory / "meta.json", json.dumps(meta, indent=1))
     return meta
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _meta_digest(meta: dict[str, Any]) -> str:
+    body = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def verify_cache(directory: Path, meta: dict[str, Any]) -> None:
+    """Check the variant's meta.json and entries.npy against the sha256 recorded when they were written (each
+    frame's bytes carry their own CRC-32, checked on every read).
+
+    Raises:
+        CacheIntegrityError: naming the file whose bytes changed.
+    """
+    checks = (
+        (directory / "meta.json", _meta_digest(meta), meta.get("meta_sha256"), "the cache metadata"),
+        (directory / "entries.npy", None, meta.get("entries_sha256"), "the cache's entry table"),
+    )
+    for path, actual, recorded, what in checks:
+        actual = actual if actual is not None else _file_sha256(path)
+        if actual != recorded:
+            raise CacheIntegrityError(
+                f"frame cache file {path} fails its content check (sha256 {actual[:16]}, recorded "
+                f"{str(recorded)[:16]}): {what} changed after it was written; rebuild the cache with "
+                "`moedrive data index ROOT --cache` or train with data.dataset.cache=false"
+            )
 
 
 # --- reading ------------------------------------------------------------------------------------------------------
@@ -348,6 +390,7 @@ class FrameCache:
                 missing[0] if missing else "entries.npy",
             )
             return None
+        verify_cache(directory, meta)  # a corrupt cache is an error, not a silent fallback (see above)
         return cls(directory, [c.name for c in index.clips], [c.start for c in index.clips], meta)
 
     @property

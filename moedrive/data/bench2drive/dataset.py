@@ -331,7 +331,7 @@ class Bench2DriveDataset(Dataset):
         return [{key: values[i] for key, values in columns.items()} for i in range(ks.size)]
 
     def _reopen_teacher_features(self) -> np.ndarray:
-        index = load_index(self._index_dir)
+        index = load_index(self._index_dir, verify=False)  # checked when this dataset was made
         if index.build_id != self._build_id:
             raise IndexFormatError(
                 f"the index in {self._index_dir} was rebuilt (build {index.build_id}, "

@@ -28,6 +28,10 @@ class IndexFormatError(Bench2DriveError):
     """The files of a stored index are missing, unreadable or inconsistent with each other."""
 
 
+class IndexIntegrityError(IndexFormatError):
+    """An index or frame-cache file whose bytes differ from the sha256 recorded when it was written."""
+
+
 class CorruptJpegError(Bench2DriveError, ValueError):
     """A camera frame is not a complete, decodable JPEG."""
 

@@ -9,7 +9,9 @@ Layout in ``index_dir`` (by default the data root)::
     index_summary.json                 clip and sample counts per subset and split, skipped clips with reasons
 
 Nothing is pickled. Loading reads ``meta.json`` and the arrays and stats the clip folders (no annotation is
-reopened); an index whose options, format version or folder fingerprint differ is rebuilt.
+reopened); an index whose options, format version or folder fingerprint differ is rebuilt. ``meta.json`` records
+the sha256 of every array file and of its own content (``hashes``, ``meta_sha256``); loading checks them, and an
+index whose bytes changed after they were written is rebuilt with one warning naming the file.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from moedrive.data.bench2drive.archives import sha256_of
 from moedrive.data.bench2drive.cache import DEFAULT_FORMAT, DEFAULT_QUALITY, prepare_cache, write_cache_meta
 from moedrive.data.bench2drive.camera import camera_folders
 from moedrive.data.bench2drive.clips import (
@@ -44,6 +47,7 @@ from moedrive.data.bench2drive.errors import (
     ClipError,
     ConfigError,
     IndexFormatError,
+    IndexIntegrityError,
     NanHeadingError,
 )
 from moedrive.data.bench2drive.scan import CacheSpec, ClipScan, ScanOptions, scan_clip_or_error
@@ -53,7 +57,7 @@ from moedrive.types import TEACHER_FEATURE_DIM
 
 log = logging.getLogger(__name__)
 
-INDEX_VERSION = 2  # 2: image_stats (size and mtime of every camera file a sample reads)
+INDEX_VERSION = 3  # 2: image_stats (size and mtime of every camera file a sample reads); 3: content hashes
 _SAMPLE_ARRAYS = ("clip", "frame", "speed", "target_point", "command", "waypoints", "image_stats")
 _TEACHER_ARRAYS = ("teacher_feature", "teacher_value")
 _MEMMAPPED = ("teacher_feature",)  # large: shared through the page cache instead of copied into each worker
@@ -129,11 +133,41 @@ def _atomic_write_json(path: Path, payload: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(payload, indent=1))
 
 
-def load_index(index_dir: str | os.PathLike[str]) -> StoredIndex:
+def meta_digest(meta: dict[str, Any], key: str = "meta_sha256") -> str:
+    """sha256 of a meta.json's content without its own ``key`` (canonical JSON: sorted keys, no spaces)."""
+    body = {k: v for k, v in meta.items() if k != key}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _mismatch(path: Path, actual: str, recorded: object, what: str) -> IndexIntegrityError:
+    return IndexIntegrityError(
+        f"{path} fails its content check (sha256 {actual[:16]}, recorded {str(recorded)[:16]}): {what} changed "
+        "after it was written (a bad disk, an interrupted copy, an edit)"
+    )
+
+
+def _verify_index(directory: Path, meta: dict[str, Any], names: tuple[str, ...]) -> None:
+    """Check meta.json's own hash and every array file's sha256 against what meta.json recorded."""
+    if (actual := meta_digest(meta)) != meta.get("meta_sha256"):
+        raise _mismatch(directory / "meta.json", actual, meta.get("meta_sha256"), "the index metadata")
+    hashes = meta.get("hashes")
+    if not isinstance(hashes, dict):
+        raise IndexIntegrityError(f"{directory / 'meta.json'} records no content hashes")
+    for name in names:
+        path = directory / f"{name}.npy"
+        if (actual := sha256_of(path)) != hashes.get(path.name):
+            raise _mismatch(path, actual, hashes.get(path.name), "the index array")
+
+
+def load_index(index_dir: str | os.PathLike[str], *, verify: bool = True) -> StoredIndex:
     """Load a stored index (no annotation is read).
+
+    With ``verify`` (the default) meta.json and every array file are checked against the sha256 recorded when
+    the index was written (an index of another format version is not: it is rebuilt anyway).
 
     Raises:
         IndexFormatError: no index there, or its files are unreadable or inconsistent.
+        IndexIntegrityError: a file's bytes differ from what was written (an ``IndexFormatError``).
     """
     directory = Path(index_dir) / INDEX_DIRNAME
     meta_path = directory / "meta.json"
@@ -141,14 +175,24 @@ def load_index(index_dir: str | os.PathLike[str]) -> StoredIndex:
         raise IndexFormatError(f"no index in {directory}")
     try:
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        if not isinstance(meta, dict):
+            raise ValueError(f"meta.json is a JSON {type(meta).__name__}, not an object")
         names = _SAMPLE_ARRAYS + (_TEACHER_ARRAYS if meta["options"]["teacher"] else ())
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
+        raise IndexFormatError(f"unreadable index in {directory}: {exc}") from exc
+    try:
+        if verify and meta.get("version") == INDEX_VERSION:
+            _verify_index(directory, meta, names)
+    except OSError as exc:
+        raise IndexFormatError(f"unreadable index in {directory}: {exc}") from exc
+    try:
         arrays = {
             name: np.load(
                 directory / f"{name}.npy", allow_pickle=False, mmap_mode="r" if name in _MEMMAPPED else None
             )
             for name in names
         }
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         raise IndexFormatError(f"unreadable index in {directory}: {exc}") from exc
     n = meta.get("n_samples")
     wrong = {name: a.shape for name, a in arrays.items() if a.shape[:1] != (n,)}
@@ -274,6 +318,9 @@ def _write_index_files(tmp: Path, meta: dict[str, Any], scans: list[ClipScan], t
                 row += len(block)
             out.flush()
             del out
+    names = [*columns, *(_TEACHER_ARRAYS if teacher else ())]
+    meta["hashes"] = {f"{name}.npy": sha256_of(tmp / f"{name}.npy") for name in names}
+    meta["meta_sha256"] = meta_digest(meta)
     _atomic_write_json(tmp / "meta.json", meta)
 
 
@@ -355,7 +402,7 @@ def _build(
             f"cannot write the index into {index_dir} ({exc.strerror or exc}); the previous index is "
             "unchanged; free space or choose another index_dir / --out"
         ) from exc
-    index = load_index(index_dir)
+    index = load_index(index_dir, verify=False)  # just written and hashed
     if cache is not None:
         write_cache_meta(
             Path(cache.directory), index, cache.image_size, cache.crop, cache.format, cache.quality
@@ -443,6 +490,9 @@ def ensure_index(
         try:
             index = load_index(index_path)
             problem = index.staleness(root_path, options)
+        except IndexIntegrityError as exc:
+            log.warning("%s: rebuilding the index", exc)
+            problem = "its files failed their content check"
         except IndexFormatError as exc:
             problem = str(exc)
         if problem is None:
