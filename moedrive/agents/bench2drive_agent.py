@@ -3,9 +3,19 @@
 Run it with Bench2Drive's evaluation scripts (docs/carla_agent.md): ``TEAM_AGENT`` is this file, ``TEAM_CONFIG``
 an agent config (:mod:`moedrive.agents.config`). Each step, as TCP's Bench2Drive agent does and as training saw it:
 
-1. Camera ``rgb_front`` (1600x900, FOV 70, at x 0.80 m, z 1.60 m): CARLA's BGRA frame -> RGB, re-encoded as a
-   JPEG of the dataset's quality (20) and decoded, then :func:`moedrive.data.bench2drive.camera.prepare_camera`
-   with the checkpoint's ``image_size`` and ``camera_crop``.
+1. The cameras follow the checkpoint's ``data.dataset.camera`` (:data:`CAMERA_SENSORS`; a checkpoint without one,
+   e.g. trained on synthetic data, is ``rgb_front``; any other option is refused in ``setup`` in one line):
+
+   - ``rgb_front`` (1600x900, FOV 70, at x 0.80 m, z 1.60 m): CARLA's BGRA frame -> RGB, re-encoded as a JPEG
+     of the dataset's quality (20) and decoded, then :func:`moedrive.data.bench2drive.camera.prepare_camera`
+     with the checkpoint's ``image_size`` and ``camera_crop``;
+   - ``tcp_three``: ``CAM_FRONT``, ``CAM_FRONT_LEFT`` and ``CAM_FRONT_RIGHT`` at Bench2DriveZoo's TCP agent's
+     placements (1600x900, FOV 70; the side cameras at x 0.27 m, y -/+0.55 m, yaw -/+55 deg), and the image
+     built exactly as that agent's ``tick`` does (:func:`tcp_three_image`): each frame JPEG quality 20 (with
+     OpenCV's channel order), crops ``[:, :1400]``, ``[:, 200:1400]``, ``[:, 200:]``, left-front-right
+     concatenation, torch bilinear resize (``align_corners=False``, no antialias) to ``image_size`` (256x900),
+     byte cast. The model normalises it (a converted Zoo checkpoint in TCP's order of operations,
+     ``model.image_encoder.normalize_order: tcp``).
 2. GNSS ``[lat, lon, alt]`` -> CARLA world ``(x, y)`` (:func:`moedrive.agents.geo.gps_to_xy`, geo reference solved
    from the first route point); IMU compass (last of the 7 values; NaN -> 0); speedometer ``{"speed": m/s}``.
 3. Route planner (min 4 m, max 50 m) over the leaderboard's downsampled global plan -> next route point and its
@@ -54,11 +64,34 @@ from moedrive.control import PIDController
 from moedrive.geometry import world_to_ego
 
 CAMERA_ID = "rgb_front"
+TCP_FRONT, TCP_LEFT, TCP_RIGHT = "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT"
 IMU_ID = "imu"
 GPS_ID = "gps"
 SPEED_ID = "speed"
 ROUTE_MIN_DISTANCE = 4.0
 ROUTE_MAX_DISTANCE = 50.0
+
+
+def _camera(sensor_id: str, x: float, y: float, yaw: float) -> dict[str, Any]:
+    return {
+        "type": "sensor.camera.rgb",
+        "x": x, "y": y, "z": 1.60, "roll": 0.0, "pitch": 0.0, "yaw": yaw,
+        "width": 1600, "height": 900, "fov": 70,
+        "id": sensor_id,
+    }  # fmt: skip
+
+
+CAMERA_SENSORS: dict[str, list[dict[str, Any]]] = {
+    "rgb_front": [_camera(CAMERA_ID, 0.80, 0.0, 0.0)],
+    "tcp_three": [  # Bench2DriveZoo team_code/tcp_b2d_agent.py's sensors()
+        _camera(TCP_FRONT, 0.80, 0.0, 0.0),
+        _camera(TCP_LEFT, 0.27, -0.55, -55.0),
+        _camera(TCP_RIGHT, 0.27, 0.55, 55.0),
+    ],
+}
+"""The camera sensors the agent registers for each ``data.dataset.camera`` option it can provide."""
+DEFAULT_CAMERA = "rgb_front"
+"""The camera of a checkpoint that records none (synthetic or simulator data: one front camera)."""
 
 
 def get_entry_point() -> str:
@@ -70,11 +103,32 @@ class SensorDataError(ValueError):
     """Sensor input the agent cannot use; the message names the sensor id."""
 
 
+class AgentSetupError(ValueError):
+    """A checkpoint the agent cannot drive as trained (e.g. a camera it cannot provide); one line."""
+
+
 def load_planner(checkpoint: str | Path, device: str, overrides: dict[str, Any]) -> Any:
     """Load a checkpoint through the inference API (imported here, so importing this module stays light)."""
-    from moedrive.inference import Planner
+    from moedrive.inference import CheckpointError, Planner, load_policy
 
-    return Planner.from_checkpoint(checkpoint, device=device, overrides=overrides or None)
+    policy, ckpt = load_policy(checkpoint, overrides or None)
+    dataset = (ckpt.get("datamodule_hyper_parameters") or {}).get("dataset") or {}
+    if dataset.get("image_size") is None:
+        raise CheckpointError(f"{checkpoint}: records no data.dataset.image_size")
+    planner = Planner(policy, tuple(dataset["image_size"]), dataset.get("crop"), device)
+    planner.camera = str(dataset.get("camera") or DEFAULT_CAMERA)  # type: ignore[attr-defined]
+    return planner
+
+
+def planner_camera(planner: Any, checkpoint: str | Path = "checkpoint") -> str:
+    """The camera option the planner's checkpoint was trained on; one line when the agent cannot provide it."""
+    camera = str(getattr(planner, "camera", None) or DEFAULT_CAMERA)
+    if camera not in CAMERA_SENSORS:
+        raise AgentSetupError(
+            f"{checkpoint}: data.dataset.camera={camera!r} was trained on a camera this agent cannot provide "
+            f"(it provides {sorted(CAMERA_SENSORS)})"
+        )
+    return camera
 
 
 _PLANNER_CACHE: dict[tuple, Any] = {}
@@ -119,14 +173,18 @@ def release_planner_cache() -> None:
         torch.cuda.empty_cache()
 
 
-def bgra_to_rgb(image: np.ndarray) -> np.ndarray:
-    """CARLA camera data (``uint8 [H, W, 4]`` BGRA, or BGR) -> ``uint8 [H, W, 3]`` RGB."""
+def _check_bgra(image: Any, sensor_id: str) -> np.ndarray:
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] not in (3, 4):
         raise SensorDataError(
-            f"camera {CAMERA_ID!r}: expected uint8 [H, W, 4] BGRA, got {image.dtype} {list(image.shape)}"
+            f"camera {sensor_id!r}: expected uint8 [H, W, 4] BGRA, got {image.dtype} {list(image.shape)}"
         )
-    return np.ascontiguousarray(image[..., 2::-1])
+    return image
+
+
+def bgra_to_rgb(image: np.ndarray, sensor_id: str = CAMERA_ID) -> np.ndarray:
+    """CARLA camera data (``uint8 [H, W, 4]`` BGRA, or BGR) -> ``uint8 [H, W, 3]`` RGB."""
+    return np.ascontiguousarray(_check_bgra(image, sensor_id)[..., 2::-1])
 
 
 def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
@@ -136,6 +194,54 @@ def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
     buffer.seek(0)
     with Image.open(buffer) as decoded:
         return np.asarray(decoded.convert("RGB"))
+
+
+def opencv_order_jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """Bench2DriveZoo's TCP agent's re-encoding: ``cv2.imencode('.jpg', rgb)`` + ``cv2.imdecode`` of an RGB
+    array. OpenCV reads the array's channels as B, G, R (so the colour conversion and chroma subsampling see the
+    channels swapped) and returns them in the same order; with PIL that is the JPEG round trip of the
+    channel-reversed array, reversed back. (libjpeg in both, same quantisation tables, 4:2:0, integer DCT.)"""
+    return np.ascontiguousarray(jpeg_roundtrip(np.ascontiguousarray(rgb[..., ::-1]), quality)[..., ::-1])
+
+
+def tcp_three_image(
+    front: np.ndarray,
+    left: np.ndarray,
+    right: np.ndarray,
+    image_size: tuple[int, int] = (256, 900),
+    jpeg_quality: int | None = 20,
+    crop: tuple[int, int, int, int] | None = None,
+) -> np.ndarray:
+    """Bench2DriveZoo's TCP agent's image (``TCPAgent.tick``'s ``rgb``) from three CARLA BGRA frames.
+
+    Each frame: BGR -> RGB, JPEG round trip at ``jpeg_quality`` in OpenCV's channel order
+    (:func:`opencv_order_jpeg_roundtrip`; None skips it); then ``left[:, :1400]``, ``front[:, 200:1400]``,
+    ``right[:, 200:]`` side by side (:func:`moedrive.data.bench2drive.camera.stitch_tcp_three`), the optional
+    ``crop`` (panorama coordinates), ``torch.nn.functional.interpolate(bilinear, align_corners=False)`` of the
+    float image to ``image_size`` and the ``.byte()`` cast (truncation). Returns ``uint8 [H, W, 3]`` RGB.
+    """
+    import torch
+
+    from moedrive.data.bench2drive.camera import check_crop, stitch_tcp_three
+
+    frames = []
+    for frame, sensor_id in ((left, TCP_LEFT), (front, TCP_FRONT), (right, TCP_RIGHT)):
+        rgb = bgra_to_rgb(frame, sensor_id)
+        if jpeg_quality is not None:
+            rgb = opencv_order_jpeg_roundtrip(rgb, jpeg_quality)
+        frames.append(rgb)
+    try:
+        panorama = stitch_tcp_three(*frames)
+    except ValueError as exc:
+        raise SensorDataError(f"cameras {[TCP_LEFT, TCP_FRONT, TCP_RIGHT]}: {exc}") from None
+    box = check_crop(crop, panorama.shape[1], panorama.shape[0])
+    if box is not None:
+        panorama = panorama[box[0] : box[1], box[2] : box[3]]
+    x = torch.from_numpy(np.ascontiguousarray(panorama)).permute(2, 0, 1).unsqueeze(0).float()
+    x = torch.nn.functional.interpolate(
+        x, size=(int(image_size[0]), int(image_size[1])), mode="bilinear", align_corners=False
+    )
+    return x.squeeze(0).permute(1, 2, 0).byte().numpy()
 
 
 def _sensor(input_data: dict[str, Any], sensor_id: str) -> Any:
@@ -190,6 +296,7 @@ class MoEDriveAgent(AutonomousAgent):
         else:
             release_planner_cache()
             self.planner = load_planner(self.config.checkpoint, device, overrides)
+        self.camera = planner_camera(self.planner, self.config.checkpoint)
         self.controller = PIDController()
         save_path = os.environ.get("SAVE_PATH")
         self.route_dir = Path(save_path) / self.save_name if save_path else None
@@ -209,13 +316,9 @@ class MoEDriveAgent(AutonomousAgent):
         self.route_planner = None
 
     def sensors(self) -> list[dict[str, Any]]:
-        return [
-            {
-                "type": "sensor.camera.rgb",
-                "x": 0.80, "y": 0.0, "z": 1.60, "roll": 0.0, "pitch": 0.0, "yaw": 0.0,
-                "width": 1600, "height": 900, "fov": 70,
-                "id": CAMERA_ID,
-            },
+        """The checkpoint's cameras (:data:`CAMERA_SENSORS`; asked after ``setup``), GNSS, IMU, speedometer."""
+        cameras = [dict(c) for c in CAMERA_SENSORS[getattr(self, "camera", None) or DEFAULT_CAMERA]]
+        return cameras + [
             {
                 "type": "sensor.other.imu",
                 "x": -1.4, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0,
@@ -254,13 +357,7 @@ class MoEDriveAgent(AutonomousAgent):
 
     def tick(self, input_data: dict[str, Any]) -> dict[str, Any]:
         """Sensor data -> the model inputs and the ego state of this step."""
-        rgb = bgra_to_rgb(_sensor(input_data, CAMERA_ID))
-        if self.config.jpeg_quality is not None:
-            rgb = jpeg_roundtrip(rgb, self.config.jpeg_quality)
-        # the training crop/resize; imported here because it imports torch
-        from moedrive.data.bench2drive.camera import prepare_camera
-
-        image = prepare_camera(rgb, self.planner.image_size, self.planner.camera_crop)
+        image = self.camera_image(input_data)
 
         gps = np.asarray(_sensor(input_data, GPS_ID), dtype=np.float64).reshape(-1)
         if gps.size < 2:
@@ -291,6 +388,25 @@ class MoEDriveAgent(AutonomousAgent):
             "target_point": target,
             "command": command_value(command),
         }
+
+    def camera_image(self, input_data: dict[str, Any]) -> np.ndarray:
+        """The model's ``uint8 [H, W, 3]`` image from this step's camera frame(s), for the checkpoint's camera."""
+        if getattr(self, "camera", DEFAULT_CAMERA) == "tcp_three":
+            return tcp_three_image(
+                _sensor(input_data, TCP_FRONT),
+                _sensor(input_data, TCP_LEFT),
+                _sensor(input_data, TCP_RIGHT),
+                self.planner.image_size,
+                self.config.jpeg_quality,
+                self.planner.camera_crop,
+            )
+        rgb = bgra_to_rgb(_sensor(input_data, CAMERA_ID))
+        if self.config.jpeg_quality is not None:
+            rgb = jpeg_roundtrip(rgb, self.config.jpeg_quality)
+        # the training crop/resize; imported here because it imports torch
+        from moedrive.data.bench2drive.camera import prepare_camera
+
+        return prepare_camera(rgb, self.planner.image_size, self.planner.camera_crop)
 
     def run_step(self, input_data: dict[str, Any], timestamp: float) -> Any:
         if getattr(self, "planner", None) is None or getattr(self, "expert_log", None) is None:

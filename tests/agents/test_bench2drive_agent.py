@@ -536,12 +536,14 @@ ROUTES = {  # name -> (world route, per-step ego (x, y, compass, speed))
 }
 
 
-def _replay_evaluator(cfg: Path, routes: dict, agent_class=None) -> list[dict]:
+def _replay_evaluator(cfg: Path, routes: dict, agent_class=None, make_input=None) -> list[dict]:
     """What ``LeaderboardEvaluator._load_and_run_scenario`` does per route: a new agent object,
     ``set_global_plan`` before ``setup``, ``setup(args.agent_config)`` with ``'+' + save_name`` appended to the
     same string every route, ``sensors()`` kept from the first route (the agent wrapper asks again to spawn them),
-    the scenario ticking ``agent()`` (``__call__`` -> ``run_step``), then ``destroy()`` in ``_cleanup``."""
+    the scenario ticking ``agent()`` (``__call__`` -> ``run_step``), then ``destroy()`` in ``_cleanup``.
+    ``make_input(x, y, compass, speed, frame)`` builds each step's sensor data (default: :func:`_input`)."""
     agent_class = agent_class or getattr(agent_module, agent_module.get_entry_point())
+    make_input = make_input or _input
     agent_config = str(cfg)
     first_sensors = None
     out = []
@@ -553,13 +555,22 @@ def _replay_evaluator(cfg: Path, routes: dict, agent_class=None) -> list[dict]:
         sensors = agent.sensors()
         first_sensors = first_sensors or sensors
         assert sensors == first_sensors
-        controls, targets = [], []
+        controls, targets, steps = [], [], []
         for i, (x, y, compass, speed) in enumerate(states):
-            controls.append(agent(_input(x, y, compass, speed, frame=i), 0.05 * (i + 1)))
+            controls.append(agent(make_input(x, y, compass, speed, frame=i), 0.05 * (i + 1)))
             targets.append(agent.last["tick"]["target_point"].copy())
+            steps.append(dict(agent.last))
         agent.destroy()
         out.append(
-            {"name": name, "agent": agent, "controls": controls, "targets": targets, "config": agent_config}
+            {
+                "name": name,
+                "agent": agent,
+                "controls": controls,
+                "targets": targets,
+                "steps": steps,
+                "sensors": sensors,
+                "config": agent_config,
+            }
         )
     return out
 

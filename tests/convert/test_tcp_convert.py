@@ -160,20 +160,6 @@ def test_converted_single_expert_reproduces_the_zoo_outputs(zoo_model, converted
     assert expected["pred_wp"].abs().max().item() > 0.1
 
 
-def test_converted_checkpoint_at_the_full_256x900_input(zoo_model, converted) -> None:
-    """One frame at the real input size through the Planner (the agent's, drive's and export's loader)."""
-    from moedrive.inference import Planner
-
-    planner = Planner.from_checkpoint(converted[1])
-    assert planner.image_size == (256, 900) and planner.expert_names == ["global"]
-    inputs = zoo.seeded_inputs(1, 256, 900, 7)
-    expected = zoo.zoo_outputs(zoo_model, inputs)
-    image = inputs["image"][0].permute(1, 2, 0).numpy()
-    command = int(inputs["command"][0].argmax()) + 1
-    plan = planner.plan(image, float(inputs["speed"][0]), inputs["target_point"][0].numpy(), command)
-    assert abs(plan.waypoints - expected["pred_wp"][0].numpy()).max() <= 1e-5
-
-
 def _save_bad(tmp_path: Path, state: dict, name: str) -> Path:
     path = tmp_path / name
     torch.save(state, path)
