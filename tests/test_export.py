@@ -121,3 +121,83 @@ def test_cli_export_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str
     bad.write_bytes(b"nonsense")
     with pytest.raises(ExportError, match="not an exported policy"):
         load_exported(bad)
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_cli_export_bad_checkpoints_end_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from moedrive.cli.main import main
+
+    out = tmp_path / "p.pt2"
+    missing = tmp_path / "no" / "last.ckpt"
+    assert main(["export", "--ckpt", str(missing), "--out", str(out)]) == 2
+    assert _one_error_line(capsys) == f"moedrive: error: --ckpt {missing}: no such file"
+    assert main(["export", "--ckpt", str(tmp_path), "--out", str(out)]) == 2
+    assert f"--ckpt {tmp_path}: not a file" in _one_error_line(capsys)
+
+    ckpt = tmp_path / "tiny.ckpt"
+    save_tiny_checkpoint(ckpt)
+    data = ckpt.read_bytes()
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(data[: len(data) // 2])
+    flipped = bytearray(data)
+    for i in range(64, len(flipped), 997):  # bytes flipped all over, zip headers included
+        flipped[i] ^= 0xFF
+    corrupt = tmp_path / "corrupt.ckpt"
+    corrupt.write_bytes(bytes(flipped))
+    for bad in (truncated, corrupt):
+        assert main(["export", "--ckpt", str(bad), "--out", str(out)]) == 2  # not 134 (abort), not 1
+        assert _one_error_line(capsys).startswith(f"moedrive: error: {bad}: ")
+    assert not out.exists()
+    assert main(["export", "--ckpt", str(ckpt), "--out", str(tmp_path)]) == 2
+    assert f"--out {tmp_path}: is a folder" in _one_error_line(capsys)
+
+
+def _full_disk_after(limit: int):
+    """An ``open`` for moedrive.runs whose files raise ENOSPC once ``limit`` bytes are written."""
+    import errno
+    import io
+
+    class FullDisk(io.FileIO):
+        written = 0
+
+        def write(self, data):
+            if FullDisk.written + len(data) > limit:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            FullDisk.written += len(data)
+            return super().write(data)
+
+    return lambda path, mode="r", *args, **kwargs: FullDisk(path, "wb")
+
+
+def test_export_on_a_full_disk_keeps_the_previous_program_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from moedrive import runs
+    from moedrive.cli.main import main
+
+    ckpt = tmp_path / "tiny.ckpt"
+    save_tiny_checkpoint(ckpt)
+    out = tmp_path / "global.pt"
+    args = ["export", "--ckpt", str(ckpt), "--expert", "global", "--method", "torchscript", "--out", str(out)]
+    assert main(args) == 0
+    capsys.readouterr()
+    before = out.read_bytes()
+    monkeypatch.setattr(runs, "open", _full_disk_after(4096), raising=False)
+    assert main([*args[:-1], str(out), "--tau", "0.9"]) == 1
+    line = _one_error_line(capsys)
+    assert line == (
+        f"moedrive export: error: could not write exported policy {out}: No space left on device; "
+        "the previous global.pt is kept"
+    )
+    assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == [
+        "global.pt",
+        "tiny.ckpt",
+    ]

@@ -185,6 +185,7 @@ def main(argv: list[str]) -> int:
     from moedrive.errors import UserError
     from moedrive.evaluation.tau_sweep import TauSweepError
     from moedrive.registry import PluginLoadError, RegistryError
+    from moedrive.runs import FileWriteError
 
     if any(a in ("-h", "--help", "help") for a in argv):
         print(USAGE)
@@ -194,6 +195,9 @@ def main(argv: list[str]) -> int:
     except (UserError, TauSweepError, RegistryError, PluginLoadError, HydraException) as exc:
         print(f"moedrive tau-sweep: error: {exc}", file=sys.stderr)
         return 2
+    except FileWriteError as exc:  # a full disk: one line naming the file; the previous file is kept
+        print(f"moedrive tau-sweep: error: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

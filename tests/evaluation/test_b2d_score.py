@@ -15,6 +15,7 @@ from moedrive.evaluation.b2d_score import (
     ResultsFormatError,
     compose_route_score,
     is_success,
+    json_depth,
     load_results,
     make_route_record,
     outside_lanes_percentage,
@@ -349,6 +350,109 @@ def test_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "cannot read" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli_main([str(TCP_MERGED), "--routes-total", "0"])
+
+
+def _moedrive_error(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
+    """``moedrive b2d-score ...`` in this process: its exit status and its one stderr line."""
+    from moedrive.cli.main import main
+
+    status = main(["b2d-score", *argv])
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return status, lines[0]
+
+
+def _one_route(score: object = 50.0) -> dict:
+    record = make_route_record("RouteScenario_1_rep0", "Accident_1", 100.0)
+    record["scores"]["score_composed"] = score
+    return {"_checkpoint": {"records": [record], "progress": [1, 1]}}
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[1, 2]", "a results file is a JSON object (with _checkpoint.records), got a JSON array"),
+        ('"text"', "a results file is a JSON object (with _checkpoint.records), got a JSON string"),
+        ("[" * 100_000 + "]" * 100_000, "nested 100000 levels deep; a results file nests at most 64"),
+        ('{"_checkpoint": ' + '{"a": ' * 5000 + "1" + "}" * 5001, "nested 5001 levels deep"),
+        (
+            json.dumps(_one_route(10**400)),
+            "number 100000000000...0000 (401 characters) has more than 30 digits",
+        ),
+        (
+            json.dumps(_one_route(50.0)).replace("50.0", "1e400"),
+            "number 1e400 is outside the range of a float",
+        ),
+        (json.dumps(_one_route(50.0)).replace("50.0", "NaN"), "NaN is not a JSON number"),
+        (json.dumps(_one_route(50.0)).replace("[1, 1]", "[1, 1e400]"), "number 1e400 is outside the range"),
+    ],
+    ids=[
+        "top-level list",
+        "top-level string",
+        "deep arrays",
+        "deep objects",
+        "10**400",
+        "1e400",
+        "NaN",
+        "progress",
+    ],
+)
+def test_hostile_results_files_end_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, message: str
+) -> None:
+    path = tmp_path / "results.json"
+    path.write_text(text)
+    status, line = _moedrive_error(capsys, str(path), "--json", str(tmp_path / "out.json"))
+    assert status == 2
+    assert line.startswith(f"moedrive b2d-score: error: {path}: ") and message in line, line
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_json_depth_ignores_brackets_inside_strings() -> None:
+    assert json_depth('{"a": [1, {"b": "[[[{{ \\" ]"}]}') == 3
+    assert json_depth("[]") == 1 and json_depth("7") == 0
+
+
+def test_json_out_that_is_a_folder_is_refused_before_scoring(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, line = _moedrive_error(capsys, str(TCP_MERGED), "--json", str(tmp_path))
+    assert status == 2
+    assert line == (
+        f"moedrive b2d-score: error: --json {tmp_path}: is a folder; give a file name such as "
+        f"{tmp_path / 'scores.json'}"
+    )
+
+
+def test_json_out_on_a_full_disk_keeps_the_previous_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+    import io
+
+    from moedrive import runs
+    from moedrive.cli.main import main
+
+    out = tmp_path / "scores.json"
+    assert main(["b2d-score", str(TCP_MERGED), "--json", str(out)]) == 0
+    capsys.readouterr()
+    before = out.read_bytes()
+
+    class FullDisk(io.FileIO):
+        def write(self, data):
+            super().write(data[:4096])  # 4 KB land, then the disk is full (the issue's reproduction)
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(runs, "open", lambda path, mode="r", *a, **k: FullDisk(path, "wb"), raising=False)
+    status, line = _moedrive_error(capsys, str(TCP_MERGED), "--routes-total", "auto", "--json", str(out))
+    assert status == 1
+    assert line == (
+        f"moedrive b2d-score: error: could not write scores {out}: No space left on device; "
+        "the previous scores.json is kept"
+    )
+    assert out.read_bytes() == before and json.loads(before)["routes_total"] == 220
+    assert [p.name for p in tmp_path.iterdir()] == ["scores.json"]  # no temp file left
 
 
 # --- the total: the routes the file was driven from -----------------------------------------------------------

@@ -237,6 +237,45 @@ def test_reports_are_written(record, tmp_path):
         assert paths[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and paths[key].stat().st_size > 10_000
 
 
+def test_a_full_disk_keeps_the_previous_reports(record, tmp_path, monkeypatch):
+    """Each output through the atomic writer: a write failing midway (ENOSPC) leaves the earlier file whole."""
+    import errno
+    import io
+
+    from moedrive import runs
+    from moedrive.runs import FileWriteError
+
+    results = sweep(record)
+    paths = write_sweep(results, tmp_path, title="first")
+    before = {key: path.read_bytes() for key, path in paths.items()}
+
+    class FullDisk(io.FileIO):
+        def write(self, data):
+            super().write(data[: len(data) // 2])  # half of it lands, then the disk is full
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(runs, "open", lambda path, mode="r", *a, **k: FullDisk(path, "wb"), raising=False)
+    with pytest.raises(FileWriteError) as caught:
+        write_sweep(results, tmp_path, title="second")
+    assert str(caught.value) == (
+        f"could not write tau sweep {paths['json']}: No space left on device; the previous tau_sweep.json is kept"
+    )
+    assert caught.value.disk_full
+    assert {key: path.read_bytes() for key, path in paths.items()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        p.name for p in paths.values()
+    )  # no temp file
+    monkeypatch.undo()
+    plot = write_sweep(results, tmp_path, title="second")["metrics_plot"]  # each plot is written the same way
+    monkeypatch.setattr(runs, "open", lambda path, mode="r", *a, **k: FullDisk(path, "wb"), raising=False)
+    from moedrive.evaluation.tau_sweep import plot_metrics_vs_tau
+
+    png = plot.read_bytes()
+    with pytest.raises(FileWriteError, match="could not write figure .*metrics_vs_tau.png: No space left"):
+        plot_metrics_vs_tau(results, plot)
+    assert plot.read_bytes() == png
+
+
 def test_cli_sweep_of_a_fitted_checkpoint(tmp_path, monkeypatch, capsys):
     """``moedrive tau-sweep`` on a checkpoint from a short ``moedrive fit``; its tau=0.5 equals ``moedrive test``."""
     from moedrive.cli.main import main
