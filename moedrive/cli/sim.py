@@ -1,12 +1,15 @@
 """``moedrive sim record`` and ``moedrive drive``: the embedded simulator from the command line.
 
 moedrive sim record --out DIR [--routes-per-type N] [--seed S] [--val-routes-per-type V] [--workers W]
-    record N successful expert clips per scenario type (Bench2Drive format) and the val_clips.txt split;
+    record N successful expert clips per scenario type (Bench2Drive format) and the val_clips.txt split (N must
+    exceed V: each type keeps one training clip; --val-routes-per-type 0 records no validation split);
     re-running it into the same DIR keeps the complete clips and redoes unfinished ones. Exit status 1 and one
     line naming the file when a write fails (e.g. a full disk); 128 + signal when interrupted (SIGTERM, Ctrl-C)
 moedrive drive (ckpt_path=PATH | --ckpt PATH | --policy expert|zero) [--tau T] [--routes-per-type N]
                [--seed S] [--out results.json] [--gif-dir DIR]
-    closed-loop evaluation over the suite's evaluation routes; writes Bench2Drive leaderboard results
+    closed-loop evaluation over the suite's evaluation routes; writes Bench2Drive leaderboard results. A
+    checkpoint trained on other images than the simulator renders (image size, camera, crop) is refused with
+    one line naming both, as are a missing checkpoint and --routes-per-type below 1 (exit status 2)
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 EVAL_FIRST_INDEX = 500
 """Evaluation routes use suite indices from here on, so they never coincide with recorded training routes
@@ -62,6 +66,16 @@ def record_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true")
     _camera_args(parser)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    prog = "moedrive sim record"
+    if args.routes_per_type < 1 or args.val_routes_per_type < 0:
+        return _fail(prog, "--routes-per-type must be >= 1 and --val-routes-per-type >= 0")
+    if args.val_routes_per_type > 0 and args.routes_per_type <= args.val_routes_per_type:
+        return _fail(
+            prog,
+            f"--routes-per-type {args.routes_per_type} with --val-routes-per-type {args.val_routes_per_type} "
+            f"records no validation clip (each type keeps at least one training clip): use --routes-per-type "
+            f"{args.val_routes_per_type + 1} or more, or --val-routes-per-type 0 for no validation split",
+        )
 
     from moedrive.sim.recorder import (
         RecorderConfig,
@@ -70,7 +84,6 @@ def record_main(argv: list[str] | None = None) -> int:
         record_dataset,
     )
 
-    prog = "moedrive sim record"
     try:
         summary = record_dataset(
             args.out,
@@ -97,6 +110,43 @@ def record_main(argv: list[str] | None = None) -> int:
     return 0 if summary["clips"] > 0 else 1
 
 
+def _fail(prog: str, message: str) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return 2
+
+
+#: the camera the embedded simulator renders and ``sim record`` writes (``camera/rgb_front``)
+SIM_CAMERA = "rgb_front"
+
+
+def check_checkpoint_camera(ckpt: str | Path, camera: Any) -> None:
+    """Refuse a checkpoint trained on other images than the simulator renders (size, camera, crop), naming both.
+
+    The planner would resize the simulator's frames to the checkpoint's size without a word, and a policy
+    trained on another camera (synthetic data, Bench2Drive's front camera) drives on images it never saw.
+    """
+    from moedrive.inference import CheckpointError, read_checkpoint
+
+    dataset = (read_checkpoint(ckpt).get("datamodule_hyper_parameters") or {}).get("dataset") or {}
+    size = dataset.get("image_size")
+    trained_camera = dataset.get("camera") if dataset.get("name") == "bench2drive" else dataset.get("name")
+    trained = (
+        f"{size[0]}x{size[1]}" if size else "an unrecorded size",
+        f"camera {trained_camera!r}" if trained_camera else "an unrecorded camera",
+    )
+    sim = (f"{camera.height}x{camera.width}", f"camera {SIM_CAMERA!r}")
+    differs = size is not None and [int(v) for v in size] != [camera.height, camera.width]
+    differs = differs or (trained_camera is not None and trained_camera != SIM_CAMERA)
+    crop = dataset.get("crop")
+    if differs or crop:
+        cropped = f", cropped {list(crop)}" if crop else ""
+        raise CheckpointError(
+            f"{ckpt}: trained on {trained[0]} images from {trained[1]}{cropped}; the simulator renders "
+            f"{sim[0]} images from {sim[1]} (train on `moedrive sim record` clips with data=embedded, or set "
+            f"--camera-height {size[0] if size else 'H'} --camera-width {size[1] if size else 'W'})"
+        )
+
+
 def _signal_name(signum: int) -> str:
     import signal
 
@@ -106,11 +156,21 @@ def _signal_name(signum: int) -> str:
         return f"signal {signum}"
 
 
+#: ``moedrive drive`` flags that take no value: the word after any other ``--flag`` is that flag's value
+_DRIVE_SWITCHES = {"--no-progress", "-h", "--help"}
+
+
 def _split_hydra_style(argv: list[str]) -> tuple[list[str], dict[str, str]]:
-    """``ckpt_path=...`` / ``tau=...`` style arguments (as the Hydra verbs take them) next to ``--flags``."""
+    """``ckpt_path=...`` / ``tau=...`` style arguments (as the Hydra verbs take them) next to ``--flags``.
+
+    The value of a ``--flag VALUE`` pair stays a value even when it holds ``=`` (moedrive's run folders are
+    named ``experiment=geminus,seed=1``: ``--ckpt multirun/.../experiment=geminus/checkpoints/last.ckpt``).
+    """
     flags, assignments = [], {}
-    for arg in argv:
-        if not arg.startswith("-") and "=" in arg:
+    for i, arg in enumerate(argv):
+        previous = argv[i - 1] if i else ""
+        is_value = previous.startswith("-") and "=" not in previous and previous not in _DRIVE_SWITCHES
+        if not arg.startswith("-") and "=" in arg and not is_value:
             key, value = arg.split("=", 1)
             assignments[key.strip()] = value
         else:
@@ -160,6 +220,13 @@ def drive_main(argv: list[str] | None = None) -> int:
         parser.error("give a checkpoint (ckpt_path=PATH or --ckpt PATH) or --policy expert|zero")
     if policy_kind == "planner" and not args.ckpt:
         parser.error("--policy planner needs a checkpoint")
+    prog = "moedrive drive"
+    if args.routes_per_type < 1:
+        return _fail(prog, f"--routes-per-type must be >= 1, got {args.routes_per_type}")
+    if args.ckpt and policy_kind == "planner":
+        if not Path(args.ckpt).expanduser().is_file():
+            return _fail(prog, f"--ckpt {args.ckpt}: no such file")
+        check_checkpoint_camera(args.ckpt, _camera(args))  # a CheckpointError: one line, exit 2 (cli.main)
 
     from moedrive.sim.closed_loop import EpisodeConfig, evaluate_suite
     from moedrive.sim.policies import policy_factory

@@ -180,3 +180,71 @@ def test_same_seed_gives_the_same_open_loop_figures(tmp_path):
     a, b = read_metrics(first), read_metrics(second)
     assert a["l2"] == b["l2"] and a["router_accuracy"] == b["router_accuracy"]
     assert a["expert_utilization"] == b["expert_utilization"]
+
+
+def _checkpoint_with_dataset(path: Path, **dataset) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"state_dict": {}, "datamodule_hyper_parameters": {"dataset": dataset}}, path)
+    return path
+
+
+def test_drive_refuses_a_checkpoint_of_another_image_size_or_camera_naming_both(tmp_path, capsys):
+    from moedrive.cli.main import main
+
+    # a run folder's name holds '=': `--ckpt PATH` keeps it a path (it was read as an assignment)
+    synthetic = _checkpoint_with_dataset(
+        tmp_path / "experiment=geminus,seed=1" / "last.ckpt", name="synthetic", image_size=[32, 64]
+    )
+    assert main(["drive", "--ckpt", str(synthetic), "--routes-per-type", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert f"{synthetic}: trained on 32x64 images from camera 'synthetic'" in err
+    assert "the simulator renders 64x128 images from camera 'rgb_front'" in err
+
+    front = _checkpoint_with_dataset(
+        tmp_path / "b2d.ckpt", name="bench2drive", camera="rgb_front", image_size=[256, 900], crop=None
+    )
+    assert main(["drive", f"ckpt_path={front}", "--camera-height", "256", "--no-progress"]) == 2
+    assert "trained on 256x900 images from camera 'rgb_front'; the simulator renders 256x128" in (
+        capsys.readouterr().err
+    )
+    other_camera = _checkpoint_with_dataset(
+        tmp_path / "tcp.ckpt", name="bench2drive", camera="tcp_three", image_size=[64, 128]
+    )
+    assert main(["drive", "--ckpt", str(other_camera), "--no-progress"]) == 2
+    assert "from camera 'tcp_three'; the simulator renders 64x128 images from camera 'rgb_front'" in (
+        capsys.readouterr().err
+    )
+
+    from moedrive.cli.sim import check_checkpoint_camera
+    from moedrive.sim.camera import CameraConfig
+
+    same = _checkpoint_with_dataset(
+        tmp_path / "sim.ckpt", name="bench2drive", camera="rgb_front", image_size=[64, 128], crop=None
+    )
+    assert check_checkpoint_camera(same, CameraConfig()) is None  # the simulator's own recordings: driven
+
+
+def test_drive_with_a_missing_checkpoint_or_no_routes_is_one_line_exit_2(tmp_path, capsys):
+    from moedrive.cli.main import main
+
+    missing = tmp_path / "experiment=geminus,seed=0" / "checkpoints" / "last.ckpt"
+    for argv, message in (
+        (["drive", "--ckpt", str(missing)], f"moedrive drive: error: --ckpt {missing}: no such file"),
+        (["drive", "--policy", "expert", "--routes-per-type", "0"], "--routes-per-type must be >= 1, got 0"),
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
+
+
+def test_sim_record_refuses_a_recording_without_a_validation_split(tmp_path, capsys):
+    from moedrive.cli.sim import record_main
+
+    out = tmp_path / "clips"
+    assert record_main(["--out", str(out), "--routes-per-type", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "--routes-per-type 1 with --val-routes-per-type 1 records no validation clip" in err
+    assert "use --routes-per-type 2 or more, or --val-routes-per-type 0" in err
+    assert not out.exists()
