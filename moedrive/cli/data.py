@@ -239,7 +239,41 @@ def _extract(args: argparse.Namespace) -> int:
     return 1 if counts["refused"] or counts["failed"] else 0
 
 
+MAX_CACHE_SIDE = 8192
+"""The largest side of a cached frame (Bench2Drive's source frames are 1600x900)."""
+
+
+def _index_value_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with a ``data index`` option value (``None``: nothing), checked before any work."""
+    camera = args.camera
+    if not camera or camera in (".", "..") or "/" in camera or "\\" in camera or "\0" in camera:
+        return f"--camera must be a camera folder name (e.g. rgb_front) or tcp_three, got {camera!r}"
+    height, width = args.image_size
+    if not (1 <= height <= MAX_CACHE_SIDE and 1 <= width <= MAX_CACHE_SIDE):
+        return f"--image-size H W must be 1..{MAX_CACHE_SIDE} each, got {height} {width}"
+    if args.crop is not None:
+        top, bottom, left, right = args.crop
+        if not (0 <= top < bottom and 0 <= left < right):
+            return (
+                "--crop TOP BOTTOM LEFT RIGHT must satisfy 0 <= TOP < BOTTOM and 0 <= LEFT < RIGHT, got "
+                f"{top} {bottom} {left} {right}"
+            )
+    if args.measure < 0:
+        return f"--measure must be >= 0, got {args.measure}"
+    if args.workers < 0:
+        return f"--workers must be >= 0, got {args.workers}"
+    if not 1 <= args.cache_quality <= 100:
+        return f"--cache-quality must be 1..100, got {args.cache_quality}"
+    return None
+
+
 def _index(args: argparse.Namespace) -> int:
+    from concurrent.futures.process import BrokenProcessPool
+
+    problem = _index_value_problem(args)
+    if problem is not None:
+        print(f"moedrive data index: error: {problem}", file=sys.stderr)
+        return 2
     options = ScanOptions(
         camera=args.camera,
         teacher=not args.no_teacher,
@@ -254,7 +288,7 @@ def _index(args: argparse.Namespace) -> int:
             out,
             options,
             strict=args.strict,
-            workers=max(0, args.workers),
+            workers=args.workers,
             progress=False if args.no_progress else None,
             cache_size=tuple(args.image_size) if args.cache else None,
             cache_crop=tuple(args.crop) if args.crop else None,
@@ -269,6 +303,13 @@ def _index(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"moedrive data index: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenProcessPool:
+        print(
+            f"moedrive data index: error: a scan worker process died (killed, or out of memory) while scanning "
+            f"{args.root}; the index was not written; re-run with fewer --workers (0 scans in this process)",
+            file=sys.stderr,
+        )
+        return 1
     seconds = time.perf_counter() - start
     print(format_table(summary))
     print(f"index: {index.directory} ({index.n_samples} samples, {len(index.clips)} clips)")

@@ -281,3 +281,48 @@ def test_every_malformed_clip_is_skipped_and_the_good_ones_indexed_in_worker_pro
         (names[5], "corrupt_image"),
     ]
     assert summary["totals"]["train"]["clips"] == 1 and summary["totals"]["train"]["samples"] == 4
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (
+            ["--camera", "../../etc"],
+            "--camera must be a camera folder name (e.g. rgb_front) or tcp_three, got '../../etc'",
+        ),
+        (["--cache", "--image-size", "0", "0"], "--image-size H W must be 1..8192 each, got 0 0"),
+        (
+            ["--cache", "--image-size", "100000", "100000"],
+            "--image-size H W must be 1..8192 each, got 100000 100000",
+        ),
+        (
+            ["--cache", "--crop", "10", "5", "0", "10"],
+            "0 <= TOP < BOTTOM and 0 <= LEFT < RIGHT, got 10 5 0 10",
+        ),
+        (["--measure", "-1"], "--measure must be >= 0, got -1"),
+        (["--workers", "-3"], "--workers must be >= 0, got -3"),
+        (["--cache-quality", "500"], "--cache-quality must be 1..100, got 500"),
+    ],
+)
+def test_bad_option_values_are_one_line_and_exit_2_before_any_work(make_clip, capsys, args, named):
+    make_clip(GOOD)
+    assert _index(make_clip.root, *args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("moedrive data index: error: --") and named in err and err.count("\n") == 1
+    assert not (make_clip.root / "bench2drive_index").exists()
+
+
+def test_a_scan_worker_that_dies_is_one_line(make_clip, capsys, monkeypatch):
+    from concurrent.futures.process import BrokenProcessPool
+
+    import moedrive.data.bench2drive.index as index_module
+
+    def killed(*args, **kwargs):
+        raise BrokenProcessPool("A process in the process pool was terminated abruptly")
+
+    monkeypatch.setattr(index_module, "_scan_all", killed)
+    make_clip(GOOD)
+    assert _index(make_clip.root) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("moedrive data index: error: a scan worker process died (killed, or out of memory)")
+    assert err.count("\n") == 1 and not (make_clip.root / "bench2drive_index").exists()

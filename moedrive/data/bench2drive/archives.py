@@ -35,6 +35,7 @@ import shutil
 import signal
 import tarfile
 import threading
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -462,7 +463,7 @@ def extract_archives(
                 result = ExtractResult(check, "extracted")
             except UnsafeArchiveError as exc:
                 result = ExtractResult(check, "failed", str(exc))
-            except (tarfile.TarError, OSError, EOFError) as exc:
+            except (tarfile.TarError, OSError, EOFError, zlib.error) as exc:
                 result = ExtractResult(check, "failed", f"cannot extract: {exc}")
         if progress is not None:
             progress(result)
