@@ -1,6 +1,8 @@
 """``moedrive plugins list [PATTERN]``: every registered part, where it comes from, and its Hydra group.
 
-PATTERN is a shell-style glob (``'*aware'``) or, without glob characters, a substring (``rout``). A plugin that
+PATTERN is a shell-style glob (``'*aware'``) or, without glob characters, a substring (``rout``), matched
+against each part's name and its Hydra group (``rout`` lists every router, ``model/experts`` every expert
+bank); a PATTERN that matches nothing is one line and exit status 1. A plugin that
 fails to import does not take this command down: it is listed with the reason and how to skip it, and the
 command exits with status 1 so that scripts notice.
 """
@@ -31,8 +33,9 @@ def _rows(pattern: str) -> list[tuple[str, str, str, str]]:
     groups.append(("data", DATASETS, {e.name: None for e in DATASETS.entries()}))
     rows = []
     for group, registry, names in groups:
+        group_matches = any(name_matches(g, pattern) for g in (group, group.rsplit("/", 1)[-1]))
         for name in names:
-            if not name_matches(name, pattern):
+            if not (group_matches or name_matches(name, pattern)):
                 continue
             entry = registry.get(name)
             source = f"plugin {entry.plugin}" if entry.plugin else "built-in"
@@ -50,6 +53,9 @@ def main(argv: list[str]) -> int:
     tolerate_plugin_failures()  # list what loaded; the broken ones are reported below
     load_plugins(strict=False)
     rows = _rows(args.pattern)
+    if not rows:
+        print(f"moedrive plugins: no part or group matches {args.pattern!r}", file=sys.stderr)
+        return 1
     width = [max(len(r[i]) for r in [*rows, HEADER]) for i in range(4)]
     print("  ".join(h.ljust(w) for h, w in zip(HEADER, width)).rstrip())
     for row in rows:

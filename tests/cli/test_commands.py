@@ -248,3 +248,24 @@ def test_sim_record_refuses_a_recording_without_a_validation_split(tmp_path, cap
     assert "--routes-per-type 1 with --val-routes-per-type 1 records no validation clip" in err
     assert "use --routes-per-type 2 or more, or --val-routes-per-type 0" in err
     assert not out.exists()
+
+
+def test_plugins_list_pattern_matches_group_names_too(capsys):
+    from moedrive.cli.plugins import main
+
+    assert main(["list", "rout"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[1:] if line.startswith("model/")]
+    routers = {r[1] for r in rows}
+    assert {r[0] for r in rows} == {"model/router"}
+    assert {"single", "topk", "scenario_aware", "dual_aware", "random_routing"} <= routers
+    assert main(["list", "model/experts"]) == 0
+    assert {"gru", "lora"} <= {
+        line.split()[1] for line in capsys.readouterr().out.splitlines()[1:] if line.strip()[:6] == "model/"
+    }
+    assert main(["list", "*aware"]) == 0  # a glob on names still works
+    assert {line.split()[1] for line in capsys.readouterr().out.splitlines()[1:-2] if line.strip()} >= {
+        "dual_aware",
+        "scenario_aware",
+    }
+    assert main(["list", "no_such_thing"]) == 1
+    assert capsys.readouterr().err.strip() == "moedrive plugins: no part or group matches 'no_such_thing'"
