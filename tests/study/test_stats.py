@@ -242,3 +242,16 @@ def test_a_row_varying_only_by_type_is_no_zero_width_interval():
     row = stats.analyse(shares, ["expert"], codes)["variants"]["expert"]
     assert row["mean"] == pytest.approx(100.0) and "Wilson" in row["method"]
     assert row["lo"] == pytest.approx(stats.wilson(100.0, 20)[0]) and row["hi"] == pytest.approx(100.0)
+
+
+def test_the_clip_bootstrap_rho_is_spearman_of_the_resampled_frames():
+    from scipy.stats import spearmanr
+
+    rng = np.random.default_rng(9)
+    x, y = rng.integers(0, 20, 60).astype(float), rng.normal(0, 1, 60)  # ties in x on purpose
+    clips = np.repeat(np.arange(6), 10)
+    counts = np.array([[2, 0, 1, 0, 3, 0], [1, 1, 1, 1, 1, 1]])
+    ours = stats._weighted_spearman(x, y, counts[:, clips].astype(float))
+    for row, value in zip(counts, ours):
+        pick = np.concatenate([np.flatnonzero(clips == c) for c, k in enumerate(row) for _ in range(k)])
+        assert value == pytest.approx(spearmanr(x[pick], y[pick]).statistic)
