@@ -352,3 +352,25 @@ def test_a_temp_folder_left_by_kill_9_is_removed_by_the_next_run(archives, tmp_p
     alive.mkdir()
     assert main(["extract", str(folder), "--clips", str(listing), "--out", str(root)]) == 0
     assert sorted(p.name for p in root.iterdir()) == sorted([*CLIPS, alive.name])
+
+
+@pytest.mark.parametrize(
+    ("damage", "reason"),
+    [
+        (lambda d: d[:200] + bytes(len(d) - 400) + d[-200:], "cannot extract: invalid header"),
+        (lambda d: d[: len(d) // 2], "cannot extract: unexpected end of data"),
+        (lambda d: b"not an archive " * 100, "cannot extract: invalid header"),
+    ],
+    ids=["zeroed", "truncated", "not-gzip"],
+)
+def test_a_broken_archive_matching_its_list_is_a_failed_archive(archives, tmp_path, capsys, damage, reason):
+    """The published sha256 matches, but the bytes are no readable tar.gz: one failed line, nothing left."""
+    folder, _ = archives
+    (folder / f"{CLIPS[1]}.tar.gz").unlink()
+    path = folder / f"{CLIPS[0]}.tar.gz"
+    path.write_bytes(damage(path.read_bytes()))
+    listing, root = _listed(tmp_path, folder), tmp_path / "root"
+    assert main(["extract", str(folder), "--clips", str(listing), "--out", str(root)]) == 1
+    captured = capsys.readouterr()
+    assert f"   failed  {CLIPS[0]}.tar.gz  ({reason})" in captured.err and "failed 1" in captured.out
+    assert list(root.iterdir()) == []
