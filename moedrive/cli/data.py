@@ -142,8 +142,10 @@ def _add_archive_commands(commands: argparse._SubParsersAction) -> None:
         "extract",
         help="verify clip archives and extract the good ones",
         description="Verify each listed archive, then extract only verified ones into OUT (one clip folder "
-        "each, via a temp folder renamed when complete; members escaping OUT are refused). Clips already in "
-        "OUT are skipped. Exit status 1 if any archive is missing, mismatching or cannot be extracted.",
+        "each, via a temp folder renamed when complete and removed on any failure, Ctrl-C or SIGTERM). An "
+        "archive holding a link, device or fifo, a member escaping its clip folder, or more bytes or members "
+        "than its budget is refused. Clips already in OUT are skipped. Exit status 1 if any archive is "
+        "missing, mismatching, refused or cannot be extracted.",
     )
     extract.add_argument("archives", metavar="ARCHIVES_DIR", help="folder holding the <clip>.tar.gz archives")
     extract.add_argument("--clips", required=True, metavar="CLIPLIST.json", help=clips_help)
@@ -302,6 +304,9 @@ def _index(args: argparse.Namespace) -> int:
         return 1
     except (ConfigError, ValueError) as exc:
         print(f"moedrive data index: error: {exc}", file=sys.stderr)
+        return 2
+    except PermissionError as exc:
+        print(f"moedrive data index: error: cannot read {exc.filename}: permission denied", file=sys.stderr)
         return 2
     except BrokenProcessPool:
         print(

@@ -326,3 +326,17 @@ def test_a_scan_worker_that_dies_is_one_line(make_clip, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert err.startswith("moedrive data index: error: a scan worker process died (killed, or out of memory)")
     assert err.count("\n") == 1 and not (make_clip.root / "bench2drive_index").exists()
+
+
+def test_an_unreadable_data_tree_is_one_line(make_clip, capsys, monkeypatch):
+    import moedrive.data.bench2drive.index as index_module
+
+    def denied(*args, **kwargs):  # what a clip owned by another user gives (root reads everything: simulated)
+        raise PermissionError(13, "Permission denied", "/data/clip/anno/00000.json.gz")
+
+    monkeypatch.setattr(index_module, "_scan_all", denied)
+    make_clip(GOOD)
+    assert _index(make_clip.root) == 2
+    assert capsys.readouterr().err == (
+        "moedrive data index: error: cannot read /data/clip/anno/00000.json.gz: permission denied\n"
+    )
