@@ -217,3 +217,73 @@ def test_temp_files_of_killed_writes_are_removed_when_the_next_run_takes_the_fol
     with runs.run_guard(run, "fit"):
         assert not any(p.exists() for p in left) and all(p.exists() for p in kept)
     assert sorted(p.name for p in run.iterdir() if p.name.endswith(".tmp")) == ["notes.tmp"]
+
+
+def test_zeroed_tensor_bytes_are_refused_and_resume_falls_back_to_last_prev_in_one_line(tmp_path, caplog):
+    from fit_runs import zero_tensor_bytes
+
+    from moedrive.inference import CheckpointError, read_checkpoint
+
+    io_ = AtomicCheckpointIO()
+    last, prev = tmp_path / "last.ckpt", tmp_path / "last-prev.ckpt"
+    for step in (11, 12):
+        io_.save_checkpoint(checkpoint(step, value=0.5), last)
+    assert zero_tensor_bytes(last) >= 64 * 64 * 4
+    zeroed = torch.load(last, weights_only=True)  # what torch itself makes of it: a valid, wrong checkpoint
+    assert zeroed["global_step"] == 12 and float(zeroed["state_dict"]["w"].abs().sum()) == 0.0
+    with pytest.raises(DamagedCheckpoint) as caught:
+        inspect_checkpoint(last)
+    assert str(caught.value).startswith(
+        f"checkpoint {last} is damaged: its tensor bytes changed since it was written"
+    )
+    with pytest.raises(CheckpointError, match="the checkpoint is damaged: its tensor bytes changed"):
+        read_checkpoint(last)  # inference, export, ckpt_path=... of test/validate/tau-sweep
+    with caplog.at_level(logging.WARNING, logger="moedrive"):
+        chosen = resume_checkpoint(tmp_path)
+    assert chosen.path == prev and chosen.global_step == 11
+    lines = [r.getMessage() for r in caplog.records]
+    assert [line for line in lines if "damaged" in line] == [str(caught.value)]
+    assert lines[-1] == f"resuming from {prev} (step 11) instead"
+    # the resumed run's next save must not rotate the damaged file into last-prev.ckpt
+    io_.save_checkpoint(checkpoint(12, value=0.5), last)
+    assert inspect_checkpoint(prev).global_step == 11 and inspect_checkpoint(last).global_step == 12
+
+
+def test_missing_last_resumes_from_last_prev_and_a_folder_with_only_other_checkpoints_is_refused(
+    tmp_path, caplog
+):
+    from omegaconf import OmegaConf
+
+    from moedrive.cli.run_config import resume_decision
+
+    run = tmp_path / "run"
+    folder = run / "checkpoints"
+    io_ = AtomicCheckpointIO()
+    io_.save_checkpoint(checkpoint(4), folder / "best.ckpt")
+    for step in (6, 7):
+        io_.save_checkpoint(checkpoint(step), folder / "last.ckpt")
+    (folder / "last.ckpt").unlink()
+    cfg = {"seed": 0, "model": {"name": "x"}}
+    (run / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    first = resume_decision(run, cfg, resume=True)
+    assert (
+        first == folder / "last.ckpt"
+    )  # not None: a fresh start would overwrite last-prev.ckpt and best.ckpt
+    with caplog.at_level(logging.WARNING, logger="moedrive"):
+        chosen = resume_checkpoint(folder, first)
+    assert chosen.path == folder / "last-prev.ckpt" and chosen.global_step == 6
+    assert [r.getMessage() for r in caplog.records] == [
+        f"checkpoint {folder / 'last.ckpt'} is missing",
+        f"resuming from {folder / 'last-prev.ckpt'} (step 6) instead",
+    ]
+    assert resume_decision(run, cfg, resume=False) is None
+    for name in ("last-prev.ckpt", "best.ckpt"):
+        (folder / name).rename(folder / f"epoch-{name}")
+    assert resume_decision(run, cfg, resume=True) is not None
+    with pytest.raises(DamagedCheckpoint) as caught:
+        resume_checkpoint(folder, first)
+    assert str(caught.value) == (
+        f"{folder} holds checkpoints (epoch-best.ckpt, epoch-last-prev.ckpt) but no last.ckpt, last-prev.ckpt or "
+        f"best.ckpt to resume from; resume one with ckpt_path=..., or start over with resume=false"
+    )
+    assert resume_decision(tmp_path / "fresh", cfg, resume=True) is None  # nothing there: a fresh start
