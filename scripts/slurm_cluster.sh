@@ -10,7 +10,8 @@
 #
 # Everything (munge key and socket, slurm.conf, state, spool, logs, pid files) lives in DIR; nothing outside it
 # is written. Ports are chosen free at start. The node has this machine's CPUs and memory (slurmd -C), partition
-# `debug`, no accounting (submitit's sacct calls fail and it says so; harmless).
+# `debug`, no accounting (submitit's sacct calls fail and it says so; harmless). A requeued job (preemption,
+# time limit) may start again 10 s later (AuthInfo cred_expire; SLURM's default is 120 s).
 set -euo pipefail
 
 usage() {
@@ -65,7 +66,8 @@ SlurmctldPort=$ctld_port
 SlurmdPort=$slurmd_port
 AuthType=auth/munge
 CredType=cred/munge
-AuthInfo=socket=$dir/munge/munge.socket
+# cred_expire: also how long a requeued job waits before it may start again (default 120 s)
+AuthInfo=socket=$dir/munge/munge.socket,cred_expire=10
 StateSaveLocation=$dir/state
 SlurmdSpoolDir=$dir/spool
 SlurmctldPidFile=$dir/slurmctld.pid

@@ -218,3 +218,39 @@ def failed_job(cfg: DictConfig, exc: BaseException) -> float:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     record_failed_job(run_dir, str(cfg.get("experiment_name", "")), exc)
     return math.nan
+
+
+def finished_fit(run_dir: Path, global_step: int, cfg: DictConfig) -> dict[str, Any] | None:
+    """The metrics of a fit that already ended at the checkpoint it would resume from, or None.
+
+    A re-run of a finished fit (the same config, or one changed only in result-neutral keys such as
+    ``logger=``) has nothing left to train: instead of resuming into zero steps it says so in one line and
+    keeps the finished run's figures. Its ``metrics.json`` gets this job's sweep id and overrides, so the
+    ablation table of a re-run sweep still lists it. None (resume as usual) when the folder's metrics are of
+    another step or ``trainer.max_epochs`` / ``max_steps`` now allow more training.
+    """
+    from moedrive.cli.hydra_app import job_identity
+
+    path = run_dir / "metrics.json"
+    if not path.is_file():
+        return None
+    try:
+        metrics = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if metrics.get("command") != "fit" or metrics.get("global_step") != global_step:
+        return None
+    epochs_done = int(metrics.get("epoch", -1)) + 1
+    max_epochs, max_steps = cfg.trainer.get("max_epochs"), cfg.trainer.get("max_steps")
+    by_epochs = max_epochs not in (None, -1) and epochs_done >= int(max_epochs)
+    by_steps = max_steps not in (None, -1) and global_step >= int(max_steps)
+    if not (by_epochs or by_steps):
+        return None
+    metrics.update(job_identity())
+    write_json(path, metrics)
+    print(
+        f"[moedrive] {run_dir} already finished (epoch {epochs_done}, step {global_step}): nothing to train, "
+        f"metrics.json kept (raise trainer.max_epochs to train longer, or resume=false to start again)",
+        flush=True,
+    )
+    return metrics

@@ -246,3 +246,31 @@ def test_the_shipped_optuna_example_composes_lr_and_tau(tmp_path):
         "optimizer.lr": "tag(log, interval(1e-4, 1e-2))",
         "model.router.tau": "interval(0.1, 0.9)",
     }
+
+
+def test_a_finished_fit_rerun_with_another_logger_says_already_finished(tmp_path):
+    run = tmp_path / "run"
+    run_moedrive("fit", "experiment=single_expert", f"hydra.run.dir={run}", *TINY)
+    before = read_metrics(run)
+    last = run / "checkpoints" / "last.ckpt"
+    stamp = last.stat().st_mtime_ns
+
+    again = run_moedrive("fit", "experiment=single_expert", f"hydra.run.dir={run}", "logger=none", *TINY)
+    out = again.stdout + again.stderr
+    said = [line for line in out.splitlines() if "already finished" in line]
+    assert said == [
+        f"[moedrive] {run} already finished (epoch 1, step {before['global_step']}): nothing to train, "
+        "metrics.json kept (raise trainer.max_epochs to train longer, or resume=false to start again)"
+    ]
+    assert "resuming from" not in out and "fit done" not in out
+    assert last.stat().st_mtime_ns == stamp
+    after = read_metrics(run)
+    assert {k: after[k] for k in ("l2", "l2_avg", "global_step")} == {
+        k: before[k] for k in ("l2", "l2_avg", "global_step")
+    }
+    # a longer run is not finished: it resumes and trains the second epoch
+    longer = run_moedrive(
+        "fit", "experiment=single_expert", f"hydra.run.dir={run}", *TINY, "trainer.max_epochs=2"
+    )
+    assert "resuming from" in longer.stdout + longer.stderr
+    assert read_metrics(run)["global_step"] == 2 * before["global_step"]
