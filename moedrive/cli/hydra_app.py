@@ -313,6 +313,11 @@ def _run_verb_in_folder(cfg: DictConfig) -> dict[str, Any] | None:
     if verb == "fit":
         if ckpt_path is None and resume_from is not None:  # last.ckpt, else the newest intact one
             chosen = resume_checkpoint(run_dir / "checkpoints", resume_from)
+            from moedrive.cli.callbacks import finished_fit
+
+            # a re-run of a finished fit (e.g. only logger= changed): one line, not a resume into 0 steps
+            if chosen is not None and (done := finished_fit(run_dir, chosen.global_step, cfg)) is not None:
+                return done
             if chosen is not None:
                 log.info("resuming from %s", chosen.path)
                 print(f"[moedrive] resuming from {chosen.path} (step {chosen.global_step})", flush=True)
