@@ -770,8 +770,11 @@ def markdown(report: Mapping[str, Any]) -> str:
         "",
         table_iii(report),
         "",
-        "Rows with one seed (the reference policies) are route-only: conditional on that one model.",
-        "",
+        *(
+            ["Rows with one seed (the reference policies) are route-only: conditional on that one model.", ""]
+            if report["references"]
+            else []
+        ),
         "![DS per variant](ds_per_variant.png)",
         "",
         "## Pairwise comparisons (identical routes; mixed model, Holm within each metric)",
