@@ -9,3 +9,6 @@ defaults:
 
 speed_head: [256, 256]
 speed_dropout: 0.5
+# Start from a SingleExpert checkpoint (moedrive convert tcp's): encoders, speed head and every expert from it,
+# the router fresh (docs/ablations.md, "Start an MoE from TCP"). null: from scratch / ImageNet.
+init_from: null

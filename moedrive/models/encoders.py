@@ -53,6 +53,11 @@ class WeightsLoadError(UserError):
 _load_pretrained = True
 
 
+def pretrained_weights_enabled() -> bool:
+    """False inside :func:`pretrained_weights_disabled` (a checkpoint's own weights are about to be loaded)."""
+    return _load_pretrained
+
+
 @contextlib.contextmanager
 def pretrained_weights_disabled() -> Iterator[None]:
     """Build image encoders without loading pretrained weights (``pretrained`` / ``weights_path`` ignored).

@@ -60,6 +60,9 @@ class DrivingPolicy(nn.Module):
             256); empty: the router and experts read F itself (the paper layout, each expert with its own join).
         speed_head: hidden widths of the speed head on the image feature (TCP: 256, 256 with dropout 0.5).
         speed_dropout: dropout of the speed head.
+        init_from: a SingleExpert checkpoint (``moedrive convert tcp``'s) to start from: encoders, speed head and
+            every expert from it, the router fresh (:mod:`moedrive.models.tcp_init`); None (default): as built.
+            Ignored, like pretrained weights, when the policy is rebuilt to load a checkpoint.
     """
 
     def __init__(
@@ -71,10 +74,18 @@ class DrivingPolicy(nn.Module):
         join: list[int] | tuple[int, ...] = (512, 512, 256),
         speed_head: list[int] | tuple[int, ...] = (256, 256),
         speed_dropout: float = 0.5,
+        init_from: str | None = None,
     ) -> None:
         super().__init__()
         check_policy_values(join, speed_head, speed_dropout)
-        self.image_encoder: ImageEncoder = ENCODERS.build(image_encoder)
+        from moedrive.models.encoders import pretrained_weights_disabled, pretrained_weights_enabled
+
+        initialise = bool(init_from) and pretrained_weights_enabled()
+        if initialise:  # the image encoder's weights come from init_from: no ImageNet download or file
+            with pretrained_weights_disabled():
+                self.image_encoder: ImageEncoder = ENCODERS.build(image_encoder)
+        else:
+            self.image_encoder = ENCODERS.build(image_encoder)
         self.measurement_encoder: MeasurementEncoder = ENCODERS.build(measurement_encoder)
         if not isinstance(self.image_encoder, ImageEncoder):
             raise TypeError(f"model.image_encoder {image_encoder.get('name')!r} is not an image encoder")
@@ -94,6 +105,11 @@ class DrivingPolicy(nn.Module):
         self.speed_head = _mlp(
             [self.image_encoder.out_dim, *speed_head, 1], dropout_before_last_relu=speed_dropout
         )
+        self.init_report = None
+        if initialise:
+            from moedrive.models.tcp_init import init_from_single_expert
+
+            self.init_report = init_from_single_expert(self, str(init_from))
 
     @property
     def expert_names(self) -> list[str]:
@@ -190,6 +206,7 @@ _POLICY_KEYS = {
     "join",
     "speed_head",
     "speed_dropout",
+    "init_from",
 }
 
 
@@ -221,8 +238,18 @@ def validate_model_config(model_cfg: Mapping[str, Any], image_size: Sequence[int
     _, experts_config = EXPERTS.config_from(cfg["experts"])
 
     image_dim: int | None = None
+    init_from = cfg.get("init_from")
+    from moedrive.models.encoders import pretrained_weights_enabled
+
+    if init_from is not None and pretrained_weights_enabled():
+        from moedrive.models.tcp_init import check_init_from
+
+        check_init_from(init_from)
     if isinstance(image_config, TimmImageEncoderConfig):
-        check_weights_source(image_config)  # offline without a weights file: one line now, not at the Trainer
+        if init_from is None:  # with init_from the backbone's weights come from that checkpoint
+            check_weights_source(
+                image_config
+            )  # offline without a weights file: one line now, not at the Trainer
         if image_size is not None:
             image_dim = check_image_size(image_config, image_size)
         elif image_config.num_features > 0:
