@@ -355,8 +355,9 @@ class PreemptionCheckpoint(L.Callback):
     ``last.ckpt``. Under plain SLURM (``sbatch --signal=USR1@120 --requeue``) the job is requeued with
     ``scontrol requeue``.
 
-    Ctrl-C is handled from ``setup`` on (Lightning installs no SIGINT handler of its own): before the first
-    training batch there is nothing to save and the run stops at once, as it does on a second Ctrl-C. A process
+    Ctrl-C is handled from ``setup`` on (checkpoint loading, the sanity check; Lightning installs no SIGINT
+    handler of its own): before the first training batch there is nothing to save and the run stops at once, as
+    it does on a second Ctrl-C. A process
     started with SIGINT ignored (``nohup``, a background job) keeps ignoring it.
     """
 
@@ -371,10 +372,12 @@ class PreemptionCheckpoint(L.Callback):
         self.interrupt_signals = interrupt_signals
         self.received: int | None = None
         self._previous: dict[int, Any] = {}
-        self._training = False
+        self._original: dict[int, Any] = {}  # the handlers before ours, kept after ours are restored
+        self._phase = "idle"  # "setup" (fit begun, no training batch yet), "training", "idle" (fit over)
         self._trainer: L.Trainer | None = None
 
     def _interrupt_now(self, why: str) -> Interrupted:
+        self._restore_handlers()
         note = (
             last_checkpoint_note(self._trainer) if self._trainer is not None else "no checkpoint was written"
         )
@@ -384,8 +387,19 @@ class PreemptionCheckpoint(L.Callback):
         return Interrupted(f"Ctrl-C (SIGINT) received {why}: stopped without saving; {note}", signal.SIGINT)
 
     def _handle(self, signum: int, frame: Any) -> None:
+        if self._phase == "idle":  # called after the fit (Lightning's teardown re-installs a handler it saw)
+            original = self._original.get(signum, signal.SIG_DFL)
+            if callable(original):
+                return original(signum, frame)
+            if original == signal.SIG_IGN:
+                return None
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return None
         if signum in self.interrupt_signals:
-            if not self._training:
+            if self._phase != "training":
                 raise self._interrupt_now("before training started")
             if self.received in self.interrupt_signals:
                 raise self._interrupt_now("twice")
@@ -408,17 +422,27 @@ class PreemptionCheckpoint(L.Callback):
                 continue  # started with Ctrl-C ignored (nohup, a background job): keep it so
             with contextlib.suppress(ValueError, OSError):
                 self._previous[signum] = signal.signal(signum, self._handle)
+                self._original.setdefault(signum, self._previous[signum])
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         if stage == "fit":
             self._trainer = trainer
+            self._phase = "setup"
             self._install(self.interrupt_signals)
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        # Lightning notes every signal handler next (register_signal_handlers) and puts those back when the fit
+        # ends, after the callbacks' teardown: it must note the process's own, not ours
+        self._restore_handlers()
+
+    def on_sanity_check_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._install(self.interrupt_signals)
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         # after Lightning registered its own handlers (Trainer._run), so ours take precedence; a SIGTERM that
         # Lightning's handler caught before (during setup or the sanity check) counts as ours
         self._trainer = trainer
-        self._training = True
+        self._phase = "training"
         if getattr(trainer, "received_sigterm", False) and self.received is None:
             self.received = signal.SIGTERM
         self._install(self.signals + self.interrupt_signals)
@@ -433,7 +457,13 @@ class PreemptionCheckpoint(L.Callback):
 
     def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         self._restore_handlers()
-        self._training = False
+        self._phase = "idle"
+
+    def on_exception(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException
+    ) -> None:
+        self._restore_handlers()  # Lightning skips the teardown hooks when the fit ends with an exception
+        self._phase = "idle"
 
     def _stop_requested(self, trainer: L.Trainer) -> bool:
         if getattr(trainer, "received_sigterm", False) and self.received is None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import errno
 import io
 import json
+import os
 import signal
 
 import lightning as L
@@ -33,7 +34,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 import moedrive.runs as runs
 from moedrive.testing import run_moedrive
-from moedrive.training.reliability import AtomicCheckpointIO, reliability_callbacks
+from moedrive.training.reliability import AtomicCheckpointIO, Interrupted, reliability_callbacks
 
 FINAL_STEP = EPOCHS * STEPS_PER_EPOCH
 
@@ -273,3 +274,49 @@ def test_a_full_disk_when_metrics_json_is_written_keeps_the_previous_one(
     ]
     assert metrics.read_bytes() == before and not list(run.rglob("*.tmp"))
     assert outcomes(run)[-1] == "failed: disk full"
+
+
+# -- Ctrl-C in process: before training, and twice ---------------------------------------------------------------
+class CtrlC(L.Callback):
+    def __init__(self, at_step: int | None = None, times: int = 1) -> None:
+        self.at_step, self.times = at_step, times
+
+    def on_validation_batch_start(self, trainer, *args):
+        if self.at_step is None and trainer.sanity_checking:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def on_train_batch_end(self, trainer, *args):
+        if trainer.global_step == self.at_step:
+            for _ in range(self.times):
+                os.kill(os.getpid(), signal.SIGINT)
+
+
+def test_ctrl_c_before_training_or_twice_stops_at_once_with_130_and_says_what_is_left(tmp_path):
+    before = signal.getsignal(signal.SIGINT)
+    trainer = tiny_trainer(tmp_path / "a", CtrlC(at_step=None))
+    trainer.num_sanity_val_steps = 1
+    with pytest.raises(Interrupted) as caught:
+        trainer.fit(Regressor(), data(0), data(1))
+    assert caught.value.exit_code == 130 and runs.outcome_of(caught.value) == "interrupted"
+    assert str(caught.value) == (
+        "Ctrl-C (SIGINT) received before training started: stopped without saving; no checkpoint was written"
+    )
+    assert not (tmp_path / "a").exists() or not list((tmp_path / "a").glob("*.ckpt"))
+    with pytest.raises(KeyboardInterrupt):  # after the fit, Ctrl-C does what it did before it
+        os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(Interrupted) as caught:
+        tiny_trainer(tmp_path / "b", CtrlC(at_step=3, times=2)).fit(Regressor(), data(0), data(1))
+    assert str(caught.value) == (
+        f"Ctrl-C (SIGINT) received twice: stopped without saving; the last checkpoint is {tmp_path / 'b' / 'last.ckpt'}"
+    )
+    assert (
+        saved_step(tmp_path / "b" / "last.ckpt") == 2
+    )  # step 3's comes after this callback: nothing was saved
+
+    with pytest.raises(Interrupted) as caught:  # once: saved at the end of the batch under way
+        tiny_trainer(tmp_path / "c", CtrlC(at_step=3)).fit(Regressor(), data(0), data(1))
+    assert str(caught.value).startswith(
+        f"Ctrl-C (SIGINT) received: saved {tmp_path / 'c' / 'last.ckpt'} at step 3"
+    )
+    assert signal.getsignal(signal.SIGINT) == before
