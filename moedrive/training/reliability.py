@@ -711,6 +711,14 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         ) as handle:
             torch.save(checkpoint, handle)
 
+    def load_checkpoint(self, path: str | Path, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        """Lightning's load, refusing a checkpoint whose tensors do not match their content hash."""
+        checkpoint = super().load_checkpoint(path, *args, **kwargs)
+        problem = content_problem(checkpoint) if isinstance(checkpoint, dict) else None
+        if problem:
+            raise DamagedCheckpoint(f"checkpoint {path} is damaged: {problem}")
+        return checkpoint
+
 
 @dataclass(frozen=True)
 class CheckpointInfo:
