@@ -229,9 +229,45 @@ class MoEDriveData(DrivingDataModule):
         )
 
 
+#: MoEDrivePolicy's arguments that MoEDriveModule (whose hyperparameters a checkpoint stores) nests in ``model``
+POLICY_MODEL_KEYS = (
+    "image_encoder", "measurement_encoder", "router", "experts", "join", "speed_head", "speed_dropout",
+)  # fmt: skip
+
+
+def policy_arguments(hparams: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's hyperparameters (MoEDriveModule's ``model``/``loss``/``optimizer``/``runtime``, written by
+    ``moedrive fit`` and ``moedrive-lightning`` alike) as MoEDrivePolicy's arguments, for ``--ckpt_path``."""
+    out = {k: v for k, v in hparams.items() if k in ("loss", "optimizer", "runtime") and v is not None}
+    model = hparams.get("model") or {}
+    out.update({k: model[k] for k in POLICY_MODEL_KEYS if k in model})
+    return out
+
+
 def main(args: list[str] | None = None) -> int:
     """The ``moedrive-lightning`` console script."""
     from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+
+    class CLI(LightningCLI):
+        """``--ckpt_path`` reads the checkpoint's hyperparameters as MoEDrivePolicy's arguments.
+
+        Lightning's own reading passes them through unchanged (``--model.model.image_encoder.name`` ...), which
+        MoEDrivePolicy's typed arguments refuse; the checkpoint is read weights-only, as Lightning does.
+        """
+
+        def _parse_ckpt_path(self) -> None:
+            from pathlib import Path
+
+            import torch
+
+            subcommand = self.config.get("subcommand")
+            ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+            if not ckpt_path or not Path(ckpt_path).is_file():
+                return
+            checkpoint = torch.load(ckpt_path, weights_only=True, map_location="cpu")
+            hparams = policy_arguments(dict(checkpoint.get("hyper_parameters") or {}))
+            if hparams:
+                self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
 
     from moedrive.cli.logs import quiet_library_warnings
 
@@ -244,7 +280,7 @@ def main(args: list[str] | None = None) -> int:
             return annotate_parts(text, PART_NODES) if fmt in ("parser_mode", "yaml") else text
 
     quiet_library_warnings()
-    LightningCLI(
+    CLI(
         MoEDrivePolicy,
         MoEDriveData,
         parser_class=ArgumentParser,

@@ -97,3 +97,40 @@ def test_print_config_and_help_show_the_typed_router(tmp_path):
     )
     assert "--model.router.tau TAU (type: float, default: 0.5)" in router_help
     assert "--model.router.scenario_weight SCENARIO_WEIGHT (type: float, default: 1.0)" in router_help
+
+
+def test_ckpt_path_for_fit_validate_and_test_reads_the_checkpoints_hyperparameters(tmp_path):
+    from moedrive.testing import QUIET, run_moedrive
+
+    # a checkpoint of `moedrive fit` (its own hyperparameters layout: MoEDriveModule's model/loss/optimizer)
+    run = tmp_path / "hydra_run"
+    run_moedrive(
+        "fit", "experiment=scenario_moe", "data=synthetic", "data.dataset.num_samples={train:32,val:16,test:16}",
+        "data.batch_size=8", "trainer.max_epochs=1", f"hydra.run.dir={run}", *QUIET,
+    )  # fmt: skip
+    ckpt = run / "checkpoints" / "last.ckpt"
+    trained = torch.load(ckpt, weights_only=True, map_location="cpu")
+    data = ["--data.dataset.num_samples", "{train: 32, val: 16, test: 16}", "--data.batch_size", "8"]
+    quiet = ["--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false"]
+    for verb in ("validate", "test"):
+        out = _moedrive_lightning(
+            verb, "--ckpt_path", str(ckpt), *data, *quiet, f"--trainer.default_root_dir={tmp_path / verb}",
+            cwd=tmp_path,
+        ).stdout  # fmt: skip
+        prefix = {"validate": "val"}.get(verb, verb)
+        assert f"{prefix}/l2_avg" in out  # the checkpoint's scenario_moe model was built and loaded
+    config = yaml.safe_load(next((tmp_path / "test").rglob("config.yaml")).read_text())
+    assert config["model"]["router"] == {**trained["hyper_parameters"]["model"]["router"]}
+    assert config["model"]["experts"]["name"] == trained["hyper_parameters"]["model"]["experts"]["name"]
+
+    # fit --ckpt_path resumes: Lightning restores the loops and trains the second epoch on top
+    root = tmp_path / "resumed"
+    result = _moedrive_lightning(
+        "fit", "--ckpt_path", str(ckpt), *data, *quiet, "--trainer.max_epochs", "2",
+        f"--trainer.default_root_dir={root}", cwd=tmp_path,
+    )  # fmt: skip
+    assert "Restored all states from the checkpoint" in result.stdout + result.stderr
+    (resumed,) = sorted(root.rglob("*.ckpt"))
+    saved = torch.load(resumed, weights_only=True, map_location="cpu")
+    assert resumed.name.startswith("epoch=1-") and saved["epoch"] == 1
+    assert saved["global_step"] > trained["global_step"]
