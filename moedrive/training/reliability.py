@@ -507,7 +507,11 @@ class PreemptionCheckpoint(L.Callback):
 
 # -- validation state -------------------------------------------------------------------------------------------
 def _epoch_trained(trainer: L.Trainer) -> bool:
-    """Whether every training batch of the current epoch has run (the end-of-epoch validation comes next)."""
+    """Whether every training batch of the current epoch has run and the epoch has not ended yet (its
+    end-of-epoch validation comes next, or is under way)."""
+    epochs = trainer.fit_loop.epoch_progress.current
+    if not (epochs.ready == epochs.started and epochs.processed == epochs.started - 1):
+        return False  # between epochs: ended (on_train_epoch_end on) or not begun (on_train_epoch_start)
     progress = trainer.fit_loop.epoch_loop.batch_progress
     total = trainer.num_training_batches
     return bool(progress.is_last_batch or (total != float("inf") and progress.current.processed >= total))
