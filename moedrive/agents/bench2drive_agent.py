@@ -125,7 +125,7 @@ def planner_camera(planner: Any, checkpoint: str | Path = "checkpoint") -> str:
     camera = str(getattr(planner, "camera", None) or DEFAULT_CAMERA)
     if camera not in CAMERA_SENSORS:
         raise AgentSetupError(
-            f"{checkpoint}: data.dataset.camera={camera!r} was trained on a camera this agent cannot provide "
+            f"{checkpoint}: trained on data.dataset.camera={camera!r}, which this agent cannot provide "
             f"(it provides {sorted(CAMERA_SENSORS)})"
         )
     return camera
