@@ -11,6 +11,7 @@ Composes the same Hydra config as ``moedrive test`` (any of its overrides apply)
 
 from __future__ import annotations
 
+import math
 import sys
 import warnings
 from pathlib import Path
@@ -35,6 +36,9 @@ def parse_taus(text: str) -> list[float]:
         raise TauSweepError(f"taus={text!r}: expected a list of numbers such as taus=[0.0,0.5,1.0]") from exc
     if not taus:
         raise TauSweepError(f"taus={text!r} names no threshold")
+    bad = [t for t in taus if not math.isfinite(t) or t < 0]
+    if bad:
+        raise TauSweepError(f"taus={text!r}: {bad[0]} is not a threshold (each must be a finite number >= 0)")
     return taus
 
 
@@ -79,7 +83,14 @@ def compose_config(overrides: list[str]) -> Any:
 
 
 def _device(choice: str, accelerator: str | None) -> str:
+    import re
+
     import torch
+
+    if not re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", choice):
+        from moedrive.evaluation.tau_sweep import TauSweepError
+
+        raise TauSweepError(f"device={choice!r}: expected auto, cpu, cuda, cuda:N or mps")
 
     if choice == "auto":
         wants_gpu = str(accelerator or "cpu") in ("gpu", "cuda", "auto")
@@ -119,6 +130,7 @@ def run(argv: list[str]) -> dict[str, Path]:
 
     extra, overrides = split_extra(argv)
     taus = parse_taus(extra["taus"]) if "taus" in extra else list(DEFAULT_TAUS)
+    _device(extra.get("device", "auto"), None)  # a bad device= is one line now, not after loading the data
     from moedrive.cli.checks import check_command_line, check_config, unquote
     from moedrive.cli.hydra_app import known_groups, quote_paths
     from moedrive.cli.run_config import apply_checkpoint_config, read_checkpoint_record

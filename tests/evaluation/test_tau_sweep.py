@@ -276,6 +276,22 @@ def test_a_full_disk_keeps_the_previous_reports(record, tmp_path, monkeypatch):
     assert plot.read_bytes() == png
 
 
+@pytest.mark.parametrize(
+    ("arg", "message"),
+    [
+        ("taus=[0.0,nan]", "taus='[0.0,nan]': nan is not a threshold (each must be a finite number >= 0)"),
+        ("taus=[-1]", "taus='[-1]': -1.0 is not a threshold (each must be a finite number >= 0)"),
+        ("device=abc", "device='abc': expected auto, cpu, cuda, cuda:N or mps"),
+    ],
+)
+def test_cli_bad_values_are_one_line(capsys, arg, message):
+    from moedrive.cli.main import main
+
+    assert main(["tau-sweep", "ckpt_path=/no/such.ckpt", arg]) == 2
+    err = capsys.readouterr().err
+    assert err == f"moedrive tau-sweep: error: {message}\n"
+
+
 def test_cli_sweep_of_a_fitted_checkpoint(tmp_path, monkeypatch, capsys):
     """``moedrive tau-sweep`` on a checkpoint from a short ``moedrive fit``; its tau=0.5 equals ``moedrive test``."""
     from moedrive.cli.main import main
