@@ -219,12 +219,25 @@ def read_checkpoint_record(path: str | Path) -> dict[str, Any]:
     return record
 
 
-def checkpoint_run_name(record: Mapping[str, Any]) -> str | None:
-    """``<experiment>_<dataset>`` of the run a checkpoint comes from: the evaluation's folder name."""
+def checkpoint_run_name(record: Mapping[str, Any], ckpt_path: str | Path | None = None) -> str | None:
+    """The evaluation's folder name: ``<experiment>_<dataset>`` of the run a checkpoint comes from, plus what
+    names that run's own folder apart (``geminus_synthetic,seed=1`` for ``.../experiment=geminus,seed=1/
+    checkpoints/last.ckpt`` or ``outputs/fit/geminus_synthetic,seed=1/checkpoints/...``), so that the
+    evaluations of two runs never share a folder."""
     saved = record.get("config") or {}
     experiment = saved.get("experiment_name")
     dataset = ((saved.get("data") or {}).get("dataset") or {}).get("name")
-    return f"{experiment}_{dataset}" if experiment and dataset else None
+    if not (experiment and dataset):
+        return None
+    base = f"{experiment}_{dataset}"
+    path = Path(str(ckpt_path)).expanduser() if ckpt_path is not None else None
+    if path is None or path.parent.name != "checkpoints":
+        return base
+    folder = path.parent.parent.name
+    if folder == base or folder.startswith(base + ","):
+        return folder
+    rest = [p for p in folder.split(",") if p and p != f"experiment={experiment}"]
+    return ",".join([base, *rest])
 
 
 def apply_checkpoint_config(

@@ -142,7 +142,7 @@ def test_resume_refuses_another_config_and_evaluation_uses_the_checkpoints(tmp_p
     out = run_moedrive(
         "test", f"ckpt_path={run_dir}/checkpoints/last.ckpt", *QUIET, cwd=tmp_path
     )  # fmt: skip
-    test_dir = tmp_path / "outputs" / "test" / "single_expert_synthetic"
+    test_dir = tmp_path / "outputs" / "test" / "single_expert_synthetic,run"  # named by the checkpoint's run
     assert str(test_dir) in out.stdout
     metrics = json.loads(next(test_dir.glob("metrics*.json")).read_text())
     assert metrics["experiment"] == "single_expert" and list(metrics["expert_utilization"]) == ["global"]
@@ -161,6 +161,31 @@ def test_paths_with_run_folder_characters_reach_hydra_quoted(tmp_path):
     assert ckpt.is_file()
     out = run_moedrive("test", "data=synthetic", f"ckpt_path={ckpt}", *QUIET, cwd=tmp_path)
     assert "test done" in out.stdout
+    # the two seeds' evaluations live in two folders, named by their checkpoint's run (they were one folder)
+    other = sweep / "experiment=single_expert,seed=4" / "checkpoints" / "last.ckpt"
+    run_moedrive("test", "data=synthetic", f"ckpt_path={other}", *QUIET, cwd=tmp_path)
+    tested = {}
+    for seed in (3, 4):
+        folder = tmp_path / "outputs" / "test" / f"single_expert_synthetic,seed={seed}"
+        tested[seed] = json.loads(next(folder.glob("metrics*.json")).read_text())
+    assert tested[3]["ckpt_path"] == str(ckpt) and tested[4]["ckpt_path"] == str(other)
+
+
+def test_evaluation_folder_names_come_from_the_checkpoints_run():
+    from moedrive.cli.run_config import checkpoint_run_name
+
+    record = {"config": {"experiment_name": "geminus", "data": {"dataset": {"name": "synthetic"}}}}
+    assert checkpoint_run_name(record) == "geminus_synthetic"
+    sweep_job = "multirun/fit/synthetic/experiment=geminus,seed=1/checkpoints/last.ckpt"
+    assert checkpoint_run_name(record, sweep_job) == "geminus_synthetic,seed=1"
+    single = "outputs/fit/geminus_synthetic,model.router.tau=0.3/checkpoints/best.ckpt"
+    assert checkpoint_run_name(record, single) == "geminus_synthetic,model.router.tau=0.3"
+    assert (
+        checkpoint_run_name(record, "outputs/fit/geminus_synthetic/checkpoints/last.ckpt")
+        == "geminus_synthetic"
+    )
+    assert checkpoint_run_name(record, "/tmp/my_run/checkpoints/last.ckpt") == "geminus_synthetic,my_run"
+    assert checkpoint_run_name(record, "/tmp/exported.ckpt") == "geminus_synthetic"
 
 
 def test_evaluation_needs_no_imagenet_file_the_checkpoint_has_every_weight(tmp_path):
