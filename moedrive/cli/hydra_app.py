@@ -537,9 +537,9 @@ def preflight(verb: str, positional: list[str], multirun: bool) -> list[str]:
     ckpt = given.get("ckpt_path")
     if verb in EVAL_VERBS and ckpt and not multirun and "${" not in ckpt:
         # the evaluation's folder is named after the run the checkpoint comes from, not the default experiment
-        name = checkpoint_run_name(read_checkpoint_record(ckpt))
+        name = checkpoint_run_name(read_checkpoint_record(ckpt), ckpt)  # the checkpoint's own run, seed=1 ...
         if name and "experiment" not in given and "run_name" not in given:
-            extra.append(f"run_name={name}")
+            extra.append("run_name='" + name.replace("\\", "\\\\").replace("'", "\\'") + "'")
     try:
         cfg = compose(_first_of_sweeps([*positional, *extra]), verb)
     except (HydraException, OmegaConfBaseException) as exc:
