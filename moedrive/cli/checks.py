@@ -126,6 +126,14 @@ def check_trainer(trainer: Mapping[str, Any]) -> None:
     num_nodes = trainer.get("num_nodes")
     if num_nodes is not None:
         _positive(num_nodes, "trainer.num_nodes", allow_none=False)
+    for key in ("accumulate_grad_batches", "check_val_every_n_epoch"):
+        _positive(trainer.get(key), f"trainer.{key}")
+    for key in ("limit_train_batches", "limit_val_batches", "limit_test_batches", "limit_predict_batches"):
+        value = trainer.get(key)  # Lightning: a batch count, or a fraction of the loader
+        if value is None or isinstance(value, bool):
+            continue
+        if (isinstance(value, int) and value < 0) or (isinstance(value, float) and not 0.0 <= value <= 1.0):
+            raise UsageError(f"trainer.{key}={value!r}: must be a batch count >= 0 or a fraction in [0, 1]")
     check_accelerator(trainer.get("accelerator"))
 
 

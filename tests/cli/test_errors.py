@@ -80,6 +80,9 @@ CASES = [
     (["fit", "data.dataset.noise=nan"], "data.dataset.noise=nan: must be a finite number in [0, 255]"),
     (["fit", "data.dataset.noise=1e6"], "data.dataset.noise=1000000.0: must be a finite number in [0, 255]"),
     (["fit", "loss.traj=nan"], "loss.traj=nan: must be a finite number"),
+    (["fit", "trainer.limit_train_batches=-1"], "trainer.limit_train_batches=-1: must be a batch count >= 0"),
+    (["fit", "trainer.limit_val_batches=1.5"], "trainer.limit_val_batches=1.5: must be a batch count >= 0"),
+    (["fit", "+trainer.accumulate_grad_batches=0"], "trainer.accumulate_grad_batches=0: must be a positive"),
 ]
 
 
