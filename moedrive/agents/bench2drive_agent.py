@@ -216,13 +216,12 @@ def tcp_three_image(
 
     Each frame: BGR -> RGB, JPEG round trip at ``jpeg_quality`` in OpenCV's channel order
     (:func:`opencv_order_jpeg_roundtrip`; None skips it); then ``left[:, :1400]``, ``front[:, 200:1400]``,
-    ``right[:, 200:]`` side by side (:func:`moedrive.data.bench2drive.camera.stitch_tcp_three`), the optional
+    ``right[:, 200:]`` side by side (:func:`moedrive.data.bench2drive.camera.stitch_tcp_three`), then the
+    training loader's resize (:func:`moedrive.data.bench2drive.camera.resize_tcp_panorama`): the optional
     ``crop`` (panorama coordinates), ``torch.nn.functional.interpolate(bilinear, align_corners=False)`` of the
     float image to ``image_size`` and the ``.byte()`` cast (truncation). Returns ``uint8 [H, W, 3]`` RGB.
     """
-    import torch
-
-    from moedrive.data.bench2drive.camera import check_crop, stitch_tcp_three
+    from moedrive.data.bench2drive.camera import resize_tcp_panorama, stitch_tcp_three
 
     frames = []
     for frame, sensor_id in ((left, TCP_LEFT), (front, TCP_FRONT), (right, TCP_RIGHT)):
@@ -234,14 +233,7 @@ def tcp_three_image(
         panorama = stitch_tcp_three(*frames)
     except ValueError as exc:
         raise SensorDataError(f"cameras {[TCP_LEFT, TCP_FRONT, TCP_RIGHT]}: {exc}") from None
-    box = check_crop(crop, panorama.shape[1], panorama.shape[0])
-    if box is not None:
-        panorama = panorama[box[0] : box[1], box[2] : box[3]]
-    x = torch.from_numpy(np.ascontiguousarray(panorama)).permute(2, 0, 1).unsqueeze(0).float()
-    x = torch.nn.functional.interpolate(
-        x, size=(int(image_size[0]), int(image_size[1])), mode="bilinear", align_corners=False
-    )
-    return x.squeeze(0).permute(1, 2, 0).byte().numpy()
+    return resize_tcp_panorama(panorama, image_size, crop)
 
 
 def _sensor(input_data: dict[str, Any], sensor_id: str) -> Any:

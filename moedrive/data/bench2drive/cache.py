@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image
 
+from moedrive.data.bench2drive.camera import camera_resize
 from moedrive.data.bench2drive.clips import CAMERA_DIR
 from moedrive.data.bench2drive.errors import IndexFormatError, IndexIntegrityError
 from moedrive.runs import atomic_write_text
@@ -234,6 +235,13 @@ def _variant(image_size: Sequence[int], crop: Sequence[int] | None) -> dict[str,
     }
 
 
+def _resize(camera: str) -> dict[str, Any]:
+    """``{"resize": ...}`` for a camera option with its own resize (``tcp_three``): a cache written before
+    (PIL's bilinear) or with another resize is not reused; the front camera's caches keep their metadata."""
+    resize = camera_resize(camera)
+    return {} if resize is None else {"resize": resize}
+
+
 def write_cache_meta(
     directory: Path,
     index: StoredIndex,
@@ -271,6 +279,7 @@ def write_cache_meta(
         "index_dir": str(index.index_dir),
         "camera": index.options.camera,
         **_variant(image_size, crop),
+        **_resize(index.options.camera),
         "format": fmt or DEFAULT_FORMAT,
         "quality": quality if quality is not None else DEFAULT_QUALITY,
         "n_samples": int(entries.shape[0]),
@@ -372,6 +381,7 @@ class FrameCache:
             "build_id": index.build_id,
             "camera": index.options.camera,
             **_variant(image_size, crop),
+            **_resize(index.options.camera),
         }
         clips = {name: c.get("n_samples") for name, c in meta.get("clips", {}).items()}
         if any(meta.get(k) != v for k, v in want.items()) or clips != {

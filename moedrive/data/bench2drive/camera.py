@@ -14,13 +14,18 @@ reference, Bench2DriveZoo's TCP does not crop its front camera alone: it stitche
 ``front[:, 200:1400]`` and ``front_right[:, 200:]`` and resizes that panorama to 256x900 (torch bilinear); the
 front part of that is ``crop=(0, 900, 200, 1400)`` here.
 
-Camera ``tcp_three`` (:data:`CAMERA_SETS`) is that three-camera input: :func:`stitch_tcp_three` cuts the same
-columns (as fractions of the frame width, so 1600-px frames get exactly TCP's 1400/1200/1400 columns) and
-places left, front and right side by side (4000x900 for Bench2Drive's frames); :func:`prepare_camera` then
-resizes the panorama to ``image_size`` (256x900 = TCP's input) with PIL's bilinear filter, the same filter as
-the front camera (TCP's torch ``interpolate`` does not antialias; PIL's does: pixel values differ slightly).
-The three JPEGs are decoded at full size, so a closed-loop agent calling :func:`prepare_tcp_three` on its
-three camera frames gets the same arithmetic.
+Camera ``tcp_three`` (:data:`CAMERA_SETS`) is that three-camera input, built as Bench2DriveZoo's training
+loader builds it (branch ``tcp/admlp``, ``TCP/data.py``, ``CARLA_Data.__getitem__``): the three JPEGs on disk are
+decoded at full size (no re-encode: they are the dataset's quality-20 JPEGs already), :func:`stitch_tcp_three`
+cuts ``left[:, :1400]``, ``front[:, 200:1400]``, ``right[:, 200:]`` (as fractions of the frame width, so 1600-px
+frames get exactly TCP's columns) and places left, front and right side by side (4000x900 for Bench2Drive's
+frames), and :func:`resize_tcp_panorama` resizes that with torch's
+``interpolate(mode="bilinear", align_corners=False)`` (no antialias) of the float image to ``image_size``
+(256x900 = TCP's input) and casts back with ``.byte()`` (truncation, not rounding). :func:`prepare_tcp_three` is
+the whole chain; the CARLA agent (``moedrive.agents.bench2drive_agent.tcp_three_image``) runs the same
+:func:`stitch_tcp_three` and :func:`resize_tcp_panorama` after its per-camera JPEG round trip (the Zoo agent's
+``tick`` step that stands in for the dataset's encoding). Unlike the front camera, this resize is not PIL's
+antialiased bilinear: the pixels are the ones TCP's checkpoints were trained on and are driven with.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from PIL import Image
 
 from moedrive.data.bench2drive.errors import CorruptJpegError
 
-if TYPE_CHECKING:  # torch only for to_chw_tensor: indexing and caching run without it
+if TYPE_CHECKING:  # torch imported where used (to_chw_tensor, the tcp_three resize): indexing runs without it
     import torch
 
 Crop = tuple[int, int, int, int]
@@ -272,6 +277,35 @@ def stitch_tcp_three(left: np.ndarray, front: np.ndarray, right: np.ndarray) -> 
     return np.concatenate([f[:, a:b] for f, (a, b) in zip(frames, columns, strict=True)], axis=1)
 
 
+TCP_THREE_RESIZE = "torch-bilinear-byte"
+"""How :func:`resize_tcp_panorama` resizes (recorded in a ``tcp_three`` frame cache's metadata, so a cache written
+with another resize is not reused)."""
+
+
+def resize_tcp_panorama(
+    panorama: np.ndarray, image_size: Sequence[int], crop: Sequence[int] | None = None
+) -> np.ndarray:
+    """TCP's resize of its panorama: the optional ``crop`` (``(top, bottom, left, right)`` in panorama
+    coordinates; TCP has none), then ``torch.nn.functional.interpolate(bilinear, align_corners=False)`` of the
+    float ``[1, 3, H, W]`` image to ``image_size`` and the ``.byte()`` cast. Returns ``uint8 [H, W, 3]``."""
+    import torch
+
+    panorama = np.asarray(panorama)
+    if panorama.dtype != np.uint8 or panorama.ndim != 3 or panorama.shape[2] != 3:
+        raise ValueError(
+            f"tcp_three panorama must be uint8 [H, W, 3], got {panorama.dtype} {list(panorama.shape)}"
+        )
+    box = check_crop(crop, panorama.shape[1], panorama.shape[0])
+    if box is not None:
+        panorama = panorama[box[0] : box[1], box[2] : box[3]]
+    # the Zoo's tensor layout exactly (HWC array -> permuted NCHW view -> float), so the kernel is the same one
+    x = torch.from_numpy(np.ascontiguousarray(panorama)).permute(2, 0, 1).unsqueeze(0).float()
+    x = torch.nn.functional.interpolate(
+        x, size=(int(image_size[0]), int(image_size[1])), mode="bilinear", align_corners=False
+    )
+    return x.squeeze(0).permute(1, 2, 0).byte().numpy()
+
+
 def prepare_tcp_three(
     left: np.ndarray,
     front: np.ndarray,
@@ -279,8 +313,15 @@ def prepare_tcp_three(
     image_size: Sequence[int],
     crop: Sequence[int] | None = None,
 ) -> np.ndarray:
-    """:func:`stitch_tcp_three` then :func:`prepare_camera` (``crop`` is in panorama coordinates)."""
-    return prepare_camera(stitch_tcp_three(left, front, right), image_size, crop)
+    """The ``tcp_three`` training image from the three decoded camera frames (``uint8 [H, W, 3]`` RGB, as on
+    disk): :func:`stitch_tcp_three` then :func:`resize_tcp_panorama` (``crop`` is in panorama coordinates)."""
+    return resize_tcp_panorama(stitch_tcp_three(left, front, right), image_size, crop)
+
+
+def camera_resize(camera: str) -> str | None:
+    """The non-default resize a ``camera`` option uses (:data:`TCP_THREE_RESIZE` for ``tcp_three``), ``None``
+    for PIL's bilinear (:func:`prepare_camera`)."""
+    return TCP_THREE_RESIZE if camera == "tcp_three" else None
 
 
 def _decode_full(path: str | os.PathLike[str]) -> np.ndarray:
