@@ -269,3 +269,21 @@ def test_plugins_list_pattern_matches_group_names_too(capsys):
     }
     assert main(["list", "no_such_thing"]) == 1
     assert capsys.readouterr().err.strip() == "moedrive plugins: no part or group matches 'no_such_thing'"
+
+
+def test_the_frame_cache_hint_is_the_whole_data_index_command():
+    from types import SimpleNamespace
+
+    from moedrive.data.bench2drive.cache import index_command
+    from moedrive.data.bench2drive.scan import ScanOptions
+
+    sim = SimpleNamespace(
+        options=ScanOptions(teacher=False, scenario_table="embedded"), meta={"root": "/d/my clips"}
+    )
+    assert index_command(sim, (64, 128), None) == (
+        "moedrive data index '/d/my clips' --cache --image-size 64 128 --no-teacher --scenario-table embedded"
+    )
+    b2d = SimpleNamespace(options=ScanOptions(), meta={"root": "/data/b2d"})
+    assert index_command(b2d, (256, 900), (0, 256, 0, 900)) == (
+        "moedrive data index /data/b2d --cache --image-size 256 900 --crop 0 256 0 900"
+    )
