@@ -307,6 +307,28 @@ def _meta_digest(meta: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
+def index_command(index: Any, image_size: Sequence[int], crop: Sequence[int] | None) -> str:
+    """The whole ``moedrive data index`` command that builds this index's frame cache: its root, the cache's size
+    and crop, and every scan option that differs from the default (simulator clips need ``--no-teacher
+    --scenario-table embedded``; without them the scan keeps none of their clips)."""
+    import shlex
+
+    from moedrive.data.bench2drive.scan import ScanOptions
+
+    options, default = index.options, ScanOptions()
+    words = ["moedrive", "data", "index", shlex.quote(str(index.meta.get("root") or "ROOT")), "--cache"]
+    words += ["--image-size", *map(str, image_size)] + (["--crop", *map(str, crop)] if crop else [])
+    if options.camera != default.camera:
+        words += ["--camera", shlex.quote(options.camera)]
+    if not options.teacher:
+        words.append("--no-teacher")
+    if options.scenario_table != default.scenario_table:
+        words += ["--scenario-table", options.scenario_table]
+    if options.nan_heading != default.nan_heading:
+        words += ["--nan-heading", options.nan_heading]
+    return " ".join(words)
+
+
 def verify_cache(directory: Path, meta: dict[str, Any]) -> None:
     """Check the variant's meta.json and entries.npy against the sha256 recorded when they were written (each
     frame's bytes carry their own CRC-32, checked on every read).
@@ -368,8 +390,9 @@ class FrameCache:
         meta_path = directory / "meta.json"
         if not meta_path.is_file():
             log.warning(
-                "no frame cache in %s: decoding JPEGs (build one with `moedrive data index ROOT --cache`)",
+                "no frame cache in %s: decoding JPEGs (build one with `%s`)",
                 directory,
+                index_command(index, image_size, crop),
             )
             return None
         try:
