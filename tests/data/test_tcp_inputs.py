@@ -131,7 +131,7 @@ def test_tcp_three_stitches_left_front_right_then_resizes(tmp_path, capsys):
     ]
 
 
-def test_tcp_three_training_image_is_the_zoo_data_loaders(tcp_tree, tmp_path):
+def test_tcp_three_training_image_is_the_zoo_data_loaders(tcp_tree, tmp_path, caplog):
     """Bench2Drive-sized frames: the dataset's image equals data.py's, decoded and through the frame cache."""
     cfg = {"camera": "tcp_three", "image_size": [256, 900]}
     dataset = _dataset(tcp_tree, **cfg)
@@ -171,7 +171,9 @@ def test_tcp_three_training_image_is_the_zoo_data_loaders(tcp_tree, tmp_path):
     meta = json.loads(meta_path.read_text())
     del meta["resize"]
     meta_path.write_text(json.dumps(meta))
-    assert _dataset(tcp_tree, cache=True, cache_dir=str(cache_dir), **cfg)._cache is None
+    with caplog.at_level("WARNING"):
+        assert _dataset(tcp_tree, cache=True, cache_dir=str(cache_dir), **cfg)._cache is None
+    assert "resize=None (want 'torch-bilinear-byte')" in caplog.text
 
 
 def test_agent_and_data_share_the_tcp_three_resize(tcp_tree):

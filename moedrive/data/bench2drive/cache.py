@@ -410,8 +410,11 @@ class FrameCache:
         if any(meta.get(k) != v for k, v in want.items()) or clips != {
             c.name: c.n_samples for c in index.clips
         }:
+            differ = [f"{k}={meta.get(k)!r} (want {v!r})" for k, v in want.items() if meta.get(k) != v]
             log.warning(
-                "frame cache in %s belongs to another index build: ignored, decoding JPEGs", directory
+                "frame cache in %s belongs to another index build%s: ignored, decoding JPEGs",
+                directory,
+                f" ({', '.join(differ)})" if differ else "",
             )
             return None
         missing = [c.name for c in index.clips if not (directory / f"{c.name}.frames").is_file()]
