@@ -8,6 +8,7 @@ root, every test here is skipped with a one-line reason.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import subprocess
@@ -46,6 +47,25 @@ class Cluster:
             if time.monotonic() > end:
                 raise AssertionError(f"jobs still queued after {timeout_s} s:\n{self.squeue()}")
             time.sleep(0.5)
+
+
+def flat(node: dict, prefix: str = "") -> dict:
+    """``{"l2": {"0.5": x}}`` -> ``{"l2.0.5": x}``: figures in one level, for ``pytest.approx(..., nan_ok=True)``
+    (a figure that does not apply, None, becomes NaN)."""
+    out = {}
+    for key, value in node.items():
+        name = f"{prefix}{key}"
+        out.update(
+            flat(value, name + ".")
+            if isinstance(value, dict)
+            else {name: math.nan if value is None else value}
+        )
+    return out
+
+
+@pytest.fixture(name="flat", scope="session")
+def flat_fixture():
+    return flat
 
 
 def _alive(pid: int) -> bool:

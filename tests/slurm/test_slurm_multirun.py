@@ -25,12 +25,14 @@ JOBS = ["experiment=geminus,seed=0", "experiment=geminus,seed=1"]
 JOBS += ["experiment=single_expert,seed=0", "experiment=single_expert,seed=1"]
 
 
-def _figures(run_dir) -> dict:
+def _figures(run_dir, flat) -> dict:
     metrics = read_metrics(run_dir)
-    return {k: metrics[k] for k in ("l2", "l2_avg", "router_accuracy", "expert_utilization", "num_samples")}
+    return flat(
+        {k: metrics[k] for k in ("l2", "l2_avg", "router_accuracy", "expert_utilization", "num_samples")}
+    )
 
 
-def test_multirun_through_sbatch_equals_the_local_launcher(slurm_cluster, tmp_path):
+def test_multirun_through_sbatch_equals_the_local_launcher(slurm_cluster, tmp_path, flat):
     sweep = ["-m", "experiment=single_expert,geminus", "seed=0,1", *TINY]
     started = time.monotonic()
     result = run_moedrive("fit", *sweep, f"hydra.sweep.dir={tmp_path / 'slurm'}", *ON_CLUSTER)
@@ -48,7 +50,9 @@ def test_multirun_through_sbatch_equals_the_local_launcher(slurm_cluster, tmp_pa
     assert folders == sorted(p.name for p in local.iterdir() if p.is_dir() and not p.name.startswith("."))
     assert folders == sorted(JOBS)
     for name in folders:
-        assert _figures(slurm / name) == pytest.approx(_figures(local / name), rel=1e-6), name
+        assert _figures(slurm / name, flat) == pytest.approx(
+            _figures(local / name, flat), rel=1e-6, nan_ok=True
+        ), name
         assert (slurm / name / "checkpoints" / "last.ckpt").is_file()
         attempts = json.loads((slurm / name / "attempts.json").read_text())
         assert attempts[-1]["outcome"] == "finished"
@@ -58,6 +62,6 @@ def test_multirun_through_sbatch_equals_the_local_launcher(slurm_cluster, tmp_pa
     }
     assert table["slurm"]["swept_keys"] == table["local"]["swept_keys"] == ["experiment", "seed"]
     rows = {k: {r["_dir"]: r["l2_avg"] for r in t["runs"]} for k, t in table.items()}
-    assert rows["slurm"] == pytest.approx(rows["local"], rel=1e-6) and len(rows["slurm"]) == 4
+    assert rows["slurm"] == pytest.approx(rows["local"], rel=1e-6, nan_ok=True) and len(rows["slurm"]) == 4
     assert (slurm / "ablation.md").read_text().count("| experiment=") == 4
     print(f"[slurm] 4-job multirun through sbatch: {slurm_s:.1f} s")
