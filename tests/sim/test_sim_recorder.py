@@ -205,7 +205,16 @@ def test_full_disk_exits_1_naming_the_file_and_leaves_no_clip(tmp_path, monkeypa
         real(path, data)
 
     monkeypatch.setattr(recorder, "_write_file", full_disk)
-    argv = ["--out", str(tmp_path), "--routes-per-type", "1", "--val-routes-per-type", "0", "--types", "SimSpeedLimit"]
+    argv = [
+        "--out",
+        str(tmp_path),
+        "--routes-per-type",
+        "1",
+        "--val-routes-per-type",
+        "0",
+        "--types",
+        "SimSpeedLimit",
+    ]
     argv += ["--no-progress"]
     assert record_main(argv) == 1
     captured = capsys.readouterr()
