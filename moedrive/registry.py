@@ -25,7 +25,6 @@ import importlib.metadata
 import logging
 import os
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 log = logging.getLogger(__name__)
@@ -48,18 +47,92 @@ class PluginLoadError(ImportError):
     """A plugin entry point could not be imported; names the plugin."""
 
 
-@dataclass(frozen=True)
+def resolve_target(target: str) -> Any:
+    """The object ``"package.module:Qual.name"`` names (imports the module)."""
+    module, _, attr = target.partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in attr.split(".") if attr else ():
+        obj = getattr(obj, part)
+    return obj
+
+
 class Entry(Generic[T]):
-    name: str
-    cls: type[T]
-    config_cls: type
-    module: str
-    plugin: str | None  # distribution that provided it, None for built-ins
+    """A registered part: its class and config dataclass, or where to import them from (declared parts).
+
+    A declared entry (:meth:`Registry.declare`, moedrive's built-ins in :mod:`moedrive.parts`) knows its name,
+    module, class name, base classes and a torch-free ``schema`` (a dataclass with the config's fields) without
+    importing anything: listing parts, composing configs and shell completion stay light. ``cls`` and
+    ``config_cls`` import the part's module on first access, which registers the real classes in this entry.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        cls: type[T] | None,
+        config_cls: type | None,
+        module: str,
+        plugin: str | None,  # distribution that provided it, None for built-ins
+        *,
+        qualname: str | None = None,
+        target: str | None = None,
+        config_target: str | None = None,
+        schema: type | None = None,
+        bases: tuple[str, ...] | None = None,
+    ) -> None:
+        self.name = name
+        self.module = module
+        self.plugin = plugin
+        self.qualname = qualname if qualname is not None else getattr(cls, "__qualname__", name)
+        self.target = target if target is not None else f"{module}:{self.qualname}"
+        self.config_target = config_target
+        self._cls = cls
+        self._config_cls = config_cls
+        self._schema = schema
+        self.bases = bases if bases is not None else _base_names(cls)
+
+    def __repr__(self) -> str:
+        return f"Entry({self.name!r}, {self.module}.{self.qualname}, plugin={self.plugin!r})"
+
+    @property
+    def cls(self) -> type[T]:
+        """The part's class (or builder function); imports its module for a declared entry."""
+        if self._cls is None:
+            self._cls = resolve_target(self.target)
+        return self._cls  # type: ignore[return-value]
+
+    @property
+    def config_cls(self) -> type:
+        """The part's config dataclass (its ``__post_init__`` checks run when the part is built)."""
+        if self._config_cls is None:
+            if self.config_target is None:
+                self.cls  # noqa: B018 - importing the module registers the config class here
+            else:
+                self._config_cls = resolve_target(self.config_target)
+        assert self._config_cls is not None, f"{self.name}: no config class"
+        return self._config_cls
+
+    @property
+    def schema_cls(self) -> type:
+        """The dataclass whose fields type the part's Hydra node: the declared torch-free schema, else the
+        config class itself."""
+        return self._schema if self._schema is not None else self.config_cls
+
+    @property
+    def config_name(self) -> str:
+        """The config class' name, without importing it."""
+        if self.config_target is not None:
+            return self.config_target.rpartition(":")[2].rpartition(".")[2]
+        return self.config_cls.__name__
 
     def default_config(self) -> dict[str, Any]:
         """The part's configuration with every default, as a plain dict including ``name``."""
         cfg = dataclasses.asdict(self.config_cls())
         return {"name": self.name, **cfg}
+
+
+def _base_names(cls: Any) -> tuple[str, ...]:
+    """``module.Qualname`` of the class and its bases (compared by name: no base class needs importing)."""
+    return tuple(f"{b.__module__}.{b.__qualname__}" for b in getattr(cls, "__mro__", ()))
 
 
 _plugins_loaded = False
@@ -203,7 +276,7 @@ def _shadowed_preset(before: Mapping[str, set[str]]) -> str | None:
             if name in presets:
                 entry = reg._entries[name]
                 return (
-                    f"{reg.kind} {name!r} ({entry.module}.{entry.cls.__qualname__}) has the name of moedrive's "
+                    f"{reg.kind} {name!r} ({entry.module}.{entry.qualname}) has the name of moedrive's "
                     f"built-in preset {presets[name]}, which would be used instead; rename the part"
                 )
     return None
@@ -242,14 +315,54 @@ class Registry(Generic[T]):
                 raise TypeError(f"{self.kind} {name!r}: 'name' is reserved in part configs")
             if name in self._entries:
                 old = self._entries[name]
+                if old._cls is None and old.target == f"{cls.__module__}:{cls.__qualname__}":
+                    old._cls, old._config_cls = cls, config_cls  # a declared part's module, now imported
+                    old.bases = _base_names(cls)
+                    return cls
                 raise RegistryError(
-                    f"duplicate {self.kind} name {name!r}: already registered by {old.module}.{old.cls.__qualname__}"
+                    f"duplicate {self.kind} name {name!r}: already registered by {old.module}.{old.qualname}"
                     f", registered again by {cls.__module__}.{cls.__qualname__}"
                 )
             self._entries[name] = Entry(name, cls, config_cls, cls.__module__, _loading_plugin)
             return cls
 
         return decorator
+
+    def declare(
+        self,
+        name: str,
+        target: str,
+        schema: type,
+        *,
+        config: str | None = None,
+        bases: Iterable[str] = (),
+    ) -> None:
+        """Declare a part without importing it: ``target`` is ``"module:Class"`` (imported when the part is first
+        built, where ``@register_...`` fills this entry in), ``schema`` a torch-free dataclass with the same
+        fields as its config class (types and defaults), ``config`` the config class as ``"module:Class"`` when
+        the target's module does not register it, ``bases`` the ``module.Class`` names of its base classes."""
+        if name in self._entries:
+            old = self._entries[name]
+            if old.target == target:  # its module was imported first: its decorator registered it already
+                old._schema = schema
+                return
+            raise RegistryError(
+                f"duplicate {self.kind} name {name!r}: already registered by {old.module}.{old.qualname}"
+                f", declared again as {target}"
+            )
+        module, _, qualname = target.partition(":")
+        self._entries[name] = Entry(
+            name,
+            None,
+            None,
+            module,
+            _loading_plugin,
+            qualname=qualname,
+            target=target,
+            config_target=config,
+            schema=schema,
+            bases=(f"{module}.{qualname}", *bases),
+        )
 
     def unregister(self, name: str) -> None:
         """Remove a part (used by tests that register throw-away parts)."""

@@ -46,17 +46,11 @@ def config_dir() -> Path:
     return Path(str(resources.files(CONFIG_PACKAGE)))
 
 
-def _group_parts(group: str) -> dict[str, dict[str, Any]]:
-    """Registered parts selectable in a Hydra group, with their default config nodes."""
-    from moedrive.models import encoders
-
+def _group_parts(group: str) -> dict[str, Any]:
+    """Registered parts selectable in a Hydra group, by name (base classes compared by name: no import)."""
     registry, base_name = PART_GROUPS[group]
-    base = getattr(encoders, base_name) if base_name else None
-    return {
-        entry.name: entry.default_config()
-        for entry in registry.entries()
-        if base is None or issubclass(entry.cls, base)
-    }
+    base = f"moedrive.models.encoders.{base_name}" if base_name else None
+    return {entry.name: entry for entry in registry.entries() if base is None or base in entry.bases}
 
 
 def register_parts_with_hydra() -> None:

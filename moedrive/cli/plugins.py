@@ -39,7 +39,7 @@ def _rows(pattern: str) -> list[tuple[str, str, str, str]]:
                 continue
             entry = registry.get(name)
             source = f"plugin {entry.plugin}" if entry.plugin else "built-in"
-            rows.append((group, name, source, f"{entry.module}.{entry.cls.__qualname__}"))
+            rows.append((group, name, source, f"{entry.module}.{entry.qualname}"))
     return rows
 
 

@@ -42,6 +42,20 @@ class OptimizerConfig:
     lr_gamma: float = 0.5
 
 
+@dataclass
+class LossWeightsSchema:
+    """The fields of :class:`moedrive.models.losses.LossWeights` (torch-free, for composing configs; the
+    module builds ``LossWeights`` from the composed node). ``tests/test_registry.py`` checks they match."""
+
+    traj: float = 1.0
+    feature: float = 0.05
+    value: float = 0.001
+    global_expert: float = 1.0
+    adaptive: float = 1.0
+    speed: float = 0.05
+    speed_scale: float = 12.0
+
+
 def _omegaconf_type(annotation: Any) -> Any:
     """The annotation if OmegaConf can type-check it, a close supported one (``Sequence[int]`` -> ``list[int]``),
     else ``Any`` (the value is then checked only when the part is built)."""
@@ -73,10 +87,10 @@ def schema_class(entry: Entry[Any]) -> type:
     Not a subclass of the config class: ``__post_init__`` checks run when the part is built, with the final
     values, not on the schema's defaults.
     """
-    hints = typing.get_type_hints(entry.config_cls)
+    hints = typing.get_type_hints(entry.schema_cls)
     required: list[tuple[str, Any, Any]] = []
     optional: list[tuple[str, Any, Any]] = [("name", str, field(default=entry.name))]
-    for f in dataclasses.fields(entry.config_cls):
+    for f in dataclasses.fields(entry.schema_cls):
         if not f.init:
             continue
         typ = _omegaconf_type(hints.get(f.name, Any))
@@ -91,9 +105,9 @@ def schema_class(entry: Entry[Any]) -> type:
             optional.append((f.name, typ, field(default_factory=f.default_factory)))
         else:
             required.append((f.name, typ, field()))
-    cls_name = f"{entry.config_cls.__name__}Node"
+    cls_name = f"{entry.config_name}Node"
     node = dataclasses.make_dataclass(cls_name, [*required, *optional])
-    node.__doc__ = entry.config_cls.__doc__ or f"Options of the {entry.name!r} part."
+    node.__doc__ = f"Options of the {entry.name!r} part ({entry.module}.{entry.qualname})."
     node.__module__ = __name__
     return node
 
@@ -141,8 +155,6 @@ def store_datasets(store: Any, yaml_options: set[str]) -> None:
 
 
 def store_training_schemas(store: Any) -> None:
-    """``schema/loss`` (LossWeights) and ``schema/optimizer`` (OptimizerConfig), named by conf/config.yaml."""
-    from moedrive.models.losses import LossWeights
-
-    store.store(group=SCHEMA_GROUP, name="loss", node=LossWeights, provider="moedrive")
+    """``schema/loss`` (LossWeights' fields) and ``schema/optimizer`` (OptimizerConfig), named by conf/config.yaml."""
+    store.store(group=SCHEMA_GROUP, name="loss", node=LossWeightsSchema, provider="moedrive")
     store.store(group=SCHEMA_GROUP, name="optimizer", node=OptimizerConfig, provider="moedrive")

@@ -10,7 +10,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from moedrive.cli.hydra_app import PART_GROUPS, _group_parts, compose, config_dir, register_parts_with_hydra
-from moedrive.cli.schema import OptimizerConfig, defaults_of, schema_class
+from moedrive.cli.schema import LossWeightsSchema, OptimizerConfig, defaults_of, schema_class
 from moedrive.models.losses import LossWeights
 from moedrive.registry import DATASETS
 from moedrive.testing import run_moedrive
@@ -70,7 +70,7 @@ def test_every_part_is_a_typed_node_and_loss_optimizer_are_schemas():
     cfg = compose(["experiment=geminus", "data=synthetic"])
     assert OmegaConf.get_type(cfg.model.router).__name__ == "DualAwareRouterConfigNode"
     assert OmegaConf.get_type(cfg.model.image_encoder).__name__ == "TimmImageEncoderConfigNode"
-    assert OmegaConf.get_type(cfg.loss) is LossWeights
+    assert OmegaConf.get_type(cfg.loss) is LossWeightsSchema  # LossWeights' fields, torch-free
     assert OmegaConf.get_type(cfg.optimizer) is OptimizerConfig
     assert dataclasses.asdict(OptimizerConfig()) == DEFAULT_OPTIMIZER  # the module's defaults, one source
     assert OmegaConf.to_container(cfg.loss) == dataclasses.asdict(LossWeights())
