@@ -138,3 +138,52 @@ def test_a_plugin_part_named_like_a_builtin_preset_or_part_is_refused_naming_bot
         monkeypatch.undo()
         registry.load_plugins(force=True)  # the real plugins again
     assert "random_routing" in registry.ROUTERS.list()
+
+
+def _field_table(cls: type) -> list[tuple]:
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    rows = []
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        rows.append((f.name, hints[f.name], default, f.init))
+    return rows
+
+
+def test_declared_schemas_equal_the_config_classes():
+    """moedrive.parts' torch-free schemas type the Hydra nodes: each must equal its config class field for field
+    (name, type, default), and the declared class, config and bases must be the ones the module registers."""
+    from moedrive.cli.schema import LossWeightsSchema
+    from moedrive.models.losses import LossWeights
+    from moedrive.parts import BUILTIN_PARTS
+    from moedrive.registry import REGISTRIES
+
+    assert len(BUILTIN_PARTS) == 10
+    for spec in BUILTIN_PARTS:
+        entry = REGISTRIES[spec.kind].get(spec.name)
+        assert entry.schema_cls is spec.schema
+        real = entry.config_cls  # imports the part's module
+        assert _field_table(spec.schema) == _field_table(real), spec.name
+        assert entry.config_name == real.__name__
+        cls = entry.cls
+        assert entry.target == f"{cls.__module__}:{cls.__qualname__}"
+        mro = {f"{b.__module__}.{b.__qualname__}" for b in getattr(cls, "__mro__", ())}
+        assert set(spec.bases) <= mro, spec.name
+    assert _field_table(LossWeightsSchema) == _field_table(LossWeights)
+
+
+def test_a_declared_part_imports_its_module_only_when_used():
+    reg = Registry("gadget")
+    reg.declare(
+        "g", "moedrive.models.routers:SingleRouter", _Cfg, config="moedrive.models.routers:SingleRouterConfig"
+    )
+    entry = reg._entries["g"]
+    assert entry.module == "moedrive.models.routers" and entry.qualname == "SingleRouter"
+    assert entry._cls is None and entry.schema_cls is _Cfg and entry.config_name == "SingleRouterConfig"
+    from moedrive.models.routers import SingleRouter, SingleRouterConfig
+
+    assert entry.cls is SingleRouter and entry.config_cls is SingleRouterConfig
+    with pytest.raises(RegistryError, match="declared again"):
+        reg.declare("g", "moedrive.models.routers:TopKRouter", _Cfg)

@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     reinvoked = verb.lstrip("+").startswith("command=") and verb.split("=", 1)[1] in VERBS
     if reinvoked:  # a DDP launcher re-running the rewritten command line in each process
         verb, rest = verb.split("=", 1)[1], args
+    from moedrive.runs import RunError  # stdlib only: a light command stays light
+
     try:
         if verb in VERBS:
             from moedrive.cli.hydra_app import main as hydra_main
@@ -110,6 +112,13 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         print(f"moedrive: error: {exc}", file=sys.stderr)
         return 2
+    except (
+        RunError
+    ) as exc:  # a full disk (FileWriteError), a locked run folder ...: one line, its exit status
+        if "--debug" in args or os.environ.get("HYDRA_FULL_ERROR") == "1":
+            traceback.print_exc()
+        print(f"moedrive: error: {exc}", file=sys.stderr)
+        return int(getattr(exc, "exit_code", 1))
     known = [*VERBS, *TOOLS]
     import difflib
 

@@ -287,3 +287,28 @@ def test_the_frame_cache_hint_is_the_whole_data_index_command():
     assert index_command(b2d, (256, 900), (0, 256, 0, 900)) == (
         "moedrive data index /data/b2d --cache --image-size 256 900 --crop 0 256 0 900"
     )
+
+
+def test_a_run_error_from_a_tool_is_one_line_with_its_exit_status(monkeypatch, capsys):
+    """A FileWriteError (a full disk during `moedrive demo`) ends in one line and the error's exit status."""
+    from moedrive.cli import main as cli_main
+    from moedrive.runs import FileWriteError, RunError
+
+    def full_disk(argv: list[str]) -> int:
+        raise FileWriteError(
+            "could not write /runs/x/metrics.json: No space left on device", Path("/runs/x"), True
+        )
+
+    class Preempted(RunError):
+        exit_code = 143
+
+    def preempted(argv: list[str]) -> int:
+        raise Preempted("preempted by SIGTERM; last.ckpt saved")
+
+    monkeypatch.setitem(cli_main.TOOLS, "demo", full_disk)
+    assert cli_main.main(["demo"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["moedrive: error: could not write /runs/x/metrics.json: No space left on device"]
+    monkeypatch.setitem(cli_main.TOOLS, "demo", preempted)
+    assert cli_main.main(["demo"]) == 143
+    assert capsys.readouterr().err.strip() == "moedrive: error: preempted by SIGTERM; last.ckpt saved"
