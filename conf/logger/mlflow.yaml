@@ -1,7 +1,10 @@
-# MLflow with a local file store in <run dir>/mlruns (pip install 'moedrive[mlflow]');
-# view with: mlflow ui --backend-store-uri <run dir>/mlruns. A server: logger.mlflow.tracking_uri=http://...
+# MLflow with a local SQLite store in <run dir>/mlflow.db and artifacts in <run dir>/mlartifacts
+# (pip install 'moedrive[mlflow]', or mlflow-skinny plus sqlalchemy and alembic). Recent MLflow refuses a plain
+# file store (file:...) unless MLFLOW_ALLOW_FILE_STORE=true; a SQLite store is accepted as installed.
+# View with: mlflow ui --backend-store-uri sqlite:///<run dir>/mlflow.db. A server: logger.mlflow.tracking_uri=http://...
 mlflow:
   _target_: lightning.pytorch.loggers.MLFlowLogger
   experiment_name: moedrive
   run_name: ${run_name}
-  tracking_uri: file:${hydra:runtime.output_dir}/mlruns
+  tracking_uri: sqlite:///${hydra:runtime.output_dir}/mlflow.db
+  artifact_location: ${hydra:runtime.output_dir}/mlartifacts

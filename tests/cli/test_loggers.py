@@ -80,6 +80,33 @@ def test_logger_many_writes_csv_and_tensorboard(tmp_path):
     assert from_tb[-1] == pytest.approx(metrics["l2_avg"], rel=1e-5)
 
 
+needs_mlflow = pytest.mark.skipif(
+    importlib.util.find_spec("mlflow") is None or importlib.util.find_spec("sqlalchemy") is None,
+    reason="needs moedrive[mlflow] (or mlflow-skinny with sqlalchemy and alembic)",
+)
+
+
+@needs_mlflow
+def test_logger_mlflow_works_as_installed_with_a_sqlite_store_in_the_run_folder(tmp_path, monkeypatch):
+    """Recent MLflow refuses a plain file store without MLFLOW_ALLOW_FILE_STORE; conf/logger/mlflow.yaml uses
+    ``sqlite:///<run>/mlflow.db``, accepted as installed, in a folder named like moedrive's (``=`` and ``,``)."""
+    from mlflow.tracking import MlflowClient
+
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    run_dir = tmp_path / "experiment=single_expert,seed=0"
+    run_moedrive("fit", *TINY, f"hydra.run.dir='{run_dir}'", "logger=mlflow", cwd=tmp_path)
+    assert (run_dir / "mlflow.db").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [run_dir.name]  # no ./mlruns beside the run
+    client = MlflowClient(tracking_uri=f"sqlite:///{run_dir}/mlflow.db")
+    experiment = client.get_experiment_by_name("moedrive")
+    runs = client.search_runs([experiment.experiment_id])
+    assert len(runs) == 1
+    logged = runs[0].data.metrics["val/l2_avg"]
+    assert logged == pytest.approx(read_metrics(run_dir)["l2_avg"], rel=1e-6)  # float32 in the store
+    assert runs[0].info.run_name == "single_expert_synthetic" and runs[0].info.status == "FINISHED"
+
+
 def test_logger_none_runs_and_writes_no_logs(tmp_path):
     _fit(tmp_path, "logger=none")
     assert read_metrics(tmp_path)["num_samples"] == 16
