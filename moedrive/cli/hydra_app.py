@@ -63,9 +63,15 @@ def register_parts_with_hydra() -> None:
     """
     from hydra.core.config_store import ConfigStore
 
-    from moedrive.cli.schema import store_datasets, store_part, store_training_schemas
+    from moedrive.cli.schema import (
+        share_config_store_in_copies,
+        store_datasets,
+        store_part,
+        store_training_schemas,
+    )
 
     load_plugins()
+    share_config_store_in_copies()  # fit --help: 160 group lookups without 160 copies of the store
     store = ConfigStore.instance()
     for group, (registry, _) in PART_GROUPS.items():
         yaml_options = {p.stem for p in (config_dir() / group).glob("*.yaml")}

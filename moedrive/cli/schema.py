@@ -158,3 +158,19 @@ def store_training_schemas(store: Any) -> None:
     """``schema/loss`` (LossWeights' fields) and ``schema/optimizer`` (OptimizerConfig), named by conf/config.yaml."""
     store.store(group=SCHEMA_GROUP, name="loss", node=LossWeightsSchema, provider="moedrive")
     store.store(group=SCHEMA_GROUP, name="optimizer", node=OptimizerConfig, provider="moedrive")
+
+
+def share_config_store_in_copies() -> None:
+    """Let Hydra's per-lookup repository copies share the one ConfigStore instead of deep-copying it.
+
+    Hydra deep-copies its config repository for every config-group lookup (``CachingConfigRepository``), and
+    the repository's structured-config source holds the whole ConfigStore (Hydra's own schemas and every part
+    stored here): ``moedrive fit --help`` lists ~160 groups and spent ~5 s copying (measured 6.2 s -> 1.3 s on a
+    loaded 2-core machine, the same output). Sharing is safe: the copy exists so that re-initialising the
+    copy's sources does not touch the original's list, and the store is only read -- ``ConfigStore.load``
+    returns a deep copy of each node it hands out.
+    """
+    from hydra.core.config_store import ConfigStore
+
+    if "__deepcopy__" not in vars(ConfigStore):
+        ConfigStore.__deepcopy__ = lambda self, memo: self  # type: ignore[attr-defined]
