@@ -283,6 +283,17 @@ def run_watched(verb_args: list[str], log: Path, count_done, total: int, poll_s:
         )
 
 
+def fit_threads(args: argparse.Namespace) -> int:
+    """Torch threads of each fit, under every launcher: ``OMP_NUM_THREADS`` when it is set (e.g. a SLURM
+    node's ``cpus_per_task``), else this machine's share of the cores for ``--workers`` jobs at a time."""
+    value = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if value:
+        if not value.isdigit() or int(value) < 1:
+            raise _fail(f"OMP_NUM_THREADS={value!r}: expected a positive integer (torch threads of each fit)")
+        return int(value)
+    return max(1, (os.cpu_count() or 1) // args.workers)
+
+
 def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tuple[str, int], Path]:
     """One Hydra multirun over variants x seeds (skipped when every run is already complete)."""
     wanted = [(v, s) for v in args.variant_list for s in args.seed_list]
@@ -297,10 +308,12 @@ def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tupl
     launcher: list[str] = []
     if args.launcher == "joblib":
         launcher = ["+launcher=joblib", f"hydra.launcher.n_jobs={args.workers}"]
-        # each job gets its share of the cores (torch would otherwise start one thread per core in each job)
-        os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // args.workers))
     elif args.launcher == "slurm":
         launcher = ["+launcher=slurm"]
+    # every launcher trains with the same torch threads per fit (sbatch passes the environment on): a fit's
+    # figures depend on its intra-op thread count, so the launcher alone must not change the report
+    previous_threads = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = str(fit_threads(args))
     try:
         run_watched(
             [
@@ -312,7 +325,10 @@ def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tupl
             total=len(missing),
         )  # fmt: skip
     finally:
-        os.environ.pop("OMP_NUM_THREADS", None)
+        if previous_threads is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = previous_threads
     found = find_runs(runs_dir)
     bad = [key for key in wanted if key not in found or not run_is_complete(found[key], args, data_dir)]
     if bad:
@@ -634,6 +650,7 @@ def main(argv: list[str] | None = None) -> int:
         "default_tau": sorted(set(taus_default.values())),
         "launcher": args.launcher,
         "workers": args.workers,
+        "fit_threads": fit_threads(args),
         "fit_overrides": fit_overrides(args, data_dir),
         "resamples": args.resamples,
         "out": str(out),
