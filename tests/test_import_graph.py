@@ -94,8 +94,18 @@ def reachable(graph: dict[str, set[str]], start: str) -> set[str]:
 def test_the_graph_sees_known_edges():
     graph = import_graph()
     assert "moedrive.registry" in graph["moedrive.models.routers"]  # a part module registers its parts
-    assert "moedrive.models.encoders" in graph["moedrive.parts"]  # the built-ins are declared there
-    assert "moedrive.models" in graph["moedrive.parts"]  # parent packages of an imported module count
+    assert "moedrive.models.experts.gru" in graph["moedrive.models.experts.lora"]
+    assert (
+        "moedrive.models" in graph["moedrive.models.experts.lora"]
+    )  # parent packages of an imported module count
+
+
+def test_the_built_in_declarations_import_no_part_module():
+    """moedrive.parts declares the built-ins by ``module:Class`` (imported when built): listing stays torch-free."""
+    from_parts = reachable(import_graph(), "moedrive.parts")
+    assert not {
+        m for m in from_parts if m.startswith(("moedrive.models.", "moedrive.data.", "moedrive.training"))
+    }
 
 
 def test_no_cycle_between_the_registry_and_the_model_modules():
