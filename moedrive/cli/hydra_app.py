@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import difflib
-import json
 import logging
 import os
 import sys
@@ -109,10 +108,6 @@ def check_group_overrides(overrides: list[str]) -> None:
                 raise ConfigSelectionError(
                     f"unknown option {choice!r} for config group {key!r}.{hint} Available: {', '.join(options)}"
                 )
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
 
 
 def prepare_run(cfg: DictConfig, verb: str, run_dir: Path) -> tuple[DictConfig, Path | None]:
@@ -372,7 +367,10 @@ def _save_predictions(
         if predictions
         else {}
     )
-    np.savez(run_dir / "predictions.npz", expert_names=np.array(expert_names), **arrays)
+    from moedrive.runs import atomic_open
+
+    with atomic_open(run_dir / "predictions.npz", what="predictions") as handle:
+        np.savez(handle, expert_names=np.array(expert_names), **arrays)
     counts = (
         np.bincount(arrays["assignment"], minlength=len(expert_names))
         if arrays
