@@ -409,7 +409,8 @@ def _pyplot():
 
 
 def _err(entry: Mapping[str, float]) -> tuple[float, float]:
-    return entry["mean"] - entry["lo"], entry["hi"] - entry["mean"]
+    # error-bar lengths; an interval holds its estimate (stats.wilson), the clip only guards matplotlib
+    return max(0.0, entry["mean"] - entry["lo"]), max(0.0, entry["hi"] - entry["mean"])
 
 
 def plot_variants(report: Mapping[str, Any], path: Path) -> None:

@@ -219,7 +219,10 @@ def wilson(mean_pct: float, n: int, confidence: float = CONFIDENCE) -> tuple[flo
     p = min(max(mean_pct / 100.0, 0.0), 1.0)
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
+    # at p = 0 (p = 1) the bound is exactly 0 (1); rounding must not move it past the estimate itself
+    lo = 0.0 if p == 0.0 else min(max(0.0, centre - half), p)
+    hi = 1.0 if p == 1.0 else max(min(1.0, centre + half), p)
+    return 100.0 * lo, 100.0 * hi
 
 
 # -- the full model: pooled components, vectorised over leading axes --------------------------------------

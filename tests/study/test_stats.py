@@ -159,6 +159,19 @@ def test_rows_at_0_or_100_percent_get_a_wilson_interval_never_zero_width():
     assert pair["lo"] == pytest.approx(-(100.0 - stats.wilson(100.0, 20)[0])) and pair["hi"] > 0
 
 
+def test_wilson_bounds_hold_their_estimate_at_every_n():
+    # the study's zero policy (0% success over 100 routes) got lo = 3.5e-16 > its mean from rounding, and the
+    # report's error bars refused the negative length: a bound at 0% (100%) is exactly 0 (100), never past it
+    for n in range(1, 301):
+        assert stats.wilson(0.0, n)[0] == 0.0 and stats.wilson(100.0, n)[1] == 100.0
+        for pct in (0.0, 100.0 / n, 50.0, 100.0 - 100.0 / n, 100.0):
+            lo, hi = stats.wilson(pct, n)
+            assert 0.0 <= lo <= pct <= hi <= 100.0 and hi > lo
+    codes = np.repeat(np.arange(10), 10)
+    out = stats.analyse(np.zeros((1, 1, 100)), ["zero_policy"], codes)["variants"]["zero_policy"]
+    assert out["lo"] == 0.0 <= out["mean"] < out["hi"]
+
+
 def test_holm_adjustment():
     adjusted = stats.holm([0.01, 0.04, 0.03, 0.5])
     assert adjusted == pytest.approx([0.04, 0.09, 0.09, 0.5])
