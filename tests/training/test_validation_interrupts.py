@@ -291,7 +291,20 @@ class CtrlC(L.Callback):
                 os.kill(os.getpid(), signal.SIGINT)
 
 
-def test_ctrl_c_before_training_or_twice_stops_at_once_with_130_and_says_what_is_left(tmp_path):
+@pytest.fixture
+def sigint_at_its_default():
+    """SIGINT as a terminal's process has it: a background job (``cmd &``, nohup, some CI runners) starts
+    with it ignored, and moedrive then rightly keeps it ignored -- this test is about the terminal case."""
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, inherited)
+
+
+def test_ctrl_c_before_training_or_twice_stops_at_once_with_130_and_says_what_is_left(
+    tmp_path, sigint_at_its_default
+):
     before = signal.getsignal(signal.SIGINT)
     trainer = tiny_trainer(tmp_path / "a", CtrlC(at_step=None))
     trainer.num_sanity_val_steps = 1
