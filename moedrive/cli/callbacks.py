@@ -58,7 +58,7 @@ def _one_line(exc: BaseException) -> str:
 
 def record_failed_job(run_dir: Path, experiment: str, exc: BaseException) -> dict[str, Any]:
     """Write ``<run_dir>/failed.json`` for a multirun job that failed: its sweep id, overrides and error line."""
-    from moedrive.cli.hydra_app import job_identity
+    from moedrive.cli.run_config import job_identity
 
     record = {"status": "failed", "error": _one_line(exc), "experiment": experiment, "run_dir": str(run_dir)}
     record.update(job_identity())
@@ -229,7 +229,7 @@ def finished_fit(run_dir: Path, global_step: int, cfg: DictConfig) -> dict[str, 
     ablation table of a re-run sweep still lists it. None (resume as usual) when the folder's metrics are of
     another step or ``trainer.max_epochs`` / ``max_steps`` now allow more training.
     """
-    from moedrive.cli.hydra_app import job_identity
+    from moedrive.cli.run_config import job_identity
 
     path = run_dir / "metrics.json"
     if not path.is_file():

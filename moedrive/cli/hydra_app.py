@@ -207,20 +207,6 @@ def resolve_runtime(runtime: Any, accelerator: Any) -> dict[str, Any]:
     return options
 
 
-def job_identity() -> dict[str, Any]:
-    """Which sweep (if any) this job belongs to, and its own command-line overrides: the ablation table's keys."""
-    from hydra.core.hydra_config import HydraConfig
-
-    from moedrive.cli.run_config import SWEEP_ID_ENV, override_key
-
-    overrides = {}
-    for override in HydraConfig.get().overrides.task:
-        key = override_key(override)
-        if not key.startswith(("hydra", "command")):
-            overrides[key] = override.partition("=")[2]
-    return {"sweep_id": os.environ.get(SWEEP_ID_ENV), "overrides": overrides}
-
-
 def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
     """Run ``cfg.command`` owning its run folder (lock, attempt record; moedrive.runs); returns the metrics.
 
@@ -345,6 +331,8 @@ def _run_verb_in_folder(cfg: DictConfig) -> dict[str, Any] | None:
 
     if trainer.is_global_zero and metrics is not None:
         metrics = {**metrics, "experiment": str(cfg.experiment_name), "run_dir": str(run_dir)}
+        from moedrive.cli.run_config import job_identity
+
         metrics.update(job_identity())
         metrics["command"] = verb
         out = metrics_path(run_dir, verb)  # validate/test/predict never overwrite a fit's metrics.json

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import os
 import re
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
@@ -285,3 +286,15 @@ def apply_checkpoint_config(
             parsed = OverridesParser.create().parse_overrides([f"{key}={value}"])[0]
             OmegaConf.update(out, key, parsed.value(), force_add=True)
     return out
+
+
+def job_identity() -> dict[str, Any]:
+    """Which sweep (if any) this job belongs to, and its own command-line overrides: the ablation table's keys."""
+    from hydra.core.hydra_config import HydraConfig
+
+    overrides = {}
+    for override in HydraConfig.get().overrides.task:
+        key = override_key(override)
+        if not key.startswith(("hydra", "command")):
+            overrides[key] = override.partition("=")[2]
+    return {"sweep_id": os.environ.get(SWEEP_ID_ENV), "overrides": overrides}
