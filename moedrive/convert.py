@@ -271,8 +271,9 @@ def convert_tcp_checkpoint(src: str | Path, dst: str | Path) -> Conversion:
     through :func:`moedrive.inference.load_policy` before this returns."""
     import torch
 
+    from moedrive.checkpoints import POLICY_PREFIX, read_checkpoint
     from moedrive.cli.run_config import CHECKPOINT_KEY
-    from moedrive.inference import POLICY_PREFIX, load_policy, read_checkpoint
+    from moedrive.inference import load_policy
 
     src, dst = Path(src), Path(dst)
     zoo = zoo_state_dict(read_checkpoint(src), src)

@@ -13,34 +13,55 @@ target point, command) and nothing a training batch also carries (waypoints, sce
 :meth:`Planner.plan_batch` returns a :class:`BatchPlan` (waypoints ``[B, K, 2]`` and the expert that drove each
 sample).
 
-A checkpoint that holds pickled Python objects (a class, a function) is refused: moedrive never unpickles code.
-:func:`convert_checkpoint` re-saves one from a trusted source with plain types only (the refusal says how).
+Checkpoints are read by :mod:`moedrive.checkpoints` (the one reader, torch alone): a checkpoint that holds
+pickled Python objects (a class, a function) is refused, since moedrive never unpickles code;
+:func:`convert_checkpoint` re-saves one from a trusted source with plain types only (the refusal says how). Its
+names are offered here too, as the inference API.
 """
 
 from __future__ import annotations
 
-import json
-import pickle
-import re
-import shlex
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields, is_dataclass
-from pathlib import Path, PurePath
+from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from moedrive.errors import UserError
+from moedrive.checkpoints import (
+    POLICY_PREFIX,
+    CheckpointError,
+    CheckpointRefusedError,
+    conversion_command,
+    convert_checkpoint,
+    load_checkpoint,
+    policy_state_dict,
+    read_checkpoint,
+)
 from moedrive.types import COMMAND, IMAGE, NUM_COMMANDS, SPEED, TARGET_POINT, Batch
 
 if TYPE_CHECKING:
     from moedrive.models.acceleration import RuntimeOptions
 
-POLICY_PREFIX = "policy."
-"""The LightningModule keeps the policy as ``self.policy``: its state-dict keys carry this prefix."""
-
+__all__ = [
+    "POLICY_PREFIX",
+    "BatchPlan",
+    "CheckpointError",
+    "CheckpointRefusedError",
+    "Plan",
+    "Planner",
+    "PlannerInput",
+    "command_one_hot",
+    "commands_one_hot",
+    "conversion_command",
+    "convert_checkpoint",
+    "load_checkpoint",
+    "load_policy",
+    "policy_state_dict",
+    "read_checkpoint",
+]
 
 # --- inputs and outputs ------------------------------------------------------------------------------------------
 
@@ -204,130 +225,7 @@ class BatchPlan:
         )
 
 
-# --- checkpoints -------------------------------------------------------------------------------------------------
-
-
-class CheckpointError(UserError):
-    """A checkpoint moedrive cannot use; the message (one line) names the file. The CLI prints it as
-    ``moedrive: error: ...`` with exit status 2."""
-
-
-class CheckpointRefusedError(CheckpointError):
-    """A checkpoint that holds pickled Python objects (refused: moedrive never unpickles code)."""
-
-
-def conversion_command(path: str | Path, out: str | Path | None = None) -> str:
-    """The one-line shell command that re-saves ``path`` with plain types (see :func:`convert_checkpoint`)."""
-    path = Path(path)
-    out = Path(out) if out is not None else path.with_name(f"{path.stem}.plain{path.suffix or '.ckpt'}")
-    # double-quoted Python literals inside a single-quoted shell word: readable for ordinary paths, exact for any
-    src, dst = json.dumps(str(path)), json.dumps(str(out))
-    code = f"from moedrive.inference import convert_checkpoint; convert_checkpoint({src}, {dst})"
-    return f"python -c {shlex.quote(code)}"
-
-
-def _refusal(path: Path, exc: BaseException) -> str:
-    found = re.search(r"GLOBAL ([\w.]+)", str(exc)) or re.search(r"global[: ]+([\w.]+)", str(exc))
-    what = f" ({found.group(1)})" if found else ""
-    return (
-        f"{path}: refused: it contains pickled Python objects{what}; moedrive never loads pickled code. "
-        f"If you trust its source, convert it once with: {conversion_command(path)}"
-    )
-
-
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """``torch.load(path, weights_only=True)`` on CPU, with one-line errors naming the file.
-
-    Raises:
-        FileNotFoundError: no such file.
-        CheckpointRefusedError: the file pickles Python objects (the message gives the conversion command).
-        CheckpointError: not a readable torch file (truncated, another format) or not a mapping.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        raise CheckpointRefusedError(_refusal(path, exc)) from None
-    except (RuntimeError, EOFError, OSError, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(
-            f"{path}: cannot read the checkpoint (truncated or not a torch file): {first}"
-        ) from None
-    if not isinstance(checkpoint, dict):
-        raise CheckpointError(f"{path}: expected a checkpoint dict, got {type(checkpoint).__name__}")
-    from moedrive.training.integrity import content_problem  # torch only, no Lightning
-
-    problem = content_problem(checkpoint)  # the content hash moedrive writes with every checkpoint
-    if problem:
-        raise CheckpointError(f"{path}: the checkpoint is damaged: {problem}")
-    return checkpoint
-
-
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A moedrive checkpoint (weights-only, see :func:`read_checkpoint`) with its ``hyper_parameters.model``."""
-    checkpoint = read_checkpoint(path)
-    hparams = checkpoint.get("hyper_parameters")
-    if not isinstance(hparams, dict) or not isinstance(hparams.get("model"), dict):
-        raise CheckpointError(f"{path}: not a moedrive checkpoint (no hyper_parameters.model)")
-    if not isinstance(checkpoint.get("state_dict"), dict):
-        raise CheckpointError(f"{path}: not a moedrive checkpoint (no state_dict)")
-    return checkpoint
-
-
-def _to_plain(value: Any, where: str) -> Any:
-    if isinstance(value, Tensor):
-        return value.detach().cpu()
-    if value is None or isinstance(value, bool | int | float | str | bytes | torch.dtype | torch.device):
-        return value
-    if isinstance(value, np.ndarray):
-        return torch.from_numpy(np.array(value))
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, PurePath):
-        return str(value)
-    try:  # OmegaConf containers (Hydra configs) -> dicts and lists
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(value, DictConfig | ListConfig):
-            return _to_plain(OmegaConf.to_container(value, resolve=True), where)
-    except ImportError:  # pragma: no cover
-        pass
-    if isinstance(value, Mapping):
-        return {k if isinstance(k, int) else str(k): _to_plain(v, f"{where}.{k}") for k, v in value.items()}
-    if isinstance(value, tuple | list | set | frozenset):
-        items = [_to_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(items) if isinstance(value, tuple) else items
-    if is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _to_plain(getattr(value, f.name), f"{where}.{f.name}") for f in fields(value)}
-    import enum
-
-    if isinstance(value, enum.Enum):
-        return _to_plain(value.value, where)
-    raise CheckpointError(
-        f"checkpoint key {where or '<root>'!r}: cannot convert a {type(value).__module__}.{type(value).__qualname__} "
-        f"to plain types; remove it from the checkpoint first"
-    )
-
-
-def convert_checkpoint(src: str | Path, dst: str | Path) -> Path:
-    """Re-save a checkpoint **from a trusted source** with plain types only, so moedrive can read it.
-
-    This is the one place that unpickles (``weights_only=False``): it runs whatever code the file names, which is
-    why moedrive never does it on its own. Tensors, numbers, strings, lists, tuples and dicts are kept; OmegaConf
-    configs, dataclasses, paths, enums and numpy values become their plain equivalents; anything else stops the
-    conversion naming its key. The result is verified by reading it back with ``weights_only=True``.
-    """
-    src, dst = Path(src), Path(dst)
-    raw = torch.load(src, map_location="cpu", weights_only=False)
-    plain = _to_plain(raw, "")
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.tmp")
-    torch.save(plain, tmp)
-    tmp.replace(dst)
-    read_checkpoint(dst)
-    return dst
+# --- loading a policy -------------------------------------------------------------------------------------------
 
 
 def _build_policy(model_cfg: dict[str, Any]) -> torch.nn.Module:
@@ -336,17 +234,6 @@ def _build_policy(model_cfg: dict[str, Any]) -> torch.nn.Module:
     from moedrive.models.policy import build_policy
 
     return build_policy(model_cfg, pretrained=False)
-
-
-def policy_state_dict(checkpoint: Mapping[str, Any], path: str | Path = "checkpoint") -> dict[str, Tensor]:
-    """The policy's weights of a Lightning-written checkpoint (the ``policy.`` keys, prefix stripped)."""
-    state = checkpoint["state_dict"]
-    out = {k[len(POLICY_PREFIX) :]: v for k, v in state.items() if k.startswith(POLICY_PREFIX)}
-    if not out:
-        raise CheckpointError(
-            f"{path}: state_dict has no '{POLICY_PREFIX}*' keys (have {sorted(state)[:5]} ...)"
-        )
-    return out
 
 
 def _apply_overrides(model_cfg: dict[str, Any], overrides: dict[str, Any]) -> None:

@@ -258,13 +258,13 @@ def main(args: list[str] | None = None) -> int:
         def _parse_ckpt_path(self) -> None:
             from pathlib import Path
 
-            import torch
+            from moedrive.checkpoints import read_checkpoint
 
             subcommand = self.config.get("subcommand")
             ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
             if not ckpt_path or not Path(ckpt_path).is_file():
                 return
-            checkpoint = torch.load(ckpt_path, weights_only=True, map_location="cpu")
+            checkpoint = read_checkpoint(ckpt_path)
             hparams = policy_arguments(dict(checkpoint.get("hyper_parameters") or {}))
             if hparams:
                 self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)

@@ -66,7 +66,7 @@ def compose_config(overrides: list[str]) -> Any:
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import open_dict
 
-    from moedrive.cli.hydra_app import CONFIG_PACKAGE, check_group_overrides, register_parts_with_hydra
+    from moedrive.cli.config_groups import CONFIG_PACKAGE, check_group_overrides, register_parts_with_hydra
 
     register_parts_with_hydra()
     check_group_overrides(overrides)
@@ -114,10 +114,9 @@ def _max_batches(limit: Any, num_batches: int) -> int | None:
 def run(argv: list[str]) -> dict[str, Path]:
     """Compose, load, collect, sweep, write; returns the written paths (raises on errors)."""
     import lightning as L
-    import torch
     from omegaconf import OmegaConf
 
-    from moedrive.cli.hydra_app import ConfigSelectionError
+    from moedrive.cli.config_groups import ConfigSelectionError
     from moedrive.evaluation.tau_sweep import (
         DEFAULT_TAUS,
         check_threshold_router,
@@ -131,8 +130,10 @@ def run(argv: list[str]) -> dict[str, Path]:
     extra, overrides = split_extra(argv)
     taus = parse_taus(extra["taus"]) if "taus" in extra else list(DEFAULT_TAUS)
     _device(extra.get("device", "auto"), None)  # a bad device= is one line now, not after loading the data
+    from moedrive.checkpoints import read_checkpoint
     from moedrive.cli.checks import check_command_line, check_config, unquote
-    from moedrive.cli.hydra_app import known_groups, quote_paths
+    from moedrive.cli.composition import quote_paths
+    from moedrive.cli.config_groups import known_groups
     from moedrive.cli.run_config import apply_checkpoint_config, read_checkpoint_record
 
     overrides = quote_paths(overrides)
@@ -150,8 +151,8 @@ def run(argv: list[str]) -> dict[str, Path]:
     with pretrained_weights_disabled():  # every weight comes from the checkpoint
         module = MoEDriveModule(model=cfg.model, loss=cfg.loss, optimizer=cfg.optimizer)
     check_threshold_router(module.policy.router)  # before reading weights: the clearer error
-    checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-    state = checkpoint.get("state_dict", checkpoint) if isinstance(checkpoint, dict) else None
+    checkpoint = read_checkpoint(ckpt_path)  # weights-only, its content hash checked: one line if not
+    state = checkpoint.get("state_dict", checkpoint)
     if not isinstance(state, dict):
         raise ConfigSelectionError(f"{str(ckpt_path)!r} holds no state dict")
     module.load_state_dict(state)

@@ -25,6 +25,7 @@ import timm
 import torch
 from torch import Tensor, nn
 
+from moedrive.checkpoints import CheckpointError, load_torch_file
 from moedrive.errors import UserError
 from moedrive.registry import register_encoder
 
@@ -86,10 +87,10 @@ def load_state_dict_file(path: str | Path) -> dict[str, Tensor]:
 
         return load_file(str(path))
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
+        obj = load_torch_file(path)
+    except CheckpointError as exc:
         raise WeightsLoadError(
-            f"could not read weights from {str(path)!r} (weights-only load): {exc}"
+            f"could not read weights from {str(path)!r} (weights-only load): {exc.reason}"
         ) from exc
     for key in ("state_dict", "model", "module"):
         if isinstance(obj, dict) and isinstance(obj.get(key), dict):

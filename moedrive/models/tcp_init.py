@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from moedrive.checkpoints import CheckpointError, load_checkpoint, policy_state_dict
 from moedrive.errors import UserError
 
 COPIED = ("image_encoder.", "measurement_encoder.", "speed_head.")
@@ -49,8 +50,6 @@ class InitReport:
 
 
 def _source_state(path: str | Path) -> dict[str, Tensor]:
-    from moedrive.inference import CheckpointError, load_checkpoint, policy_state_dict
-
     try:
         checkpoint = load_checkpoint(path)
     except FileNotFoundError:

@@ -93,6 +93,10 @@ class RuleExpert:
         self._env = None
 
     # --- episode state -----------------------------------------------------------------------------------
+    def forget_episode(self) -> None:
+        """Drop the current episode: the next :meth:`plan` starts a new one (:meth:`reset`), even in the same env."""
+        self._env = None
+
     def reset(self, env) -> None:
         self._env = env
         route: Route = env.route

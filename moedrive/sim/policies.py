@@ -65,7 +65,7 @@ class ExpertPolicy:
         self.name = self.expert.name
 
     def reset(self) -> None:
-        self.expert._env = None
+        self.expert.forget_episode()
 
     def act(self, obs: DrivingObservation) -> tuple[np.ndarray, dict]:
         if obs.world is None:
@@ -79,17 +79,9 @@ class ExpertPolicy:
 
 
 def prepare_image(image: np.ndarray, image_size: tuple[int, int], crop: tuple | None) -> np.ndarray:
-    """The camera frame as the planner was trained on it: the shared Bench2Drive camera preparation when it is
-    available, else a plain PIL resize to ``image_size`` (H, W)."""
-    try:
-        from moedrive.data.bench2drive.camera import prepare_camera
-    except ImportError:
-        from PIL import Image
+    """The camera frame as the planner was trained on it (the Bench2Drive camera preparation training used)."""
+    from moedrive.data.bench2drive.camera import prepare_camera
 
-        height, width = image_size
-        if image.shape[:2] == (height, width):
-            return image
-        return np.asarray(Image.fromarray(image).resize((width, height), Image.BILINEAR))
     return prepare_camera(image, image_size, crop)
 
 

@@ -26,13 +26,10 @@ DEFAULT_OPTIMIZER: dict[str, Any] = {"lr": 1e-4, "weight_decay": 1e-7, "lr_miles
 
 def _plain(value: Any) -> Any:
     """OmegaConf containers -> plain dicts/lists (checkpoints must not pickle library objects)."""
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
+    from omegaconf import DictConfig, ListConfig, OmegaConf
 
-        if isinstance(value, DictConfig | ListConfig):
-            return OmegaConf.to_container(value, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
+    if isinstance(value, DictConfig | ListConfig):
+        return OmegaConf.to_container(value, resolve=True)
     if isinstance(value, dict):
         return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, list | tuple):

@@ -42,6 +42,7 @@ from lightning.fabric.plugins import TorchCheckpointIO
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
+from moedrive.checkpoints import CheckpointError, add_content_hash, content_problem, load_torch_file
 from moedrive.runs import (
     FileWriteError,
     RunError,
@@ -50,7 +51,6 @@ from moedrive.runs import (
     remove_stale_temp_files,
     temp_path_for,
 )
-from moedrive.training.integrity import add_content_hash, content_problem
 
 log = logging.getLogger("moedrive")
 
@@ -735,13 +735,12 @@ def inspect_checkpoint(path: str | Path, for_resume: bool = False) -> Checkpoint
     """Read ``path`` (weights only) and check it; raises :class:`DamagedCheckpoint` with a one-line reason."""
     path = Path(path)
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        checkpoint = load_torch_file(path, mmap=True)
     except FileNotFoundError:
         raise DamagedCheckpoint(f"checkpoint {path} does not exist") from None
-    except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError, UnpicklingError, EOFError, ...
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    except CheckpointError as exc:  # unreadable (truncated, not a torch file) or refused (pickled code)
         size = path.stat().st_size if path.exists() else 0
-        raise DamagedCheckpoint(f"checkpoint {path} is damaged ({size} bytes, {first[:160]})") from None
+        raise DamagedCheckpoint(f"checkpoint {path} is damaged ({size} bytes, {exc.reason[:160]})") from None
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise DamagedCheckpoint(f"{path} is not a Lightning checkpoint (no state_dict)")
     problem = content_problem(checkpoint)
