@@ -94,7 +94,7 @@ class HoldAtStep(L.Callback):
             return
         self.held = True
         self.marker.write_text(str(self.step))
-        from moedrive.training.reliability import PreemptionCheckpoint
+        from moedrive.training.crash_safety import PreemptionCheckpoint
 
         preemption = [cb for cb in trainer.callbacks if isinstance(cb, PreemptionCheckpoint)]
         deadline = time.monotonic() + self.timeout_s
@@ -127,7 +127,7 @@ class HoldInValidation(L.Callback):
             return
         self.held = True
         self.marker.write_text(str(self.epoch))
-        from moedrive.training.reliability import PreemptionCheckpoint
+        from moedrive.training.crash_safety import PreemptionCheckpoint
 
         preemption = [cb for cb in trainer.callbacks if isinstance(cb, PreemptionCheckpoint)]
         deadline = time.monotonic() + self.timeout_s

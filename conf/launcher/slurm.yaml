@@ -13,6 +13,6 @@ hydra:
     nodes: 1
     # preemption / time limit: SLURM signals the job signal_delay_s before the end; moedrive saves last.ckpt at
     # the current step and submitit requeues it up to max_num_timeout times; the requeued job resumes from the
-    # run folder (docs/reliability.md)
+    # run folder (docs/crash_safety.md)
     signal_delay_s: 120
     max_num_timeout: 3

@@ -157,7 +157,7 @@ def plain(cfg: DictConfig | Mapping[str, Any]) -> dict[str, Any]:
 
 def resume_decision(run_dir: Path, cfg: Mapping[str, Any], resume: bool) -> Path | None:
     """The checkpoint ``fit`` resumes from (``checkpoints/last.ckpt``; when it is missing or damaged,
-    :func:`moedrive.training.reliability.resume_checkpoint` picks ``last-prev.ckpt`` or ``best.ckpt`` and says
+    :func:`moedrive.training.crash_safety.resume_checkpoint` picks ``last-prev.ckpt`` or ``best.ckpt`` and says
     so), or None to start fresh: only when the folder holds no checkpoint at all or ``resume=false``. Raises when
     the folder holds another run."""
     checkpoints = run_dir / "checkpoints"

@@ -1,6 +1,6 @@
 """The LightningDataModule: a dataset by name (``synthetic`` or ``bench2drive``) and its loaders.
 
-The train loader is resumable (moedrive.training.reliability): its shuffle depends on ``(seed, epoch)`` only and
+The train loader is resumable (moedrive.training.crash_safety): its shuffle depends on ``(seed, epoch)`` only and
 Lightning saves its position in every checkpoint, so a run resumed mid-epoch sees the same batches as an
 uninterrupted one. Evaluation loaders are sequential and carry their own generator, so iterating them never
 draws from the global RNG.
@@ -18,8 +18,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from moedrive.data import build_dataset
 from moedrive.data.slots import loader_collate
+from moedrive.training.crash_safety import ResumableDataLoader, ResumableSampler, StopsWorkersAtExit
 from moedrive.training.module import _plain
-from moedrive.training.reliability import ResumableDataLoader, ResumableSampler, StopsWorkersAtExit
 
 
 def worker_init(worker_id: int) -> None:

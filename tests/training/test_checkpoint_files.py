@@ -11,9 +11,9 @@ import pytest
 import torch
 
 import moedrive.runs as runs
-import moedrive.training.reliability as reliability
+import moedrive.training.crash_safety.checkpoint_files as checkpoint_files
 from moedrive.runs import atomic_write_text, dumps_strict, write_json
-from moedrive.training.reliability import (
+from moedrive.training.crash_safety import (
     AtomicCheckpointIO,
     CheckpointWriteError,
     DamagedCheckpoint,
@@ -45,7 +45,7 @@ def test_failed_write_leaves_the_previous_checkpoint_and_no_temp_file(tmp_path, 
     last = tmp_path / "last.ckpt"
     io.save_checkpoint(checkpoint(5), last)
     before = last.read_bytes()
-    monkeypatch.setattr(reliability.torch, "save", raise_midway())
+    monkeypatch.setattr(checkpoint_files.torch, "save", raise_midway())
     with pytest.raises(CheckpointWriteError) as caught:
         io.save_checkpoint(checkpoint(6), last)
     assert (

@@ -10,7 +10,7 @@ import torch
 from fit_runs import STEPS_PER_EPOCH, fit_args, interrupt, results, saved_step, start_fit
 
 from moedrive.testing import run_moedrive
-from moedrive.training.reliability import ResumableDataLoader, ResumableSampler
+from moedrive.training.crash_safety import ResumableDataLoader, ResumableSampler
 
 
 def test_checkpoint_carries_loader_position_and_every_rng(baseline):

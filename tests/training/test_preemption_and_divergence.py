@@ -16,12 +16,12 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from moedrive.runs import RunError
 from moedrive.testing import run_moedrive
-from moedrive.training.reliability import (
+from moedrive.training.crash_safety import (
     AtomicCheckpointIO,
     Diverged,
     Preempted,
+    crash_safety_callbacks,
     inspect_checkpoint,
-    reliability_callbacks,
 )
 
 
@@ -74,7 +74,7 @@ def trainer(tmp_path, *callbacks, epochs: int = 1) -> L.Trainer:
     ]
     return L.Trainer(
         max_epochs=epochs, logger=False, enable_progress_bar=False, enable_model_summary=False,
-        callbacks=[*callbacks, *reliability_callbacks(tmp_path / "last.ckpt"), *checkpoints],
+        callbacks=[*callbacks, *crash_safety_callbacks(tmp_path / "last.ckpt"), *checkpoints],
         plugins=[AtomicCheckpointIO()], limit_val_batches=1, num_sanity_val_steps=0,
     )  # fmt: skip
 

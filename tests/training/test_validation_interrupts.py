@@ -34,7 +34,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 import moedrive.runs as runs
 from moedrive.testing import run_moedrive
-from moedrive.training.reliability import AtomicCheckpointIO, Interrupted, reliability_callbacks
+from moedrive.training.crash_safety import AtomicCheckpointIO, Interrupted, crash_safety_callbacks
 
 FINAL_STEP = EPOCHS * STEPS_PER_EPOCH
 
@@ -176,7 +176,7 @@ def tiny_trainer(folder, *callbacks) -> L.Trainer:
     ]  # fmt: skip
     return L.Trainer(
         max_epochs=3, logger=False, enable_progress_bar=False, enable_model_summary=False,
-        callbacks=[*callbacks, *reliability_callbacks(folder / "last.ckpt"), *checkpoints],
+        callbacks=[*callbacks, *crash_safety_callbacks(folder / "last.ckpt"), *checkpoints],
         plugins=[AtomicCheckpointIO()], num_sanity_val_steps=0, deterministic=True,
     )  # fmt: skip
 
