@@ -66,7 +66,7 @@ def test_data_index_with_cache_stays_torch_free(root: Path, tmp_path: Path) -> N
 
 
 def test_b2d_score_imports_nothing_heavy(tmp_path: Path) -> None:
-    from moedrive.evaluation.b2d_score import make_route_record
+    from moedrive.evaluation.score import make_route_record
 
     results = tmp_path / "results.json"
     record = make_route_record("RouteScenario_1_rep0", "Accident_1", 100.0)

@@ -57,7 +57,7 @@ def probe_command(argv: Sequence[str], timeout: float = 300.0) -> dict[str, Any]
 def startup_commands(workdir: Path) -> dict[str, list[str]]:
     """The probed commands, with the small inputs they need written under ``workdir``."""
     from moedrive.data.bench2drive.generator import write_clip
-    from moedrive.evaluation.b2d_score import make_route_record
+    from moedrive.evaluation.score import make_route_record
 
     root = workdir / "root"
     write_clip(root, "Accident_Town01_Route1_Weather1", n_frames=40, image_size=(90, 160))

@@ -1,11 +1,12 @@
 """``moedrive b2d-score RESULTS.json [...] [--json OUT] [--routes-total N|auto] [--abilities bench2drive|embedded]``
 
 Driving Score, Success Rate, the five ability success rates and their mean from Bench2Drive leaderboard results
-files (see :mod:`moedrive.evaluation.b2d_score` for the exact semantics and their sources). Several files, or a
-directory of them (the per-process files of a multi-GPU evaluation), are scored as one evaluation. The number of
-routes divided by is the files' own ``_checkpoint.progress`` total (Bench2Drive's 220 for a file without one),
-unless ``--routes-total`` says otherwise; it is printed beside the scores and written as ``routes_total`` (with
-``routes_total_origin``) to ``--json``. Also runnable as ``python -m moedrive.cli.b2d_score``.
+files (the metric's exact semantics and their sources: :mod:`moedrive.evaluation.score`; the route total and
+duplicates: :mod:`moedrive.evaluation.b2d_score`). Several files, or a directory of them (the per-process files
+of a multi-GPU evaluation), are scored as one evaluation. The number of routes divided by is the files' own
+``_checkpoint.progress`` total (Bench2Drive's 220 for a file without one), unless ``--routes-total`` says
+otherwise; it is printed beside the scores and written as ``routes_total`` (with ``routes_total_origin``) to
+``--json``. Also runnable as ``python -m moedrive.cli.b2d_score``.
 """
 
 from __future__ import annotations
@@ -15,19 +16,16 @@ import sys
 from pathlib import Path
 
 from moedrive.evaluation.b2d_score import (
-    ABILITY_TABLES,
     BENCH2DRIVE_ROUTES_TOTAL,
     DUPLICATE_POLICIES,
     ROUTES_TOTAL_FROM_FILE,
-    ResultsFormatError,
     format_report,
-    load_results,
-    merge_results,
-    results_files,
     routes_total_of,
     score_results,
     warnings_for,
 )
+from moedrive.evaluation.results_file import ResultsFormatError, load_results, merge_results, results_files
+from moedrive.evaluation.score import ABILITY_TABLES
 
 
 def _routes_total(text: str) -> int | str | None:

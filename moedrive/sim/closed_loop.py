@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from moedrive.control.pid import PIDController
-from moedrive.scenarios import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
+from moedrive.evaluation.b2d_score import score_results
+from moedrive.evaluation.score import closed_loop_score
 from moedrive.sim import scoring
 from moedrive.sim.camera import CameraConfig, TopDownCamera
 from moedrive.sim.control import ControlMapping
@@ -448,8 +449,10 @@ def _record(
 
 
 def global_record(records: Sequence[dict], routes_total: int | None = None) -> dict:
-    """The leaderboard's ``global_record`` plus the Bench2Drive summary (DS, SR, per-ability success)."""
+    """The leaderboard's ``global_record`` plus the Bench2Drive summary (DS, SR, per-ability success, per
+    type), every figure from :func:`~moedrive.evaluation.score.closed_loop_score` (rounded for the summary)."""
     routes_total = routes_total or len(records)
+    score = closed_loop_score(records, routes_total, "embedded")
     composed = [r["scores"]["score_composed"] for r in records]
     route = [r["scores"]["score_route"] for r in records]
     penalty = [r["scores"]["score_penalty"] for r in records]
@@ -457,33 +460,27 @@ def global_record(records: Sequence[dict], routes_total: int | None = None) -> d
     infractions = {
         k: round(sum(len(r["infractions"][k]) for r in records) / km, 4) for k in scoring.INFRACTION_KEYS
     }
-    abilities = {}
-    for subset_id, name in enumerate(SUBSETS):
-        members = [
-            r for r in records if subset_id in EMBEDDED_SCENARIO_TYPE_SUBSETS.get(r["scenario_name"], ())
-        ]
-        abilities[name] = (
-            round(100.0 * sum(scoring.is_success(r) for r in members) / len(members), 2) if members else None
-        )
-    present = [v for v in abilities.values() if v is not None]
-    per_type = {}
+    abilities = {a: (None if v is None else round(v, 2)) for a, v in score["abilities"].items()}
+    mean_ability = score["multi_ability_mean"]
+    by_type: dict[str, list[dict]] = {}
     for r in records:
-        entry = per_type.setdefault(
-            r["scenario_name"], {"routes": 0, "successes": 0, "driving_score_sum": 0.0}
-        )
-        entry["routes"] += 1
-        entry["successes"] += int(scoring.is_success(r))
-        entry["driving_score_sum"] += r["scores"]["score_composed"]
-    for entry in per_type.values():
-        entry["driving_score"] = round(entry.pop("driving_score_sum") / entry["routes"], 3)
-        entry["success_rate"] = round(100.0 * entry["successes"] / entry["routes"], 2)
+        by_type.setdefault(r["scenario_name"], []).append(r)
+    per_type = {}
+    for name, members in by_type.items():
+        of_type = closed_loop_score(members, None, "embedded")
+        per_type[name] = {
+            "routes": of_type["routes_scored"],
+            "successes": of_type["successes"],
+            "driving_score": round(of_type["driving_score"], 3),
+            "success_rate": round(of_type["success_rate"], 2),
+        }
     return {
         "index": -1,
         "route_id": -1,
         "status": "Completed" if len(records) == routes_total else "Failed",
         "infractions": infractions,
         "scores_mean": {
-            "score_composed": round(sum(composed) / routes_total, 4),
+            "score_composed": round(score["driving_score"], 4),
             "score_route": round(sum(route) / routes_total, 4),
             "score_penalty": round(scoring.mean(penalty), 6),
         },
@@ -500,10 +497,10 @@ def global_record(records: Sequence[dict], routes_total: int | None = None) -> d
                 if r["status"] not in scoring.SUCCESS_STATUSES
             ],
         },
-        "driving_score": round(sum(composed) / routes_total, 4),
-        "success_rate": round(100.0 * sum(scoring.is_success(r) for r in records) / routes_total, 4),
+        "driving_score": round(score["driving_score"], 4),
+        "success_rate": round(score["success_rate"], 4),
         "ability_success": abilities,
-        "multi_ability_mean": round(sum(present) / len(present), 4) if present else None,
+        "multi_ability_mean": None if mean_ability is None else round(mean_ability, 4),
         "per_type": per_type,
     }
 
@@ -523,8 +520,8 @@ def evaluate_suite(
     (:func:`drive_lockstep`) when the policy has ``act_batch``; otherwise routes run one after another.
 
     Returns (and writes to ``out_json`` when given) ``{"_checkpoint": {"records", "global_record", "progress"},
-    "entry_status", "eligible", ...}`` in the leaderboard's results layout; the colleague's
-    ``moedrive.evaluation.b2d_score.score_results`` is added under ``"b2d_scores"`` when importable.
+    "entry_status", "eligible", ...}`` in the leaderboard's results layout, with
+    :func:`moedrive.evaluation.b2d_score.score_results` of the same file under ``"b2d_scores"``.
     """
     policy = policy_factory()
     bar = None
@@ -560,12 +557,7 @@ def evaluate_suite(
         "values": [],
         "labels": [],
     }
-    try:
-        from moedrive.evaluation.b2d_score import score_results
-    except ImportError:
-        pass
-    else:
-        data["b2d_scores"] = score_results(data, len(routes), abilities="embedded")
+    data["b2d_scores"] = score_results(data, len(routes), abilities="embedded")
     if out_json is not None:
         out_json = Path(out_json)
         out_json.parent.mkdir(parents=True, exist_ok=True)

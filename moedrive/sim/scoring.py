@@ -1,16 +1,19 @@
 """Bench2Drive route scoring for the embedded simulator: statuses, leaderboard-worded infraction messages.
 
-The infraction keys, penalty coefficients, composed score and success rule are the shared ones of
-:mod:`moedrive.evaluation.b2d_score` (one definition for CARLA results and simulator results alike).
+The infraction keys, penalty coefficients, composed score, success statuses and success rule are the shared ones of
+:mod:`moedrive.evaluation.score` (one definition for CARLA results and simulator results alike).
 """
 
 from __future__ import annotations
 
 import math
 
-from moedrive.evaluation.b2d_score import (
+from moedrive.evaluation.score import (
     INFRACTION_KEYS,
     PENALTY_FACTORS,
+    STATUS_COMPLETED,
+    STATUS_PERFECT,
+    SUCCESS_STATUSES,
     compose_route_score,
     is_success,
     route_penalty,
@@ -19,20 +22,20 @@ from moedrive.evaluation.b2d_score import (
 __all__ = [
     "INFRACTION_KEYS",
     "PENALTY_FACTORS",
+    "STATUS_COMPLETED",
+    "STATUS_PERFECT",
+    "SUCCESS_STATUSES",
     "compose_route_score",
     "is_success",
     "leaderboard_message",
     "route_penalty",
 ]
 
-STATUS_PERFECT = "Perfect"
-STATUS_COMPLETED = "Completed"
 STATUS_FAILED = "Failed"
 STATUS_BLOCKED = "Failed - Agent got blocked"
 STATUS_TIMED_OUT = "Failed - Agent timed out"
 STATUS_DEVIATED = "Failed - Agent deviated from the route"
 STATUS_AGENT_CRASHED = "Failed - Agent crashed"  # the leaderboard's string for an exception in the agent
-SUCCESS_STATUSES = (STATUS_PERFECT, STATUS_COMPLETED)
 
 
 def leaderboard_message(kind: str, **values) -> str:

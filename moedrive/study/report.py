@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from moedrive.evaluation.b2d_score import is_success, route_abilities, score_results
+from moedrive.evaluation.b2d_score import score_results
 from moedrive.evaluation.report import VARIANT_TITLES, closed_loop_utilization, plot_utilization_per_ability
+from moedrive.evaluation.score import closed_loop_score, route_abilities
 from moedrive.runs import write_json
 from moedrive.scenarios import SUBSET_TITLES, SUBSETS
 from moedrive.study import stats
@@ -49,14 +50,10 @@ class StudyError(RuntimeError):
 # -- score matrices -------------------------------------------------------------------------------------------
 def route_scores(records: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
     """Per-route vectors of one model: ``ds`` (score_composed), ``success`` (0 / 100), ``ma`` (its share of the
-    MultiAbility mean: the mean of ``ma`` over the routes is the mean of the ability success rates)."""
-    ds = np.array([float(r["scores"]["score_composed"]) for r in records])
-    success = np.array([100.0 * is_success(r) for r in records])
-    abilities = [route_abilities(r["scenario_name"], "embedded") for r in records]
-    counts = {a: sum(a in ab for ab in abilities) for a in SUBSETS}
-    present = [a for a in SUBSETS if counts[a]]
-    weight = np.array([sum(1.0 / (len(present) * counts[a]) for a in ab if a in present) for ab in abilities])
-    return {"ds": ds, "success": success, "ma": success * weight * len(records)}
+    MultiAbility mean), the route shares of :func:`moedrive.evaluation.score.closed_loop_score`: their means over
+    the routes are the model's DS, SR and MultiAbility mean."""
+    shares = closed_loop_score(records, None, "embedded")["route_shares"]
+    return {key: np.array(shares[key], dtype=float) for key in ("ds", "success", "ma")}
 
 
 def ability_mask(records: Sequence[Mapping[str, Any]], ability: str) -> np.ndarray:

@@ -10,19 +10,17 @@ from pathlib import Path
 import pytest
 
 from moedrive.cli.b2d_score import main as cli_main
-from moedrive.evaluation.b2d_score import (
+from moedrive.evaluation.b2d_score import score_results
+from moedrive.evaluation.results_file import ResultsFormatError, json_depth, load_results
+from moedrive.evaluation.score import (
     INFRACTION_KEYS,
-    ResultsFormatError,
     compose_route_score,
     is_success,
-    json_depth,
-    load_results,
     make_route_record,
     outside_lanes_percentage,
     outside_route_lanes_message,
     route_abilities,
     route_status,
-    score_results,
 )
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "b2d"

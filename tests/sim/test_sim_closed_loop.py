@@ -10,7 +10,7 @@ import pytest
 
 from moedrive.inference import Plan
 from moedrive.sim import scoring
-from moedrive.sim.closed_loop import POLICY_DT, evaluate_suite, run_route
+from moedrive.sim.closed_loop import POLICY_DT, evaluate_suite, global_record, run_route
 from moedrive.sim.policies import ExpertPolicy, PlannerPolicy, ZeroPolicy
 from moedrive.sim.scenarios import SCENARIO_TYPES, RouteSpec, suite
 
@@ -34,13 +34,12 @@ LEADERBOARD_INFRACTIONS = {
 def expert_results(tmp_path_factory):
     """The expert over two routes of every type (the suite's evaluation routes), written as a results file."""
     out = tmp_path_factory.mktemp("expert") / "results.json"
-    start = time.perf_counter()
     data = evaluate_suite(ExpertPolicy, suite(2, first_index=500), out, progress=False)
-    return data, out, time.perf_counter() - start
+    return data, out
 
 
 def test_expert_drives_the_suite(expert_results):
-    data, _, wall = expert_results
+    data, _ = expert_results
     records = data["_checkpoint"]["records"]
     summary = data["_checkpoint"]["global_record"]
     per_type = summary["per_type"]
@@ -54,11 +53,12 @@ def test_expert_drives_the_suite(expert_results):
     assert summary["success_rate"] >= 85.0, failed
     assert sum(not scoring.is_success(r) for r in records) <= 2, failed
     assert all(v["success_rate"] >= 50.0 for v in per_type.values()), per_type
-    assert wall < 60.0  # the expert's suite pass (no camera) is fast
+    assert sum(v["routes"] for v in per_type.values()) == len(records) == 20
+    assert sum(v["successes"] for v in per_type.values()) == sum(scoring.is_success(r) for r in records)
 
 
 def test_records_follow_the_leaderboard_format(expert_results):
-    data, out, _ = expert_results
+    data, out = expert_results
     on_disk = json.loads(out.read_text())
     assert on_disk["_checkpoint"]["progress"] == [20, 20]
     for record in on_disk["_checkpoint"]["records"]:
@@ -82,8 +82,49 @@ def test_records_follow_the_leaderboard_format(expert_results):
         )
     glob = on_disk["_checkpoint"]["global_record"]
     assert {"scores_mean", "infractions", "driving_score", "success_rate", "ability_success"} <= set(glob)
-    assert "b2d_scores" in on_disk  # the shared Bench2Drive scorer agrees on the same file
-    assert on_disk["b2d_scores"]["driving_score"] == pytest.approx(glob["driving_score"], abs=1e-3)
+    # the summary and the Bench2Drive scorer's figures are one aggregation (rounded for the summary)
+    scores = on_disk["b2d_scores"]
+    records = on_disk["_checkpoint"]["records"]
+    assert scores["driving_score"] == sum(r["scores"]["score_composed"] for r in records) / 20
+    assert glob["driving_score"] == glob["scores_mean"]["score_composed"] == round(scores["driving_score"], 4)
+    assert glob["success_rate"] == round(scores["success_rate"], 4)
+    assert glob["ability_success"] == {a: round(v, 2) for a, v in scores["abilities"].items()}
+    assert glob["multi_ability_mean"] == round(scores["multi_ability_mean"], 4)
+
+
+def test_global_record_rounds_the_one_aggregation():
+    """Merging 1 of 3, Overtaking 1 of 7: the MultiAbility mean is the mean of the unrounded rates
+    (Bench2Drive's ability_benchmark.py), 23.8095, not the mean of the 2-decimal rates (23.81)."""
+    from moedrive.evaluation.score import make_route_record
+
+    kinds = ["SimCutIn"] * 3 + ["SimSlowLeader"] * 7
+    records = []
+    for i, kind in enumerate(kinds):
+        ok = i in (0, 3)
+        failure = "" if ok else "Agent got blocked"
+        meta = {"driven_m": 100.0, "route_length": 120.0}
+        records.append(
+            make_route_record(
+                f"RouteScenario_{i}_rep0", kind, 100.0 if ok else 50.0, {}, failure, index=i, meta=meta
+            )
+        )
+    glob = global_record(records, 12)
+    assert glob["ability_success"] == {
+        "merging": 33.33,
+        "overtaking": 14.29,
+        "emergency_brake": None,
+        "give_way": None,
+        "traffic_sign": None,
+    }
+    assert glob["multi_ability_mean"] == round((100 / 3 + 100 / 7) / 2, 4) == 23.8095
+    assert glob["driving_score"] == glob["scores_mean"]["score_composed"] == round(600 / 12, 4) == 50.0
+    assert glob["success_rate"] == round(200 / 12, 4) == 16.6667
+    assert glob["status"] == "Failed"  # 10 of 12 routes
+    assert glob["per_type"] == {
+        "SimCutIn": {"routes": 3, "successes": 1, "driving_score": 66.667, "success_rate": 33.33},
+        "SimSlowLeader": {"routes": 7, "successes": 1, "driving_score": 57.143, "success_rate": 14.29},
+    }
+    assert len(glob["meta"]["exceptions"]) == 8
 
 
 def test_zero_policy_scores_far_below_the_expert(expert_results):

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from moedrive.evaluation.b2d_score import make_route_record
+from moedrive.evaluation.score import make_route_record
 from moedrive.scenarios import SUBSETS
 from moedrive.sim.scenarios import suite
 from moedrive.study import report as study_report

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from moedrive.data.bench2drive.layout import (
+from moedrive.data.bench2drive.clips import (
     ANNO_DIR,
     CAMERA_DIR,
     TEACHER_DIR,
