@@ -1,19 +1,87 @@
-"""Markdown tables of open-loop figures in the paper's layouts (Tables I, IV and V)."""
+"""Markdown tables in the paper's layouts: Table III (closed loop), Table I (open-loop L2), IV and V.
+
+One function per layout; the demo and the study pass their own cell formats (a plain figure, or a mean with its
+95% interval).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from moedrive.scenarios import SUBSET_TITLES, SUBSETS
+from moedrive.subsets import SUBSET_TITLES, SUBSETS
+from moedrive.types import HORIZONS
+
+VARIANT_TITLES = {
+    "expert": "Rule-based expert (privileged)",
+    "zero_policy": "Zero-waypoint policy",
+    "single_expert": "SingleExpert-E2E",
+    "vanilla_moe": "VanillaMoE-E2E (1)",
+    "scenario_moe": "ScenarioMoE-E2E (1+2)",
+    "geminus": "GEMINUS (1+2+3)",
+}
+"""The rows' names in the paper's tables."""
+
+Column = tuple[str, Callable[[Mapping[str, Any]], str]]
+"""An extra column: its title and the cell of a row."""
 
 
 def _pct(value: float | None) -> str:
     return "-" if value is None else f"{100 * value:.2f}%"
 
 
-def open_loop_table(metrics: dict[str, Any]) -> str:
-    """Table I (open loop): L2 at each horizon and their mean."""
+def table_iii(
+    rows: Mapping[str, Mapping[str, Any]],
+    cell: Callable[[Any], str],
+    ability_cell: Callable[[Any], str],
+    lead: Sequence[Column] = (),
+    trail: Sequence[Column] = (),
+) -> str:
+    """The paper's Table III layout: one row per model (``rows``: name -> its figures) with its Driving Score,
+    Success Rate and MultiAbility mean (``cell``), each ability's success (``ability_cell``; ``None`` where the
+    row has none), and the ``lead`` / ``trail`` columns before and after the scores."""
+    head = [
+        "Method",
+        *(title for title, _ in lead),
+        "Driving Score",
+        "Success Rate (%)",
+        "MultiAbility Mean (%)",
+    ]
+    head += [SUBSET_TITLES[s] for s in SUBSETS] + [title for title, _ in trail]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for name, row in rows.items():
+        abilities = row.get("abilities") or {}
+        cells = [VARIANT_TITLES.get(name, name), *(column(row) for _, column in lead)]
+        cells += [cell(row["driving_score"]), cell(row["success_rate"]), cell(row["multi_ability_mean"])]
+        cells += [ability_cell(abilities.get(s)) for s in SUBSETS]
+        cells += [column(row) for _, column in trail]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def open_loop_table(
+    rows: Mapping[str, Mapping[str, Any]], l2_cell: Callable[[Any], str], accuracy_cell: Callable[[Any], str]
+) -> str:
+    """Open loop per model (``rows``: name -> its figures): the mean L2, the L2 at each horizon (``l2_cell``;
+    ``None`` where the row has no such horizon) and the router accuracy (``accuracy_cell``)."""
+    lines = [
+        "| Method | Avg. L2 (m) | " + " | ".join(f"L2 {h} s" for h in HORIZONS) + " | Router accuracy (%) |",
+        "|---|" + "---:|" * (len(HORIZONS) + 2),
+    ]
+    for name, m in rows.items():
+        l2 = m.get("l2") or {}
+        cells = [
+            l2_cell(m["l2_avg"]),
+            *(l2_cell(l2.get(h)) for h in HORIZONS),
+            accuracy_cell(m.get("router_accuracy")),
+        ]
+        lines.append(f"| {VARIANT_TITLES.get(name, name)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def l2_table(metrics: dict[str, Any]) -> str:
+    """Table I of one run (open loop): L2 at each horizon and their mean."""
     horizons = list(metrics["l2"])
     head = "| " + " | ".join(f"L2 {h} s (m)" for h in horizons) + " | Avg. L2 (m) |"
     sep = "|" + "---|" * (len(horizons) + 1)
@@ -60,7 +128,7 @@ def write_tables(metrics: dict[str, Any], path: Path) -> None:
         f"# Open-loop results: {title}",
         "",
         "## Table I: open-loop L2",
-        open_loop_table(metrics),
+        l2_table(metrics),
         "",
         "## Table IV: router accuracy",
         router_accuracy_table(metrics),

@@ -27,7 +27,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from moedrive.pipeline import stages
+from moedrive.study.plan import estimate_minutes, plan, print_plan
 from moedrive.study.stats import model_label
+from moedrive.study.training import PROG, fit_overrides, fit_threads, train
 
 PAPER_VARIANTS = ("single_expert", "vanilla_moe", "scenario_moe", "geminus")
 OPTIONAL_VARIANTS = ("geminus_lora",)
@@ -154,273 +157,7 @@ def _known_experiments() -> set[str]:
     return {p.stem for p in folder.glob("*.yaml")}
 
 
-def _moedrive(*verb_args: str) -> None:
-    """Run a moedrive verb in a subprocess (the command a user would type); a failure ends the study."""
-    import subprocess
-
-    print(f"$ moedrive {' '.join(verb_args)}", flush=True)
-    result = subprocess.run(
-        [sys.executable, "-m", "moedrive.cli.main", *verb_args], env={**os.environ, "PYTHONUNBUFFERED": "1"}
-    )
-    if result.returncode != 0:
-        raise SystemExit(
-            f"moedrive study: error: moedrive {' '.join(verb_args)} failed (exit {result.returncode})"
-        )
-
-
-# -- training -------------------------------------------------------------------------------------------------
-def fit_overrides(args: argparse.Namespace, data_dir: Path) -> list[str]:
-    """The overrides every fit job shares (the sweep adds ``experiment=`` and ``seed=``)."""
-    from moedrive.sim.recipe import fit_recipe
-
-    return [
-        "data=embedded",
-        f"data.dataset.root={data_dir}",
-        f"data.dataset.max_samples={args.max_samples}",
-        *fit_recipe(args.epochs),  # the last epoch at a tenth of the learning rate
-        # the study reads the final validation only: validating after every epoch cost ~15% of a fit
-        f"++trainer.check_val_every_n_epoch={args.epochs}",
-        "++trainer.num_sanity_val_steps=0",
-        "trainer.deterministic=true",
-        "trainer.enable_progress_bar=false",
-        # no loader worker processes: the launcher's jobs already share the cores, and joblib's loky workers
-        # cannot start a DataLoader worker (one value for every launcher, so a run resumes under any of them)
-        "data.num_workers=0",
-        *args.fit_override,
-    ]
-
-
-def find_runs(runs_dir: Path) -> dict[tuple[str, int], Path]:
-    """(experiment, seed) -> run folder, for every folder under ``runs_dir`` holding a finished fit."""
-    import yaml
-
-    found: dict[tuple[str, int], Path] = {}
-    for metrics_file in sorted(runs_dir.glob("*/metrics.json")):
-        folder = metrics_file.parent
-        try:
-            metrics = json.loads(metrics_file.read_text())
-            config = yaml.safe_load((folder / "config.yaml").read_text())
-        except (OSError, ValueError, yaml.YAMLError):
-            continue
-        if not (folder / "checkpoints" / "last.ckpt").exists() or metrics.get("command") != "fit":
-            continue
-        found[(str(metrics.get("experiment")), int(config.get("seed", -1)))] = folder
-    return found
-
-
-_NEUTRAL = ("experiment", "seed", "launcher", "trainer.max_epochs", "trainer.enable_progress_bar")
-
-
-def _same_overrides(recorded: dict[str, Any], wanted: list[str]) -> bool:
-    """The run was trained with exactly the study's fit overrides (other than the swept and neutral keys)."""
-
-    def norm(items: dict[str, Any]) -> dict[str, str]:
-        return {
-            k.lstrip("+"): str(v).lower()
-            for k, v in items.items()
-            if k.lstrip("+") not in _NEUTRAL and not k.lstrip("+").startswith("hydra.")
-        }
-
-    return norm(recorded) == norm(dict(o.split("=", 1) for o in wanted))
-
-
-def run_is_complete(folder: Path, args: argparse.Namespace, data_dir: Path) -> bool:
-    """A finished fit of this study's settings: every epoch done, same data and sample cap."""
-    import yaml
-
-    try:
-        metrics = json.loads((folder / "metrics.json").read_text())
-        config = yaml.safe_load((folder / "config.yaml").read_text())
-    except (OSError, ValueError, yaml.YAMLError):
-        return False
-    dataset = (config.get("data") or {}).get("dataset") or {}
-    if not _same_overrides(metrics.get("overrides") or {}, fit_overrides(args, data_dir)):
-        return False
-    return (
-        int(metrics.get("epoch", -1)) + 1 >= args.epochs
-        and int((config.get("trainer") or {}).get("max_epochs", -1)) == args.epochs
-        and Path(str(dataset.get("root"))).resolve() == data_dir.resolve()
-        and dataset.get("max_samples") == args.max_samples
-    )
-
-
-def _finished_since(runs_dir: Path, wanted, missing, args, data_dir: Path) -> int:
-    found = find_runs(runs_dir) if runs_dir.exists() else {}
-    return sum(1 for key in missing if key in found and run_is_complete(found[key], args, data_dir))
-
-
-def run_watched(verb_args: list[str], log: Path, count_done, total: int, poll_s: float = 5.0) -> None:
-    """Run ``moedrive <verb_args>`` in a subprocess, its output to ``log``, with a progress bar over finished
-    runs (``count_done()``) and the time left; a failure ends the study with the log's last lines."""
-    import subprocess
-
-    from tqdm import tqdm
-
-    log.parent.mkdir(parents=True, exist_ok=True)
-    print(f"$ moedrive {' '.join(verb_args)}\n  (output: {log})", flush=True)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    with open(log, "ab") as handle, tqdm(total=total, desc="train", unit="run", smoothing=0) as bar:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "moedrive.cli.main", *verb_args],
-            stdout=handle,
-            stderr=subprocess.STDOUT,
-            env=env,
-        )
-        try:
-            while proc.poll() is None:
-                time.sleep(poll_s)
-                bar.update(max(0, count_done() - bar.n))
-        except BaseException:
-            proc.terminate()
-            proc.wait()
-            raise
-        bar.update(max(0, count_done() - bar.n))
-    if proc.returncode != 0:
-        tail = log.read_text(errors="replace").splitlines()[-15:]
-        print("\n".join(tail), file=sys.stderr)
-        raise SystemExit(
-            f"moedrive study: error: moedrive {verb_args[0]} failed (exit {proc.returncode}); log: {log}"
-        )
-
-
-def fit_threads(args: argparse.Namespace) -> int:
-    """Torch threads of each fit, under every launcher: ``OMP_NUM_THREADS`` when it is set (e.g. a SLURM
-    node's ``cpus_per_task``), else this machine's share of the cores for ``--workers`` jobs at a time."""
-    value = os.environ.get("OMP_NUM_THREADS", "").strip()
-    if value:
-        if not value.isdigit() or int(value) < 1:
-            raise _fail(f"OMP_NUM_THREADS={value!r}: expected a positive integer (torch threads of each fit)")
-        return int(value)
-    return max(1, (os.cpu_count() or 1) // args.workers)
-
-
-def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tuple[str, int], Path]:
-    """One Hydra multirun over variants x seeds (skipped when every run is already complete)."""
-    wanted = [(v, s) for v in args.variant_list for s in args.seed_list]
-    found = find_runs(runs_dir) if runs_dir.exists() else {}
-    missing = [key for key in wanted if key not in found or not run_is_complete(found[key], args, data_dir)]
-    if not missing:
-        print(f"[study] all {len(wanted)} trained runs are complete in {runs_dir}: reused", flush=True)
-        return {key: found[key] for key in wanted}
-    print(
-        f"[study] training {len(missing)} of {len(wanted)} runs (the rest resume or are reused)", flush=True
-    )
-    launcher: list[str] = []
-    if args.launcher == "joblib":
-        launcher = ["+launcher=joblib", f"hydra.launcher.n_jobs={args.workers}"]
-    elif args.launcher == "slurm":
-        launcher = ["+launcher=slurm"]
-    # every launcher trains with the same torch threads per fit (sbatch passes the environment on): a fit's
-    # figures depend on its intra-op thread count, so the launcher alone must not change the report
-    previous_threads = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = str(fit_threads(args))
-    try:
-        run_watched(
-            [
-                "fit", "-m", f"experiment={','.join(args.variant_list)}", f"seed={','.join(map(str, args.seed_list))}",
-                *fit_overrides(args, data_dir), f"hydra.sweep.dir={runs_dir}", *launcher,
-            ],
-            log=runs_dir / "fit.log",
-            count_done=lambda: _finished_since(runs_dir, wanted, missing, args, data_dir),
-            total=len(missing),
-        )  # fmt: skip
-    finally:
-        if previous_threads is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = previous_threads
-    found = find_runs(runs_dir)
-    bad = [key for key in wanted if key not in found or not run_is_complete(found[key], args, data_dir)]
-    if bad:
-        names = ", ".join(f"{v} seed {s}" for v, s in bad)
-        raise SystemExit(
-            f"moedrive study: error: the multirun left no finished run for: {names} (in {runs_dir})"
-        )
-    return {key: found[key] for key in wanted}
-
-
 # -- closed loop ----------------------------------------------------------------------------------------------
-def _fingerprint(task: dict[str, Any]) -> dict[str, Any]:
-    """What a results file must have been driven with to be reused (the checkpoint file, tau, the routes)."""
-    fp: dict[str, Any] = {
-        "kind": task["kind"],
-        "tau": task.get("tau"),
-        "routes": [r["route_id"] for r in task["routes"]],
-        "route_seeds": [r["seed"] for r in task["routes"]],  # --data-seed moves the seeds, not the ids
-        "batch": task.get("batch", 1),  # lock-step batches change the network's float rounding
-    }
-    if task.get("ckpt"):
-        stat = Path(task["ckpt"]).stat()
-        fp.update(ckpt=str(task["ckpt"]), ckpt_size=stat.st_size, ckpt_mtime_ns=stat.st_mtime_ns)
-    return fp
-
-
-def reusable(path: Path, fingerprint: dict[str, Any]) -> dict[str, Any] | None:
-    """The results file at ``path`` when it is complete and was driven as ``fingerprint`` says, else ``None``."""
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    checkpoint = data.get("_checkpoint") or {}
-    records = checkpoint.get("records") or []
-    n = len(fingerprint["routes"])
-    if data.get("study") != fingerprint or checkpoint.get("progress") != [n, n] or len(records) != n:
-        return None
-    ids = [r.get("route_id") for r in records]
-    if ids != [f"RouteScenario_{i}_rep0" for i in fingerprint["routes"]]:
-        return None
-    return data
-
-
-def drive_task(task: dict[str, Any]) -> dict[str, Any]:
-    """One (model, route chunk) closed-loop evaluation in a worker process; writes its results file."""
-    import torch
-
-    torch.set_num_threads(1)
-    from moedrive.runs import write_json
-    from moedrive.sim.closed_loop import evaluate_suite
-    from moedrive.sim.policies import policy_factory
-    from moedrive.sim.scenarios import RouteSpec
-
-    routes = [RouteSpec(**r) for r in task["routes"]]
-    factory = policy_factory(task["kind"], task.get("ckpt"), task.get("tau"))
-    start = time.perf_counter()
-    data = evaluate_suite(factory, routes, progress=False, batch=task.get("batch", 1))
-    data["study"] = task["fingerprint"]
-    data["study_wall_s"] = time.perf_counter() - start
-    write_json(task["out_json"], data)
-    return {"key": task["key"], "data": data}
-
-
-def drive(tasks: list[dict[str, Any]], workers: int) -> dict[tuple[str, str], dict[str, Any]]:
-    """Run (or reuse) every chunk; a progress bar over routes with the time left."""
-    from tqdm import tqdm
-
-    from moedrive.sim.pool import imap_spawned
-
-    results: dict[tuple[str, str], dict[str, Any]] = {}
-    todo = []
-    for task in tasks:
-        task["fingerprint"] = _fingerprint(task)
-        data = reusable(Path(task["out_json"]), task["fingerprint"])
-        if data is None:
-            todo.append(task)
-        else:
-            results[task["key"]] = data
-    total = sum(len(t["routes"]) for t in tasks)
-    done = total - sum(len(t["routes"]) for t in todo)
-    print(f"[study] closed loop: {len(tasks)} chunks, {len(tasks) - len(todo)} reused", flush=True)
-    bar = tqdm(total=total, initial=done, desc="closed loop", unit="route", smoothing=0)
-    try:
-        if todo:
-            for out in imap_spawned(drive_task, todo, min(workers, len(todo))):  # always ends its workers
-                results[out["key"]] = out["data"]
-                bar.update(len(out["data"]["_checkpoint"]["records"]))
-    finally:
-        bar.close()
-    return results
-
-
 def closed_loop_tasks(
     args: argparse.Namespace,
     runs: dict[tuple[str, int], Path],
@@ -432,10 +169,8 @@ def closed_loop_tasks(
 
     routes = suite(args.routes_per_type, base_seed=args.data_seed, first_index=args.first_index)
     by_type: dict[str, list[dict[str, Any]]] = {}
-    for r in routes:
-        by_type.setdefault(r.sim_type, []).append(
-            {"sim_type": r.sim_type, "seed": r.seed, "route_id": r.route_id}
-        )
+    for r, as_dict in zip(routes, stages.route_dicts(routes)):
+        by_type.setdefault(r.sim_type, []).append(as_dict)
     models: list[dict[str, Any]] = []
     if not args.no_references:
         models += [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
@@ -465,96 +200,6 @@ def closed_loop_tasks(
     return tasks, routes, [m["label"] for m in models]
 
 
-def merged_records(results: dict[tuple[str, str], dict[str, Any]], label: str, routes: list) -> list[dict]:
-    """One model's records in the suite's route order (the chunks put back together)."""
-    by_id = {}
-    for (lab, _), data in results.items():
-        if lab == label:
-            for record in data["_checkpoint"]["records"]:
-                by_id[record["route_id"]] = record
-    return [by_id[f"RouteScenario_{r.route_id}_rep0"] for r in routes]
-
-
-# CPU-seconds measured on this project's 2-core x86_64 machines (docs/study.md, "Cost and defaults")
-FIT_STARTUP_CPU_S = 9.0
-# per sample and epoch: the default study's 20 fits took 1072 s wall, two one-thread jobs at a time (~107 CPU-s
-# a fit: 5 x 3000 training samples + one validation pass over ~1700 frames)
-FIT_CPU_S_PER_SAMPLE_EPOCH = 0.0059
-ROUTE_CPU_S = {"planner": 0.7, "expert": 0.6, "zero": 0.2}  # planner: lock-step batches of 10 (docs/study.md)
-VAL_FRAMES_PER_CLIP = 170
-
-
-def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
-    """Rough wall minutes per stage on an idle machine with ``os.cpu_count()`` cores (the unit costs above)."""
-    cores = max(1, min(os.cpu_count() or 1, args.workers))
-    n_runs = len(args.variant_list) * len(args.seed_list)
-    val = min(args.max_samples, 10 * args.val_routes_per_type * VAL_FRAMES_PER_CLIP)
-    fit = FIT_STARTUP_CPU_S + (args.epochs * args.max_samples + val) * FIT_CPU_S_PER_SAMPLE_EPOCH  # val: once
-    routes = 10 * args.routes_per_type
-    n_tau = len(args.tau_list) * len(args.tau_seed_list) if "geminus" in args.variant_list else 0
-    drive_cpu = routes * ((n_runs + n_tau) * ROUTE_CPU_S["planner"])
-    if not args.no_references:
-        drive_cpu += routes * (ROUTE_CPU_S["expert"] + ROUTE_CPU_S["zero"])
-    return {"train": n_runs * fit / cores / 60, "closed loop": drive_cpu / cores / 60}
-
-
-def _fail(message: str) -> SystemExit:
-    """A one-line usage error (exit status 2, as argparse's)."""
-    print(f"moedrive study: error: {message}", file=sys.stderr)
-    return SystemExit(2)
-
-
-def plan_components(plan_from: str | None) -> tuple[dict[str, float], str]:
-    """The DS variance components a plan uses: a previous study's ``report.json``, else the defaults."""
-    from moedrive.study.stats import DEFAULT_COMPONENTS
-
-    if plan_from is None:
-        return dict(DEFAULT_COMPONENTS), "defaults (the first default study's split, docs/study.md)"
-    path = Path(plan_from) / "report.json"
-    try:
-        report = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise _fail(f"--plan-from {plan_from}: cannot read {path} ({exc})") from None
-    comps = (report.get("components") or {}).get("driving_score")
-    keys = ("model", "route_x_variant", "residual")
-    if not isinstance(comps, dict) or any(not isinstance(comps.get(k), (int, float)) for k in keys):
-        raise _fail(
-            f"--plan-from {plan_from}: {path} has no components.driving_score with {', '.join(keys)} "
-            "(written by a study before issue 17?)"
-        )
-    return {k: float(v) for k, v in comps.items()}, str(path)
-
-
-def plan(args: argparse.Namespace) -> dict[str, Any]:
-    """The power of the planned design (seeds x routes) from the components, and the time estimate."""
-    from moedrive.study.stats import power_analysis
-
-    comps, source = plan_components(args.plan_from)
-    n_seeds, routes = len(args.seed_list), 10 * args.routes_per_type
-    if n_seeds < 2:
-        raise _fail("--plan needs 2+ --seeds (one seed has no seed variance)")
-    power = power_analysis(comps, n_seeds, routes, 10 if args.routes_per_type > 1 else 1,
-                           n_var=max(2, len(args.variant_list)))  # fmt: skip
-    return {"components": comps, "source": source, "power": power, "estimate_min": estimate_minutes(args)}
-
-
-def print_plan(p: dict[str, Any]) -> None:
-    from moedrive.study.report import power_text
-
-    c = p["components"]
-    print(
-        f"[study] plan from {p['source']}: DS^2 components model {c['model']:.1f}, route x variant "
-        f"{c['route_x_variant']:.1f}, residual {c['residual']:.1f}",
-        flush=True,
-    )
-    print(f"[study] power: {power_text(p['power']).replace('**', '')}", flush=True)
-    est = p["estimate_min"]
-    print(
-        f"[study] estimate on an idle machine: train ~{est['train']:.0f} min, closed loop ~{est['closed loop']:.0f} min",
-        flush=True,
-    )
-
-
 # -- main -----------------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
@@ -562,7 +207,6 @@ def main(argv: list[str] | None = None) -> int:
         print_plan(plan(args))
         return 0
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
-    from moedrive.sim.recorder import record_dataset
     from moedrive.study import report as study_report
     from moedrive.study.uncertainty import reliability
 
@@ -591,13 +235,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # 1. demonstrations ---------------------------------------------------------------------------------------
     t = time.perf_counter()
-    summary = record_dataset(
-        data_dir, args.train_routes_per_type, seed=args.data_seed, val_routes_per_type=args.val_routes_per_type,
-        workers=args.workers,
-    )  # fmt: skip
-    _moedrive(
-        "data", "index", str(data_dir), "--val-clips", str(data_dir / "val_clips.txt"), "--scenario-table",
-        "embedded", "--no-teacher", "--cache", "--image-size", "64", "128",
+    summary = stages.record(
+        PROG, data_dir, args.train_routes_per_type, seed=args.data_seed,
+        val_routes_per_type=args.val_routes_per_type, workers=args.workers,
     )  # fmt: skip
     timings["record + index"] = time.perf_counter() - t
 
@@ -615,8 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     # 3. closed loop ------------------------------------------------------------------------------------------
     t = time.perf_counter()
     tasks, routes, labels = closed_loop_tasks(args, runs, loop_dir, taus_default)
-    results = drive(tasks, args.workers)
-    records = {label: merged_records(results, label, routes) for label in labels}
+    results = stages.drive(tasks, args.workers)
+    records = {label: stages.merged_records(results, label, routes) for label in labels}
     timings["closed loop"] = time.perf_counter() - t
 
     # 4. U(x) against each expert's L2 ------------------------------------------------------------------------

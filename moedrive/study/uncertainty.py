@@ -21,8 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from moedrive.study import stats
-from moedrive.study.stats import N_RESAMPLES
+from moedrive.study.spearman import N_RESAMPLES, clustered_spearman
 
 
 def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
@@ -78,7 +77,7 @@ def u_gap_correlation(frame: dict[str, Any], n_resamples: int = N_RESAMPLES, see
     rows = np.arange(len(l2))
     gap = l2[rows, frame["top"]] - l2[:, frame["experts"].index("global")]
     clips = frame.get("clip")
-    out = stats.clustered_spearman(
+    out = clustered_spearman(
         frame["uncertainty"],
         gap,
         np.arange(len(gap)) if clips is None else clips,

@@ -10,8 +10,7 @@ import json
 import pytest
 
 from moedrive import runs
-from moedrive.evaluation.figures import save_figure
-from moedrive.evaluation.report import plot_ds_vs_tau
+from moedrive.evaluation.figures import plot_ds_vs_tau, save_figure
 from moedrive.evaluation.tables import write_tables
 from moedrive.runs import FileWriteError
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from moedrive.study import stats
+from moedrive.study import mixed_model, power, stats
 
 V, S, R, T = 4, 5, 100, 10
 REPS = 2000
@@ -68,8 +68,8 @@ def _simulate_binary(rng, shift=None):
 
 
 def _intervals(y, weights):
-    f = stats.combination(y, np.asarray(weights, float), CODES)
-    lo, hi, p = stats.t_interval(f["mean"], f["se"], f["df"])
+    f = mixed_model.combination(y, np.asarray(weights, float), CODES)
+    lo, hi, p = mixed_model.t_interval(f["mean"], f["se"], f["df"])
     return f, lo, hi, p
 
 
@@ -89,7 +89,7 @@ def _rates(y, truth):
         "variant coverage": float(np.mean(covered)),
         "pair coverage": float(np.mean(pair_cover)),
         "type I": float(np.mean(p < 0.05)),
-        "Holm FWE": float(np.mean((stats.holm(p) < 0.05).any(axis=-1))),
+        "Holm FWE": float(np.mean((mixed_model.holm(p) < 0.05).any(axis=-1))),
     }
 
 
@@ -128,7 +128,7 @@ def test_the_old_route_only_test_would_fail_where_the_model_does_not():
 
 def test_a_true_difference_is_found_as_often_as_the_power_analysis_says():
     comps = {"model": 4.2, "route": 600.0, "route_x_variant": 60.0, "residual": 220.0}
-    planned = stats.power_analysis(comps, S, R, T)
+    planned = power.power_analysis(comps, S, R, T)
     delta = planned["detectable_difference"]
     rng = np.random.default_rng(5)
     y, _ = _simulate(rng, 4.2, 600.0, 60.0, 220.0, shift=[0.0, 0.0, 0.0, delta])

@@ -1,4 +1,4 @@
-"""``moedrive study`` options and reuse rules (no training, no driving)."""
+"""``moedrive study`` options, its plan and its reuse rule for trained runs (no training, no driving)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from moedrive.study import cli
+from moedrive.study import cli, plan, training
 
 
 def test_bad_options_end_in_one_line(capsys):
@@ -29,49 +29,13 @@ def test_defaults_and_their_estimate():
     assert args.routes_per_type == 10 and args.tau_list == [0.0, 1.01] and args.tau_seed_list == [0]
     assert cli.parse_args(["--tau-seeds", "0"]).tau_seed_list == [0, 1, 2, 3, 4]
     assert args.drive_batch == 10
-    estimate = cli.estimate_minutes(args)
+    estimate = plan.estimate_minutes(args)
     assert sum(estimate.values()) < 45  # the budget the defaults were chosen for (docs/study.md)
-    overrides = cli.fit_overrides(args, args_dir := __import__("pathlib").Path("/d"))
+    overrides = training.fit_overrides(args, args_dir := __import__("pathlib").Path("/d"))
     assert "data.num_workers=0" in overrides and f"data.dataset.root={args_dir}" in overrides
     # the recipe: the last of 5 epochs at a tenth of the rate, validated once at the end
     assert {"trainer.max_epochs=5", "optimizer.lr_milestones=[4]", "optimizer.lr_gamma=0.1"} <= set(overrides)
     assert "++trainer.check_val_every_n_epoch=5" in overrides
-
-
-def _results(route_ids, fingerprint):
-    records = [{"route_id": f"RouteScenario_{i}_rep0"} for i in route_ids]
-    return {
-        "_checkpoint": {"records": records, "progress": [len(records), len(records)]},
-        "study": fingerprint,
-    }
-
-
-def test_a_results_file_is_reused_only_for_the_same_checkpoint_tau_and_routes(tmp_path):
-    ckpt = tmp_path / "last.ckpt"
-    ckpt.write_bytes(b"weights")
-    routes = [{"route_id": 1, "seed": 1}, {"route_id": 2, "seed": 2}]
-    task = {"kind": "planner", "ckpt": str(ckpt), "tau": 0.0, "routes": routes}
-    fingerprint = cli._fingerprint(task)
-    path = tmp_path / "r.json"
-    path.write_text(json.dumps(_results([1, 2], fingerprint)))
-    assert cli.reusable(path, fingerprint) is not None
-    assert cli.reusable(path, {**fingerprint, "tau": 0.25}) is None
-    assert (
-        cli.reusable(path, cli._fingerprint({**task, "batch": 10})) is None
-    )  # lock-step batches round differently
-    other_seeds = cli._fingerprint({**task, "routes": [{**r, "seed": r["seed"] + 5} for r in routes]})
-    assert cli.reusable(path, other_seeds) is None  # same route ids, other --data-seed
-    path.write_text(json.dumps(_results([2, 1], fingerprint)))  # other order: not the chunk asked for
-    assert cli.reusable(path, fingerprint) is None
-    partial = _results([1], fingerprint)
-    partial["_checkpoint"]["progress"] = [1, 2]
-    path.write_text(json.dumps(partial))
-    assert cli.reusable(path, fingerprint) is None
-    path.write_text(json.dumps(_results([1, 2], fingerprint)))
-    ckpt.write_bytes(b"retrained weights")  # a retrained checkpoint must be driven again
-    assert cli.reusable(path, cli._fingerprint(task)) is None
-    path.write_text("{not json")
-    assert cli.reusable(path, fingerprint) is None
 
 
 def test_a_run_is_reused_only_with_the_same_fit_overrides():
@@ -85,26 +49,26 @@ def test_a_run_is_reused_only_with_the_same_fit_overrides():
         "experiment": "geminus", "seed": "1", "data": "embedded", "data.dataset.max_samples": "200",
         "trainer.deterministic": "True", "data.num_workers": "0", "launcher": "joblib", "trainer.max_epochs": "5",
     }  # fmt: skip
-    assert cli._same_overrides(recorded, wanted)
-    assert not cli._same_overrides({**recorded, "model/image_encoder": "test_resnet"}, wanted)
-    assert not cli._same_overrides({**recorded, "data.dataset.max_samples": "300"}, wanted)
+    assert training._same_overrides(recorded, wanted)
+    assert not training._same_overrides({**recorded, "model/image_encoder": "test_resnet"}, wanted)
+    assert not training._same_overrides({**recorded, "data.dataset.max_samples": "300"}, wanted)
 
 
 def test_plan_prints_the_power_and_the_estimate_and_trains_nothing(tmp_path, capsys):
-    from moedrive.study import stats
+    from moedrive.study import power, stats
 
     assert cli.main(["--plan", "--out", str(tmp_path / "never")]) == 0
     out = capsys.readouterr().out
-    expected = stats.power_analysis(stats.DEFAULT_COMPONENTS, 5, 100, 10)
+    expected = power.power_analysis(stats.DEFAULT_COMPONENTS, 5, 100, 10)
     assert f"is {expected['detectable_difference']:.1f} DS" in out and "defaults" in out
     assert "estimate on an idle machine" in out and not (tmp_path / "never").exists()
     # a previous study's components: a larger seed variance needs more seeds
     comps = {"model": 40.0, "route": 500.0, "route_x_variant": 20.0, "residual": 200.0}
     (tmp_path / "report.json").write_text(json.dumps({"components": {"driving_score": comps}}))
-    plan = cli.plan(cli.parse_args(["--plan", "--plan-from", str(tmp_path)]))
-    assert plan["components"] == comps and plan["source"].endswith("report.json")
-    assert plan["power"]["detectable_difference"] > expected["detectable_difference"]
-    assert plan["power"] == stats.power_analysis(comps, 5, 100, 10)
+    planned = plan.plan(cli.parse_args(["--plan", "--plan-from", str(tmp_path)]))
+    assert planned["components"] == comps and planned["source"].endswith("report.json")
+    assert planned["power"]["detectable_difference"] > expected["detectable_difference"]
+    assert planned["power"] == power.power_analysis(comps, 5, 100, 10)
 
 
 def test_plan_from_a_folder_without_components_ends_in_one_line(tmp_path, capsys):

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from moedrive.evaluation.score import make_route_record
-from moedrive.scenarios import SUBSETS
 from moedrive.sim.scenarios import suite
 from moedrive.study import report as study_report
 from moedrive.study.stats import model_label
+from moedrive.subsets import SUBSETS
 
 ROUTES = suite(2, first_index=2000)  # 20 routes, 2 per type
 SEEDS = [0, 1, 2]

@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from moedrive.study import stats
+from moedrive.study import mixed_model, power, spearman, stats
 
 NAMES = ["single_expert", "vanilla_moe", "scenario_moe", "geminus"]
 
@@ -53,7 +53,7 @@ def test_analyse_returns_the_documented_dict():
 def test_pair_variance_is_the_closed_form_of_the_mean_squares():
     """Var(a - b) = 2 (MS_model + MS_rv - MS_res) / (S R), Satterthwaite df from those three."""
     y, codes = _design(np.random.default_rng(1))
-    ms = stats.design_mean_squares(y, codes)
+    ms = mixed_model.design_mean_squares(y, codes)
     (m, dm), (rv, drv), (e, de) = ms["model"], ms["rv"], ms["res"]
     assert (dm, drv, de) == (4 * 4, 3 * 36, 4 * 4 * 39)
     assert m > e and rv > e  # no truncation in this draw
@@ -108,7 +108,7 @@ def test_components_match_statsmodels_reml():
         warnings.simplefilter("ignore")
         result1 = fit1.fit(reml=True, method=["lbfgs"])
     reml1 = dict(zip(fit1.exog_vc.names, result1.vcomp))
-    own = stats.fit(y[0], codes)
+    own = mixed_model.fit(y[0], codes)
     assert float(own["seed"]) == pytest.approx(reml1["model"], rel=1e-3, abs=1e-3)
     assert float(own["route"]) == pytest.approx(reml1["route"], rel=1e-3)
     assert float(own["residual"]) == pytest.approx(result1.scale, rel=1e-3)
@@ -145,7 +145,7 @@ def test_rows_at_0_or_100_percent_get_a_wilson_interval_never_zero_width():
     full, empty = out["variants"]["all"], out["variants"]["none"]
     assert full["mean"] == 100.0 and full["hi"] == 100.0 and "Wilson" in full["method"]
     assert (
-        full["lo"] == pytest.approx(stats.wilson(100.0, 20)[0]) and 80.0 < full["lo"] < 86.0
+        full["lo"] == pytest.approx(mixed_model.wilson(100.0, 20)[0]) and 80.0 < full["lo"] < 86.0
     )  # n = 20 routes
     assert empty["lo"] == 0.0 and 14.0 < empty["hi"] < 20.0
     some = out["variants"]["some"]
@@ -156,16 +156,16 @@ def test_rows_at_0_or_100_percent_get_a_wilson_interval_never_zero_width():
     both = stats.analyse(np.stack([np.full((2, 20), 100.0), np.full((2, 20), 100.0)]), ["a", "b"], codes)
     pair = both["pairs"]["b-a"]
     assert pair["mean"] == 0.0 and pair["p"] == 1.0 and "MOVER" in pair["method"]
-    assert pair["lo"] == pytest.approx(-(100.0 - stats.wilson(100.0, 20)[0])) and pair["hi"] > 0
+    assert pair["lo"] == pytest.approx(-(100.0 - mixed_model.wilson(100.0, 20)[0])) and pair["hi"] > 0
 
 
 def test_wilson_bounds_hold_their_estimate_at_every_n():
     # the study's zero policy (0% success over 100 routes) got lo = 3.5e-16 > its mean from rounding, and the
     # report's error bars refused the negative length: a bound at 0% (100%) is exactly 0 (100), never past it
     for n in range(1, 301):
-        assert stats.wilson(0.0, n)[0] == 0.0 and stats.wilson(100.0, n)[1] == 100.0
+        assert mixed_model.wilson(0.0, n)[0] == 0.0 and mixed_model.wilson(100.0, n)[1] == 100.0
         for pct in (0.0, 100.0 / n, 50.0, 100.0 - 100.0 / n, 100.0):
-            lo, hi = stats.wilson(pct, n)
+            lo, hi = mixed_model.wilson(pct, n)
             assert 0.0 <= lo <= pct <= hi <= 100.0 and hi > lo
     codes = np.repeat(np.arange(10), 10)
     out = stats.analyse(np.zeros((1, 1, 100)), ["zero_policy"], codes)["variants"]["zero_policy"]
@@ -173,9 +173,9 @@ def test_wilson_bounds_hold_their_estimate_at_every_n():
 
 
 def test_holm_adjustment():
-    adjusted = stats.holm([0.01, 0.04, 0.03, 0.5])
+    adjusted = mixed_model.holm([0.01, 0.04, 0.03, 0.5])
     assert adjusted == pytest.approx([0.04, 0.09, 0.09, 0.5])
-    batch = stats.holm(np.array([[0.01, 0.02], [0.2, 0.01]]))
+    batch = mixed_model.holm(np.array([[0.01, 0.02], [0.2, 0.01]]))
     assert batch == pytest.approx(np.array([[0.02, 0.02], [0.2, 0.02]]))
 
 
@@ -207,18 +207,18 @@ def test_bad_input_is_refused_naming_it():
 
 def test_power_from_the_components():
     comps = stats.DEFAULT_COMPONENTS
-    plan = stats.power_analysis(comps, 5, 100, 10)
+    plan = power.power_analysis(comps, 5, 100, 10)
     # at the detectable difference the power is 80%, and more seeds lower it
-    assert stats.power_of(plan["detectable_difference"], plan["pair_se"], plan["pair_df"]) == pytest.approx(
+    assert power.power_of(plan["detectable_difference"], plan["pair_se"], plan["pair_df"]) == pytest.approx(
         0.8
     )
-    assert stats.power_analysis(comps, 10, 100, 10)["detectable_difference"] < plan["detectable_difference"]
+    assert power.power_analysis(comps, 10, 100, 10)["detectable_difference"] < plan["detectable_difference"]
     need5 = plan["seeds_needed"]["5"]
     assert need5 is not None and need5 >= 2
-    assert stats.power_of(5.0, *stats._pair_se_df(comps, need5, 100, 10)) >= 0.8
-    assert stats.power_of(5.0, *stats._pair_se_df(comps, need5 - 1, 100, 10)) < 0.8
+    assert power.power_of(5.0, *power._pair_se_df(comps, need5, 100, 10)) >= 0.8
+    assert power.power_of(5.0, *power._pair_se_df(comps, need5 - 1, 100, 10)) < 0.8
     # the route x variant term does not shrink with seeds: a tiny difference is out of reach
-    assert stats.power_analysis(comps, 5, 100, 10, targets=(0.5,))["seeds_needed"]["0.5"] is None
+    assert power.power_analysis(comps, 5, 100, 10, targets=(0.5,))["seeds_needed"]["0.5"] is None
 
 
 def test_rank_correlation_bootstraps_clips_not_frames():
@@ -227,11 +227,11 @@ def test_rank_correlation_bootstraps_clips_not_frames():
     clip_effect = rng.normal(0, 1, 10)[clips]  # frames of a clip share a value: 10 independent units, not 500
     x = clip_effect + rng.normal(0, 0.1, 500)
     y = clip_effect + rng.normal(0, 0.1, 500)
-    out = stats.clustered_spearman(x, y, clips, n_resamples=300)
+    out = spearman.clustered_spearman(x, y, clips, n_resamples=300)
     assert out["rho"] > 0.8 and out["clips"] == 10 and "p_value" not in out
     assert 0.5 < out["lo"] < out["hi"] <= 1.0
     unrelated = rng.normal(0, 1, 10)[clips] + rng.normal(0, 0.1, 500)  # clustered too, independent of x
-    independent = stats.clustered_spearman(x, unrelated, clips, n_resamples=300)
+    independent = spearman.clustered_spearman(x, unrelated, clips, n_resamples=300)
     # a frame-level interval would be ~+-0.09; clips make it far wider
     assert independent["hi"] - independent["lo"] > 0.3
 
@@ -254,7 +254,7 @@ def test_a_row_varying_only_by_type_is_no_zero_width_interval():
     shares = np.where(codes == 0, 150.0, 50.0)[None, None, :]  # mean 100
     row = stats.analyse(shares, ["expert"], codes)["variants"]["expert"]
     assert row["mean"] == pytest.approx(100.0) and "Wilson" in row["method"]
-    assert row["lo"] == pytest.approx(stats.wilson(100.0, 20)[0]) and row["hi"] == pytest.approx(100.0)
+    assert row["lo"] == pytest.approx(mixed_model.wilson(100.0, 20)[0]) and row["hi"] == pytest.approx(100.0)
 
 
 def test_the_clip_bootstrap_rho_is_spearman_of_the_resampled_frames():
@@ -264,7 +264,7 @@ def test_the_clip_bootstrap_rho_is_spearman_of_the_resampled_frames():
     x, y = rng.integers(0, 20, 60).astype(float), rng.normal(0, 1, 60)  # ties in x on purpose
     clips = np.repeat(np.arange(6), 10)
     counts = np.array([[2, 0, 1, 0, 3, 0], [1, 1, 1, 1, 1, 1]])
-    ours = stats._weighted_spearman(x, y, counts[:, clips].astype(float))
+    ours = spearman._weighted_spearman(x, y, counts[:, clips].astype(float))
     for row, value in zip(counts, ours):
         pick = np.concatenate([np.flatnonzero(clips == c) for c, k in enumerate(row) for _ in range(k)])
         assert value == pytest.approx(spearmanr(x[pick], y[pick]).statistic)

@@ -12,7 +12,7 @@ import math
 import pytest
 
 from moedrive.evaluation.b2d_score import score_results
-from moedrive.scenarios import SUBSETS
+from moedrive.subsets import SUBSETS
 
 pytestmark = pytest.mark.slow
 

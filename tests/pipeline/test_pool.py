@@ -6,7 +6,7 @@ import multiprocessing
 
 import pytest
 
-from moedrive.sim.pool import imap_spawned
+from moedrive.pipeline.pool import imap_spawned
 
 
 def test_every_result_and_no_worker_left():

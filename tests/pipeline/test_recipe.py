@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from moedrive.cli.summary import compose_config as compose
-from moedrive.sim.recipe import fit_recipe
+from moedrive.pipeline.recipe import fit_recipe
 
 
 @pytest.mark.parametrize("epochs, milestones", [(5, [4]), (2, [1]), (1, [])])

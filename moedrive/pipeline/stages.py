@@ -1,0 +1,202 @@
+"""The stages of an experiment in the embedded simulator, run by ``moedrive demo`` and ``moedrive study`` alike.
+
+1. :func:`record`: expert demonstrations in the Bench2Drive clip format, then ``moedrive data index``;
+2. :func:`step` / :func:`step_watched`: the training multirun (``moedrive fit -m ...``, the recipe of
+   :mod:`moedrive.pipeline.recipe`), and any other verb, in a subprocess as a user would type it;
+3. :func:`open_loop`: ``moedrive test`` of each checkpoint with its own saved config;
+4. :func:`drive`: closed-loop tasks (one model over a list of routes each) in spawned processes
+   (:mod:`moedrive.pipeline.pool`), a results file per task, reused when complete for the same settings
+   (:func:`fingerprint`, :func:`reusable`);
+5. the report: each preset formats its own (``moedrive.evaluation.report`` for the demo,
+   ``moedrive.study.report`` for the study) from the shared tables and figures of ``moedrive.evaluation``.
+
+Each preset decides the arguments (how many routes, which overrides, which tasks); the stages do the work the
+same way for both.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from moedrive.pipeline import runner
+
+
+def step(prog: str, *args: str, threads: int | None = None) -> None:
+    """Run ``moedrive <args>`` (its output on this terminal); a failure ends ``prog`` with one line."""
+    print(f"\n$ {runner.shown(*args, threads=threads)}", flush=True)
+    result = runner.run(*args, threads=threads)
+    if result.returncode != 0:
+        raise SystemExit(f"{prog}: error: moedrive {' '.join(args)} failed (exit {result.returncode})")
+
+
+def step_watched(
+    prog: str, args: Sequence[str], log: Path, count_done: Callable[[], int], total: int, poll_s: float = 5.0
+) -> None:
+    """Run ``moedrive <args>`` with its output to ``log`` and a progress bar over finished units
+    (``count_done()``) with the time left; a failure ends ``prog`` with the log's last lines."""
+    import subprocess
+
+    from tqdm import tqdm
+
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"$ {runner.shown(*args)}\n  (output: {log})", flush=True)
+    with open(log, "ab") as handle, tqdm(total=total, desc="train", unit="run", smoothing=0) as bar:
+        proc = runner.start(*args, stdout=handle, stderr=subprocess.STDOUT)
+        try:
+            while proc.poll() is None:
+                time.sleep(poll_s)
+                bar.update(max(0, count_done() - bar.n))
+        except BaseException:
+            proc.terminate()
+            proc.wait()
+            raise
+        bar.update(max(0, count_done() - bar.n))
+    if proc.returncode != 0:
+        tail = log.read_text(errors="replace").splitlines()[-15:]
+        print("\n".join(tail), file=sys.stderr)
+        raise SystemExit(f"{prog}: error: moedrive {args[0]} failed (exit {proc.returncode}); log: {log}")
+
+
+# -- 1. record and index ------------------------------------------------------------------------------------------
+INDEX_ARGS = ("--scenario-table", "embedded", "--no-teacher", "--cache", "--image-size", "64", "128")
+"""``moedrive data index`` options of the embedded clips (no teacher features, cached 64 x 128 images)."""
+
+
+def record(
+    prog: str, data_dir: Path, routes_per_type: int, *, seed: int, val_routes_per_type: int, workers: int
+) -> dict[str, Any]:
+    """Record the expert's clips into ``data_dir`` (resumes: complete clips are kept), then index them;
+    returns the recorder's summary (``train_clips``, ``val_clips``, ``expert_failures``)."""
+    from moedrive.sim.recorder import record_dataset
+
+    summary = record_dataset(
+        data_dir, routes_per_type, seed=seed, val_routes_per_type=val_routes_per_type, workers=workers
+    )
+    step(prog, "data", "index", str(data_dir), "--val-clips", str(data_dir / "val_clips.txt"), *INDEX_ARGS)
+    return summary
+
+
+# -- 3. open loop -------------------------------------------------------------------------------------------------
+def open_loop(prog: str, checkpoints: Mapping[str, Path], test_dir: Path) -> dict[str, dict[str, Any]]:
+    """``moedrive test`` of each checkpoint (with its own saved config) into ``test_dir/<name>``; its metrics."""
+    from moedrive.runs import metrics_path
+
+    metrics = {}
+    for name, ckpt in checkpoints.items():
+        step(
+            prog,
+            "test",
+            "trainer.enable_progress_bar=false",
+            f"ckpt_path={ckpt}",
+            f"hydra.run.dir={test_dir / name}",
+        )
+        metrics[name] = json.loads(metrics_path(test_dir / name, "test").read_text())
+    return metrics
+
+
+# -- 4. closed loop -----------------------------------------------------------------------------------------------
+def fingerprint(task: Mapping[str, Any]) -> dict[str, Any]:
+    """What a results file must have been driven with to be reused (the checkpoint file, tau, the routes)."""
+    fp: dict[str, Any] = {
+        "kind": task["kind"],
+        "tau": task.get("tau"),
+        "routes": [r["route_id"] for r in task["routes"]],
+        "route_seeds": [r["seed"] for r in task["routes"]],  # another data seed moves the seeds, not the ids
+        "batch": task.get("batch", 1),  # lock-step batches change the network's float rounding
+    }
+    if task.get("ckpt"):
+        stat = Path(task["ckpt"]).stat()
+        fp.update(ckpt=str(task["ckpt"]), ckpt_size=stat.st_size, ckpt_mtime_ns=stat.st_mtime_ns)
+    return fp
+
+
+def reusable(path: Path, fingerprint: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The results file at ``path`` when it is complete and was driven as ``fingerprint`` says, else ``None``."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    checkpoint = data.get("_checkpoint") or {}
+    records = checkpoint.get("records") or []
+    n = len(fingerprint["routes"])
+    if data.get("study") != fingerprint or checkpoint.get("progress") != [n, n] or len(records) != n:
+        return None
+    ids = [r.get("route_id") for r in records]
+    if ids != [f"RouteScenario_{i}_rep0" for i in fingerprint["routes"]]:
+        return None
+    return data
+
+
+def drive_task(task: Mapping[str, Any]) -> dict[str, Any]:
+    """One closed-loop task in a worker process: ``task["kind"]`` (``planner`` with ``ckpt`` and ``tau``,
+    ``expert``, ``zero``) over ``task["routes"]``, ``task["batch"]`` routes in lock-step; writes the
+    leaderboard-format results to ``task["out_json"]`` (with the task's fingerprint when it has one)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from moedrive.runs import write_json
+    from moedrive.sim.closed_loop import evaluate_suite
+    from moedrive.sim.policies import policy_factory
+    from moedrive.sim.scenarios import RouteSpec
+
+    routes = [RouteSpec(**r) for r in task["routes"]]
+    factory = policy_factory(task["kind"], task.get("ckpt"), task.get("tau"))
+    start = time.perf_counter()
+    data = evaluate_suite(factory, routes, progress=False, batch=task.get("batch", 1))
+    if "fingerprint" in task:
+        data["study"] = task["fingerprint"]
+        data["study_wall_s"] = time.perf_counter() - start
+    write_json(task["out_json"], data)
+    return {"key": task["key"], "data": data}
+
+
+def drive(tasks: list[dict[str, Any]], workers: int, reuse: bool = True) -> dict[Any, dict[str, Any]]:
+    """Run every task (``reuse``: or take its complete results file) in ``workers`` spawned processes; a
+    progress bar over routes with the time left. Returns ``task["key"]`` -> its results."""
+    from tqdm import tqdm
+
+    from moedrive.pipeline.pool import imap_spawned
+
+    results: dict[Any, dict[str, Any]] = {}
+    todo = []
+    for task in tasks:
+        data = None
+        if reuse:
+            task["fingerprint"] = fingerprint(task)
+            data = reusable(Path(task["out_json"]), task["fingerprint"])
+        if data is None:
+            todo.append(task)
+        else:
+            results[task["key"]] = data
+    total = sum(len(t["routes"]) for t in tasks)
+    done = total - sum(len(t["routes"]) for t in todo)
+    print(f"[moedrive] closed loop: {len(tasks)} tasks, {len(tasks) - len(todo)} reused", flush=True)
+    bar = tqdm(total=total, initial=done, desc="closed loop", unit="route", smoothing=0)
+    try:
+        if todo:
+            for out in imap_spawned(drive_task, todo, min(workers, len(todo))):  # always ends its workers
+                results[out["key"]] = out["data"]
+                bar.update(len(out["data"]["_checkpoint"]["records"]))
+    finally:
+        bar.close()
+    return results
+
+
+def route_dicts(routes: Sequence[Any]) -> list[dict[str, Any]]:
+    """The picklable form of :class:`moedrive.sim.scenarios.RouteSpec` routes a task carries."""
+    return [{"sim_type": r.sim_type, "seed": r.seed, "route_id": r.route_id} for r in routes]
+
+
+def merged_records(results: Mapping[Any, Mapping[str, Any]], label: str, routes: Sequence[Any]) -> list[dict]:
+    """One model's records in the routes' order, from the tasks keyed ``(label, chunk)`` that drove it."""
+    by_id = {}
+    for (lab, _), data in results.items():
+        if lab == label:
+            for record in data["_checkpoint"]["records"]:
+                by_id[record["route_id"]] = record
+    return [by_id[f"RouteScenario_{r.route_id}_rep0"] for r in routes]
