@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 from moedrive.registry import REGISTRIES
-from moedrive.scenarios import SUBSETS
+from moedrive.subsets import SUBSETS
 from moedrive.types import NUM_WAYPOINTS, TEACHER_FEATURE_DIM
 
 IMAGE_ENCODER = "moedrive.models.encoders.ImageEncoder"

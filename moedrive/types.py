@@ -11,7 +11,7 @@ key                 dtype/shape  meaning
 ``target_point``    f32 B2       route target point in the ego frame (x forward, y right), m
 ``command``         f32 B6       navigation command one-hot (CARLA RoadOption, -1 -> 4, minus 1)
 ``waypoints``       f32 BK2      ground-truth future waypoints in the ego frame (K = 4 at 2 Hz)
-``scenario``        i64 B        single-label scenario subset id (router target; see moedrive.scenarios)
+``scenario``        i64 B        single-label scenario subset id (router target; see moedrive.subsets)
 ``scenario_multi``  bool B5      every subset the sample belongs to (for "any label" router accuracy)
 ``teacher_feature`` f32 B1536    optional: teacher feature for distillation
 ``teacher_value``   f32 B1       optional: teacher value for distillation

@@ -11,7 +11,7 @@ data:
     camera: rgb_front
     image_size: [64, 128]        # the simulator camera's default size
     teacher: false               # the rule-based expert has no feature/value to distil
-    scenario_table: embedded     # sim scenario type -> GEMINUS subset (moedrive/scenarios.py)
+    scenario_table: embedded     # sim scenario type -> GEMINUS subset (moedrive/subsets.py)
     label_rule: last
     augment: false               # off unless a measurement shows it helps on the simulator's camera
     val_clips: ${data.dataset.root}/val_clips.txt

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from moedrive.scenarios import (
+from moedrive.subsets import (
     EMERGENCY_BRAKE,
     EXPERT_COLOURS,
     GIVE_WAY,

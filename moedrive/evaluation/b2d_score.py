@@ -31,7 +31,7 @@ from moedrive.evaluation.results_file import (
     progress_total,
 )
 from moedrive.evaluation.score import ABILITIES, ABILITY_TABLES, closed_loop_score
-from moedrive.scenarios import SUBSET_TITLES
+from moedrive.subsets import SUBSET_TITLES
 
 BENCH2DRIVE_ROUTES_TOTAL = 220
 DUPLICATE_POLICIES = ("last", "first", "all")
@@ -116,7 +116,7 @@ def score_results(
             ``"file"`` (default, :data:`ROUTES_TOTAL_FROM_FILE`): ``data``'s ``_checkpoint.progress[1]``, or
             Bench2Drive's 220 when it has none (:func:`routes_total_of`). ``None``: the number of routes scored.
         abilities: ``"bench2drive"`` (Bench2Drive's closed-loop ability lists) or ``"embedded"`` (moedrive's
-            simulator scenario types, :data:`moedrive.scenarios.EMBEDDED_SCENARIO_TYPE_SUBSETS`).
+            simulator scenario types, :data:`moedrive.subsets.EMBEDDED_SCENARIO_TYPE_SUBSETS`).
         duplicates: what to do with several records of one route id: ``"last"`` (default, the leaderboard's
             resume semantics), ``"first"`` (``ability_benchmark.py``) or ``"all"`` (``merge_route_json.py``).
         source: a name for error messages (the file path).

@@ -44,7 +44,7 @@ import re
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
-from moedrive.scenarios import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 
 ABILITIES: tuple[str, ...] = SUBSETS
 """Ability keys of the result (``merging``, ``overtaking``, ``emergency_brake``, ``give_way``, ``traffic_sign``)."""

@@ -39,8 +39,8 @@ from torch import Tensor, nn
 
 from moedrive.evaluation.figures import save_figure
 from moedrive.models.routers import ThresholdRouter, normalized_entropy
-from moedrive.scenarios import EXPERT_COLOURS as SCENE_EXPERT_COLOURS
-from moedrive.scenarios import SUBSET_TITLES
+from moedrive.subsets import EXPERT_COLOURS as SCENE_EXPERT_COLOURS
+from moedrive.subsets import SUBSET_TITLES
 from moedrive.training.metrics import RoutingStats, WaypointL2, metrics_dict
 from moedrive.types import SCENARIO, SCENARIO_MULTI, TARGET_POINT, WAYPOINTS, Batch, to_device
 
@@ -50,7 +50,7 @@ DEFAULT_TAUS: tuple[float, ...] = tuple(round(0.1 * i, 1) for i in range(11))
 EXPERT_SETS = ("candidates", "all")
 
 GLOBAL_COLOUR = "#7f7f7f"
-EXPERT_COLOURS = {  # hex of the paper's Fig. 6 scene-expert colours (moedrive.scenarios.EXPERT_COLOURS)
+EXPERT_COLOURS = {  # hex of the paper's Fig. 6 scene-expert colours (moedrive.subsets.EXPERT_COLOURS)
     name: "#{:02x}{:02x}{:02x}".format(*rgb) for name, rgb in SCENE_EXPERT_COLOURS.items() if name != "global"
 }
 

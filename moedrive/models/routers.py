@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from moedrive.registry import register_router
-from moedrive.scenarios import SUBSETS
+from moedrive.subsets import SUBSETS
 from moedrive.types import RoutingDecision
 
 

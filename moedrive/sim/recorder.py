@@ -27,8 +27,8 @@ annotations (gzip with mtime 0, sorted keys, rounded floats), identical JPEGs an
    clip name, route id, seed, type, frame count, the byte size of every annotation and JPEG, and the recorder
    settings. Then the temp folder is renamed to ``<out>/<clip>`` (one ``os.rename``: the folder appears whole).
 3. So a folder named like a clip is complete when its ``recording.json`` is present and consistent with the files:
-   :func:`clip_problem` checks that cheaply (one small JSON read, one directory listing and one ``stat`` per file,
-   nothing decoded) and returns ``None`` or the reason. Importing it does not import the simulator.
+   :func:`~moedrive.data.bench2drive.layout.clip_problem` checks that (the clip format, its marker and this rule
+   live with the reader, in :mod:`moedrive.data.bench2drive.layout`, which this module imports).
    Bench2Drive's own clips carry no marker; a folder that has one is a recorder clip and must match it.
 4. A ``.<clip>.partial-<pid>`` folder is never a clip: it is hidden (the index skips dot-folders) and has no
    marker until the rename. A re-run removes those whose process is gone, re-records them, and skips every clip
@@ -58,6 +58,17 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from moedrive.data.bench2drive.layout import (
+    ANNO_DIR,
+    CAMERA_DIR,
+    CLIP_MARKER,
+    MARKER_CAMERA,
+    MARKER_FORMAT,
+    anno_file,
+    clip_problem,
+    image_file,
+    read_marker,
+)
 from moedrive.runs import pid_alive
 
 if TYPE_CHECKING:
@@ -74,11 +85,7 @@ VAL_LIST = "val_clips.txt"
 TRAIN_LIST = "train_clips.txt"
 SUMMARY = "summary.json"
 """The dataset summary in the output folder (written after every clip)."""
-CLIP_MARKER = "recording.json"
-"""Written last into a clip, before the rename that makes it visible: its presence marks a finished clip."""
-MARKER_FORMAT = 1
-ANNO_DIR = "anno"
-IMAGE_DIR = "camera/rgb_front"
+IMAGE_DIR = f"{CAMERA_DIR}/{MARKER_CAMERA}"
 PARTIAL_INFIX = ".partial-"
 _PARTIAL_NAME = re.compile(r"^\.(?P<clip>.+)\.partial-(?P<pid>[0-9]+)$")
 
@@ -187,14 +194,6 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def anno_name(frame: int) -> str:
-    return f"{ANNO_DIR}/{frame:05d}.json.gz"
-
-
-def image_name(frame: int) -> str:
-    return f"{IMAGE_DIR}/{frame:05d}.jpg"
-
-
 def partial_dir(out_dir: str | os.PathLike[str], clip: str, pid: int | None = None) -> Path:
     """The hidden temp folder a process writes ``clip`` into before renaming it to ``out_dir/clip``."""
     return Path(out_dir) / f".{clip}{PARTIAL_INFIX}{os.getpid() if pid is None else pid}"
@@ -240,64 +239,6 @@ def _atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
-def read_marker(clip_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The clip's ``recording.json``, ``None`` when absent or unreadable."""
-    try:
-        with open(Path(clip_dir) / CLIP_MARKER, encoding="utf-8") as handle:
-            marker = json.load(handle)
-    except (OSError, ValueError):
-        return None
-    return marker if isinstance(marker, dict) else None
-
-
-def clip_problem(clip_dir: str | os.PathLike[str], expect: dict[str, Any] | None = None) -> str | None:
-    """Why ``clip_dir`` is not a complete recorder clip (``None`` when it is).
-
-    Complete: ``recording.json`` (:data:`CLIP_MARKER`) is present and readable, its format is known, the
-    ``anno/`` and ``camera/rgb_front/`` folders hold exactly its ``frames`` files, and each has the byte size the
-    marker recorded (so a 0-byte or truncated file, a missing frame, or a stray extra frame is a problem). Reads
-    one small JSON and stats the files; decodes nothing. ``expect``: marker keys that must also be equal (the
-    recorder passes the route and its settings, so a clip recorded differently is redone).
-    """
-    clip_dir = Path(clip_dir)
-    if not (clip_dir / CLIP_MARKER).is_file():
-        return f"no {CLIP_MARKER} (an unfinished recording)"
-    marker = read_marker(clip_dir)
-    if marker is None:
-        return f"{CLIP_MARKER} is unreadable"
-    if marker.get("format") != MARKER_FORMAT:
-        return f"{CLIP_MARKER} has format {marker.get('format')!r}, expected {MARKER_FORMAT}"
-    frames = marker.get("frames")
-    sizes = {"anno_bytes": marker.get("anno_bytes"), "jpeg_bytes": marker.get("jpeg_bytes")}
-    if not isinstance(frames, int) or frames < 1:
-        return f"{CLIP_MARKER}: frames must be a positive integer, got {frames!r}"
-    for key, value in sizes.items():
-        if not isinstance(value, list) or len(value) != frames:
-            return f"{CLIP_MARKER}: {key} must list {frames} sizes"
-    for key, value in (expect or {}).items():
-        if marker.get(key) != value:
-            return f"{CLIP_MARKER}: {key} is {marker.get(key)!r}, this recording wants {value!r}"
-    for folder, suffix in ((ANNO_DIR, ".json.gz"), (IMAGE_DIR, ".jpg")):
-        try:
-            count = sum(1 for name in os.listdir(clip_dir / folder) if name.endswith(suffix))
-        except OSError:
-            return f"{folder}/ is missing"
-        if count != frames:
-            return f"{folder}/ holds {count} files, {CLIP_MARKER} says {frames}"
-    for i in range(frames):
-        for name, expected in (
-            (anno_name(i), sizes["anno_bytes"][i]),
-            (image_name(i), sizes["jpeg_bytes"][i]),
-        ):
-            try:
-                size = os.stat(clip_dir / name).st_size
-            except OSError:
-                return f"{name} is missing"
-            if size != expected:
-                return f"{name} has {size} bytes, {CLIP_MARKER} says {expected}"
-    return None
-
-
 def remove_stale_partials(out_dir: str | os.PathLike[str]) -> list[str]:
     """Remove the temp folders in ``out_dir`` whose writing process is gone; returns their names."""
     removed = []
@@ -334,8 +275,8 @@ class _ClipWriter:
         i = len(self.anno_bytes)
         anno = encode_annotation(frame_annotation(env, state, self.control_mapping))
         jpeg = encode_jpeg(state.observation.image, self.config.jpeg_quality)
-        _write(self.folder / anno_name(i), anno)
-        _write(self.folder / image_name(i), jpeg)
+        _write(self.folder / anno_file(i), anno)
+        _write(self.folder / image_file(MARKER_CAMERA, i), jpeg)
         self.anno_bytes.append(len(anno))
         self.jpeg_bytes.append(len(jpeg))
 

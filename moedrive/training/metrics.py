@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
-from moedrive.scenarios import SUBSETS
+from moedrive.subsets import SUBSETS
 from moedrive.types import HORIZONS
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from moedrive.data.bench2drive.clips import official_val_clips
 from moedrive.data.bench2drive.generator import write_clip, write_dataset
-from moedrive.scenarios import SCENARIO_TYPE_SUBSETS
+from moedrive.subsets import SCENARIO_TYPE_SUBSETS
 
 TINY = (18, 32)  # (H, W) of generated frames: decoding cost is not what these tests are about
 

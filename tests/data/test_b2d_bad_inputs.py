@@ -191,7 +191,7 @@ def test_zeroed_heading_gives_world_axis_waypoints(make_clip):
 
 def _mark_finished(clip) -> None:
     """The embedded recorder's completion marker for a generated clip (what ``moedrive sim record`` writes)."""
-    from moedrive.sim.recorder import CLIP_MARKER, MARKER_FORMAT
+    from moedrive.data.bench2drive.layout import CLIP_MARKER, MARKER_FORMAT
 
     annos, jpegs = sorted((clip / "anno").iterdir()), sorted((clip / "camera/rgb_front").iterdir())
     marker = {

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from moedrive.data.bench2drive import build_bench2drive_dataset
-from moedrive.scenarios import SUBSETS
+from moedrive.subsets import SUBSETS
 
 OFFICIAL_COUNTS = {  # GEMINUS' tools/all_scenarios_{train,val}.txt: clips listed per subset
     "train": {"merging": 306, "overtaking": 230, "emergency_brake": 271, "give_way": 30, "traffic_sign": 376},

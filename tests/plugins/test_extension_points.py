@@ -14,7 +14,7 @@ import textwrap
 import pytest
 
 from moedrive.registry import DATASETS, ROUTERS
-from moedrive.scenarios import SUBSETS
+from moedrive.subsets import SUBSETS
 from moedrive.testing import QUIET, read_metrics, run_moedrive
 
 pytestmark = pytest.mark.skipif(

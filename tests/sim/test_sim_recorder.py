@@ -21,16 +21,14 @@ from PIL import Image
 
 from moedrive.cli.sim import record_main
 from moedrive.data.bench2drive.clips import list_clip_dirs
+from moedrive.data.bench2drive.layout import CLIP_MARKER, clip_problem, read_marker
 from moedrive.runs import pid_alive
 from moedrive.sim.recorder import (
-    CLIP_MARKER,
     MIN_FRAMES,
     RecorderConfig,
     RecordingWriteError,
-    clip_problem,
     parse_partial,
     partial_dir,
-    read_marker,
     record_dataset,
     record_route,
 )

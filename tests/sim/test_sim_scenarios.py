@@ -7,10 +7,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from moedrive.scenarios import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 from moedrive.sim.conventions import CHANGELANELEFT, LANEFOLLOW, LEFT, RIGHT, STRAIGHT
 from moedrive.sim.route import TARGET_POINT_DISTANCE
 from moedrive.sim.scenarios import SCENARIO_TYPES, RouteSpec, make_env, suite
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 
 
 def test_two_types_per_ability_and_ten_in_all():

@@ -1,9 +1,10 @@
 """Bench2Drive clips as published: index (scan once, safe format), dataset, shared camera preprocessing.
 
 Modules by role: ``clips`` (names, split, fingerprint), ``samples`` (GEMINUS' sample rules and ego transform),
-``scan`` (per-clip checks), ``index`` (build/load/rebuild), ``summary`` (counts), ``cache`` (resized frames),
-``camera`` (the preprocessing shared with closed-loop agents), ``dataset``, ``throughput`` (loader
-benchmarks), ``generator`` (tiny synthetic clips and defects for tests).
+``layout`` (the clip format and its completion marker), ``stored`` (the index's types and its reader), ``scan``
+(per-clip checks), ``index`` (build/rebuild), ``summary`` (counts), ``cache`` (resized frames),
+``camera`` (the preprocessing shared with closed-loop agents), ``dataset``, ``cache_report`` (the frame cache's
+read speed), ``generator`` (tiny synthetic clips and defects for tests).
 """
 
 from __future__ import annotations
@@ -24,11 +25,11 @@ _EXPORTS = {
     "ClipError": "errors",
     "ConfigError": "errors",
     "EmptySplitError": "errors",
-    "StoredIndex": "index",
     "build_index": "index",
     "ensure_index": "index",
-    "load_index": "index",
-    "ScanOptions": "scan",
+    "ScanOptions": "stored",
+    "StoredIndex": "stored",
+    "load_index": "stored",
 }
 
 if TYPE_CHECKING:
@@ -40,8 +41,8 @@ if TYPE_CHECKING:
         build_bench2drive_dataset,
     )
     from moedrive.data.bench2drive.errors import ClipError, ConfigError, EmptySplitError
-    from moedrive.data.bench2drive.index import StoredIndex, build_index, ensure_index, load_index
-    from moedrive.data.bench2drive.scan import ScanOptions
+    from moedrive.data.bench2drive.index import build_index, ensure_index
+    from moedrive.data.bench2drive.stored import ScanOptions, StoredIndex, load_index
 
 
 def __getattr__(name: str) -> Any:

@@ -47,18 +47,16 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from PIL import Image
 
 from moedrive.data.bench2drive.camera import camera_resize
-from moedrive.data.bench2drive.clips import CAMERA_DIR
 from moedrive.data.bench2drive.errors import IndexFormatError, IndexIntegrityError
+from moedrive.data.bench2drive.layout import CAMERA_DIR
+from moedrive.data.bench2drive.stored import ScanOptions, StoredIndex
 from moedrive.runs import atomic_write_text
-
-if TYPE_CHECKING:
-    from moedrive.data.bench2drive.index import StoredIndex
 
 log = logging.getLogger(__name__)
 
@@ -312,8 +310,6 @@ def index_command(index: Any, image_size: Sequence[int], crop: Sequence[int] | N
     and crop, and every scan option that differs from the default (simulator clips need ``--no-teacher
     --scenario-table embedded``; without them the scan keeps none of their clips)."""
     import shlex
-
-    from moedrive.data.bench2drive.scan import ScanOptions
 
     options, default = index.options, ScanOptions()
     words = ["moedrive", "data", "index", shlex.quote(str(index.meta.get("root") or "ROOT")), "--cache"]

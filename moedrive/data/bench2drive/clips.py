@@ -1,7 +1,7 @@
 """Clip folders on disk: their names, the train/val split, and a cheap fingerprint of the tree.
 
 A clip folder is named ``<ScenarioType>_Town<XX>_Route<id>_Weather<id>`` (e.g.
-``Accident_Town03_Route101_Weather23``). The split is by name: the validation split is a list of clip names
+``Accident_Town03_Route101_Weather23``; the layout inside it is :mod:`moedrive.data.bench2drive.layout`). The split is by name: the validation split is a list of clip names
 (by default the 50 official Bench2Drive-base validation clips shipped as
 ``moedrive/data/bench2drive_val_clips.txt``, the Bench2DriveZoo TCP list); the training split is every other
 clip.
@@ -12,45 +12,22 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
 
 from moedrive.data.bench2drive.camera import camera_folders
 from moedrive.data.bench2drive.errors import ConfigError, UnknownScenarioTypeError
-from moedrive.scenarios import UnknownScenarioError, scenario_type_of_clip, subsets_of
-
-CLIP_NAME = re.compile(
-    r"^(?P<type>[A-Za-z][A-Za-z0-9]*)_Town(?P<town>[0-9]+[A-Za-z]*)"
-    r"_Route(?P<route>[0-9]+)_Weather(?P<weather>[0-9]+)$"
-)
-"""A well-formed clip folder name."""
+from moedrive.data.bench2drive.layout import ANNO_DIR, CAMERA_DIR, CLIP_NAME, TEACHER_DIR
+from moedrive.subsets import UnknownScenarioError, scenario_type_of_clip, subsets_of
 
 INDEX_DIRNAME = "bench2drive_index"
 CACHE_DIRNAME = "bench2drive_cache"
 SUMMARY_FILENAME = "index_summary.json"
 _OWN_PREFIXES = (INDEX_DIRNAME, CACHE_DIRNAME)  # our own folders, when the index lives inside the data root
-
-ANNO_DIR = "anno"
-CAMERA_DIR = "camera"
-TEACHER_DIR = "expert_assessment"
 OFFICIAL_VAL_LIST = "bench2drive_val_clips.txt"
-
-
-def anno_file(frame: int) -> str:
-    """Path of a frame's annotation, relative to the clip folder."""
-    return f"{ANNO_DIR}/{frame:05d}.json.gz"
-
-
-def image_file(camera: str, frame: int) -> str:
-    """Path of a frame's camera JPEG, relative to the clip folder."""
-    return f"{CAMERA_DIR}/{camera}/{frame:05d}.jpg"
-
-
-def teacher_file(frame: int) -> str:
-    """Path of an ``expert_assessment`` npz, relative to the clip folder."""
-    return f"{TEACHER_DIR}/{frame:05d}.npz"
+CLIP_SPLITS = ("train", "val")
+"""The splits a clip falls into (:func:`split_of`); a dataset's ``test`` split is the validation clips again."""
 
 
 def clip_subsets(name: str, table: str = "bench2drive") -> tuple[str, tuple[int, ...]]:

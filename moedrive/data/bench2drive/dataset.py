@@ -21,13 +21,14 @@ from torch.utils.data import Dataset
 
 from moedrive.data.bench2drive.cache import FrameCache
 from moedrive.data.bench2drive.camera import camera_folders, chw_array, open_camera_frames
-from moedrive.data.bench2drive.clips import CAMERA_DIR, resolve_val_clips, split_of
+from moedrive.data.bench2drive.clips import resolve_val_clips, split_of
 from moedrive.data.bench2drive.errors import ConfigError, EmptySplitError, IndexFormatError, StaleFileError
-from moedrive.data.bench2drive.index import ensure_index, load_index
+from moedrive.data.bench2drive.index import ensure_index
+from moedrive.data.bench2drive.layout import CAMERA_DIR
 from moedrive.data.bench2drive.samples import NAN_HEADING_MODES
-from moedrive.data.bench2drive.scan import ScanOptions
+from moedrive.data.bench2drive.stored import ScanOptions, load_index
 from moedrive.data.slots import batch_array
-from moedrive.scenarios import SCENARIO_TABLES, SUBSETS, single_label
+from moedrive.subsets import SCENARIO_TABLES, SUBSETS, single_label
 from moedrive.types import (
     COMMAND,
     IMAGE,
@@ -70,7 +71,7 @@ class Bench2DriveConfig:
     """Router target of a frame of a clip in two subsets. ``duplicate`` (the authors' release): in ``train``
     one sample per (frame, label), so the frame trains both experts and the router sees both targets; in
     ``val``/``test`` each frame once, labelled by ``last``. ``last``/``first``: one sample per frame, with
-    the highest/lowest subset id (see :func:`moedrive.scenarios.single_label`)."""
+    the highest/lowest subset id (see :func:`moedrive.subsets.single_label`)."""
     nan_heading: str = "zero"
     """``zero``: a NaN heading is 0, as TCP's loader (counted in the summary); ``skip``: skip the clip."""
     augment: bool = False

@@ -195,26 +195,3 @@ class CorruptTeacherError(ClipError):
     """An ``expert_assessment`` npz is unreadable, has the wrong size, or holds non-finite values."""
 
     reason = "corrupt_teacher"
-
-
-SKIP_REASONS: tuple[str, ...] = tuple(
-    cls.reason
-    for cls in (
-        UnknownScenarioTypeError,
-        TooFewFramesError,
-        MissingFrameError,
-        CorruptAnnotationError,
-        MissingKeyError,
-        BadValueError,
-        InvalidCommandError,
-        NanHeadingError,
-        ImplausibleValueError,
-        IncompleteClipError,
-        MalformedClipError,
-        MissingImageError,
-        CorruptImageError,
-        MissingTeacherError,
-        CorruptTeacherError,
-    )
-)
-"""Every ``reason`` a skipped clip can carry."""

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from moedrive.data.bench2drive.clips import (
+from moedrive.data.bench2drive.layout import (
     ANNO_DIR,
     CAMERA_DIR,
     TEACHER_DIR,

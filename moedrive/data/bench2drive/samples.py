@@ -35,13 +35,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from moedrive.data.bench2drive.clips import anno_file
 from moedrive.data.bench2drive.errors import (
     BadValueError,
     ImplausibleValueError,
     InvalidCommandError,
     NanHeadingError,
 )
+from moedrive.data.bench2drive.layout import anno_file
 from moedrive.geometry import world_to_ego  # the shared world -> ego transform (re-exported here)
 from moedrive.types import NUM_COMMANDS, NUM_WAYPOINTS
 

@@ -25,15 +25,7 @@ import numpy as np
 
 from moedrive.data.bench2drive.cache import CacheSpec, ClipFrameWriter
 from moedrive.data.bench2drive.camera import camera_folders, check_jpeg, open_camera_frames
-from moedrive.data.bench2drive.clips import (
-    ANNO_DIR,
-    CAMERA_DIR,
-    TEACHER_DIR,
-    anno_file,
-    clip_subsets,
-    image_file,
-    teacher_file,
-)
+from moedrive.data.bench2drive.clips import clip_subsets
 from moedrive.data.bench2drive.errors import (
     BadValueError,
     ClipError,
@@ -49,6 +41,16 @@ from moedrive.data.bench2drive.errors import (
     MissingTeacherError,
     TooFewFramesError,
 )
+from moedrive.data.bench2drive.layout import (
+    ANNO_DIR,
+    CAMERA_DIR,
+    CLIP_MARKER,
+    TEACHER_DIR,
+    anno_file,
+    clip_problem,
+    image_file,
+    teacher_file,
+)
 from moedrive.data.bench2drive.samples import (
     EGO_KEYS,
     FUTURE_FRAMES,
@@ -61,21 +63,12 @@ from moedrive.data.bench2drive.samples import (
     empty_samples,
     sample_frames,
 )
+from moedrive.data.bench2drive.stored import ScanOptions
 from moedrive.types import TEACHER_FEATURE_DIM
 
 _ANNO_NAME = re.compile(r"^(\d{5})\.json\.gz$")
 TEACHER_ARRAY_SIZE = TEACHER_FEATURE_DIM + 2  # feature, value, action index
 _FLOAT_MAX = int(sys.float_info.max)
-
-
-@dataclass(frozen=True)
-class ScanOptions:
-    """What a scan checks; part of the index's identity (an index built with other options is rebuilt)."""
-
-    camera: str = "rgb_front"
-    teacher: bool = True
-    scenario_table: str = "bench2drive"
-    nan_heading: str = "zero"
 
 
 @dataclass
@@ -349,9 +342,7 @@ def check_images(
 def check_recording(clip: str, clip_dir: Path, scenario_table: str) -> None:
     """A clip of the embedded recorder (``scenario_table: embedded``, or any folder holding its marker) must be
     a finished recording: ``recording.json`` present and matching every file's size (the recorder writes it
-    last, see :func:`moedrive.sim.recorder.clip_problem`). Bench2Drive's own clips carry no marker."""
-    from moedrive.sim.recorder import CLIP_MARKER, clip_problem  # light: no simulator import
-
+    last, see :func:`moedrive.data.bench2drive.layout.clip_problem`). Bench2Drive's own clips carry no marker."""
     if scenario_table != "embedded" and not (clip_dir / CLIP_MARKER).exists():
         return
     problem = clip_problem(clip_dir)

@@ -13,23 +13,19 @@ import json
 import os
 from collections import Counter
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from moedrive.data.bench2drive.clips import SUMMARY_FILENAME, split_of
+from moedrive.data.bench2drive.clips import CLIP_SPLITS, SUMMARY_FILENAME, split_of
+from moedrive.data.bench2drive.stored import StoredIndex
 from moedrive.runs import atomic_write_text
-from moedrive.scenarios import SUBSET_TITLES, SUBSETS
-
-if TYPE_CHECKING:
-    from moedrive.data.bench2drive.index import StoredIndex
-
-SPLITS = ("train", "val")
+from moedrive.subsets import SUBSET_TITLES, SUBSETS
 
 
 def summarize(index: StoredIndex, val_names: frozenset[str], val_source: str) -> dict[str, Any]:
     """The ``index_summary.json`` payload of an index under a validation list."""
-    clips = {split: dict.fromkeys(SUBSETS, 0) for split in SPLITS}
-    samples = {split: dict.fromkeys(SUBSETS, 0) for split in SPLITS}
-    totals = {split: {"clips": 0, "entries": 0, "samples": 0} for split in SPLITS}
+    clips = {split: dict.fromkeys(SUBSETS, 0) for split in CLIP_SPLITS}
+    samples = {split: dict.fromkeys(SUBSETS, 0) for split in CLIP_SPLITS}
+    totals = {split: {"clips": 0, "entries": 0, "samples": 0} for split in CLIP_SPLITS}
     for record in index.clips:
         split = split_of(record.name, val_names)
         totals[split]["clips"] += 1

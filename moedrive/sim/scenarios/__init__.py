@@ -2,14 +2,13 @@
 
 A route is ``(scenario type, seed)``; :func:`suite` lists ``n`` routes per type with stable ids, and
 :func:`make_env` builds and resets the environment of a route. The type -> ability table lives in
-:data:`moedrive.scenarios.EMBEDDED_SCENARIO_TYPE_SUBSETS`.
+:data:`moedrive.subsets.EMBEDDED_SCENARIO_TYPE_SUBSETS`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from moedrive.scenarios import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 from moedrive.sim.scenarios.base import SimEnv
 from moedrive.sim.scenarios.highway import (
     SimCrossingPedestrian,
@@ -21,6 +20,7 @@ from moedrive.sim.scenarios.highway import (
     SimStaticObstacle,
 )
 from moedrive.sim.scenarios.junctions import SimRoundabout, SimTrafficLight, SimUnsignalizedIntersection
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 
 SCENARIO_CLASSES: dict[str, type[SimEnv]] = {
     cls.sim_type: cls

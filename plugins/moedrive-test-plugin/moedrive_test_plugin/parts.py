@@ -11,7 +11,7 @@ from torch.utils.data import Dataset
 from moedrive.data.synthetic import SyntheticConfig, SyntheticDrivingDataset
 from moedrive.models.routers import Router, normalized_entropy
 from moedrive.registry import register_dataset, register_router
-from moedrive.scenarios import SUBSETS
+from moedrive.subsets import SUBSETS
 from moedrive.types import RoutingDecision
 
 
