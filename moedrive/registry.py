@@ -292,9 +292,8 @@ def name_matches(name: str, pattern: str) -> bool:
 class Registry(Generic[T]):
     """A name -> part table with a structured config per part."""
 
-    def __init__(self, kind: str, base: type | None = None) -> None:
+    def __init__(self, kind: str) -> None:
         self.kind = kind
-        self.base = base
         self._entries: dict[str, Entry[T]] = {}
 
     # -- registration -------------------------------------------------------------------------------------
@@ -302,10 +301,6 @@ class Registry(Generic[T]):
         """Class decorator registering ``cls`` under ``name`` with the dataclass ``config``."""
 
         def decorator(cls: type[T]) -> type[T]:
-            if self.base is not None and not issubclass(cls, self.base):
-                raise TypeError(
-                    f"{self.kind} {name!r}: {cls.__qualname__} must subclass {self.base.__name__}"
-                )
             config_cls = config if config is not None else getattr(cls, "Config", None)
             if config_cls is None or not dataclasses.is_dataclass(config_cls):
                 raise TypeError(
@@ -419,14 +414,10 @@ class Registry(Generic[T]):
         return entry.cls(config, **kwargs)
 
 
-def _lazy_base(kind: str) -> Registry[Any]:
-    return Registry(kind)
-
-
-ENCODERS: Registry[Any] = _lazy_base("encoder")
-ROUTERS: Registry[Any] = _lazy_base("router")
-EXPERTS: Registry[Any] = _lazy_base("expert")
-DATASETS: Registry[Any] = _lazy_base("dataset")
+ENCODERS: Registry[Any] = Registry("encoder")
+ROUTERS: Registry[Any] = Registry("router")
+EXPERTS: Registry[Any] = Registry("expert")
+DATASETS: Registry[Any] = Registry("dataset")
 
 REGISTRIES: dict[str, Registry[Any]] = {
     "encoders": ENCODERS,

@@ -53,12 +53,17 @@ def test_list_with_pattern_and_build_with_config():
         ROUTERS.build({"num_experts": 3}, input_dim=8)
 
 
-def test_registration_requires_a_dataclass_config_and_base_class():
-    reg = Registry("widget", base=Router)
+def test_registration_requires_a_dataclass_config():
+    reg = Registry("widget")
     with pytest.raises(TypeError, match="dataclass config"):
         reg.register("x")(type("NoConfig", (Router,), {}))
-    with pytest.raises(TypeError, match="must subclass Router"):
-        reg.register("y", config=_Cfg)(type("NotARouter", (), {}))
+
+    @dataclass
+    class Named:
+        name: str = "y"
+
+    with pytest.raises(TypeError, match="'name' is reserved in part configs"):
+        reg.register("y", config=Named)(Router)
 
 
 def test_example_plugin_is_found_through_its_entry_point():
@@ -109,7 +114,7 @@ def _plugin_registering(kind: str, part_name: str):
         ("encoder", "small", "conf/model/image_encoder/small.yaml"),
         ("dataset", "embedded", "conf/data/embedded.yaml"),
         ("router", "dual_aware", "moedrive.models.routers.DualAwareRouter"),
-        ("dataset", "synthetic", "moedrive.parts.synthetic"),
+        ("dataset", "synthetic", "moedrive.data.synthetic.SyntheticDrivingDataset"),
     ],
 )
 def test_a_plugin_part_named_like_a_builtin_preset_or_part_is_refused_naming_both(

@@ -115,10 +115,6 @@ class RoutingRecord:
         slot = hit.to(torch.int32).argmax(0)
         return self.waypoints[slot, torch.arange(self.num_samples, device=slot.device)]
 
-    def routed_waypoints(self, tau: float) -> Tensor:
-        """[N, K, 2] the trajectory the policy drives with threshold ``tau``."""
-        return self.select(self.assignment(tau))
-
 
 def check_threshold_router(router: nn.Module) -> None:
     """Raise :class:`TauSweepError` unless ``router`` decides with an uncertainty threshold ``tau``.

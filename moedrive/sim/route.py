@@ -176,11 +176,6 @@ class Route:
         lateral = (offset[rows, k] * normals).sum(axis=1)
         return s, lateral, distance[rows, k]
 
-    def distance_to_path(self, position: np.ndarray, s: float) -> float:
-        """Lateral distance (m) between a position and the route path near arc length ``s``."""
-        _, lateral = self.project(position, hint_s=s, window=10.0)
-        return abs(lateral - self.offset_at(s))
-
     # --- navigation -----------------------------------------------------------------------------------------
     def target_distance(self, s: float, position: np.ndarray | None = None) -> float:
         """How far ahead (m, along the route) the target point lies: :data:`TARGET_POINT_DISTANCE`, or less, down to

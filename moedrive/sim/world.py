@@ -25,8 +25,6 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, Obstacle
 
-from moedrive.sim.conventions import right_normal
-
 GREEN, YELLOW, RED = "green", "yellow", "red"
 LIGHT_COLORS: dict[str, tuple[int, int, int]] = {
     GREEN: (0, 230, 60),
@@ -141,10 +139,6 @@ class LightClockUpdate:
         for obj in env.road.objects:
             if isinstance(obj, TrafficLight):
                 obj.time = env.sim_time
-
-
-def lights_by_lane(road) -> dict[tuple[str, str, int], TrafficLight]:
-    return {o.approach_lane: o for o in road.objects if isinstance(o, TrafficLight)}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -511,10 +505,3 @@ class ExitCleaner:
             return v.lane.local_coordinates(v.position)[0] > v.lane.length - self.margin
 
         env.road.vehicles = [v for v in env.road.vehicles if not leaving(v)]
-
-
-def lane_side_point(lane: AbstractLane, s: float, lateral: float) -> np.ndarray:
-    """World point ``lateral`` metres right of a lane's centre line at ``s`` (negative = left)."""
-    return lane.position(s, 0.0) + lateral * right_normal(
-        np.array([math.cos(lane.heading_at(s)), math.sin(lane.heading_at(s))])
-    )
