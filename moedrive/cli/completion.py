@@ -16,14 +16,9 @@ import os
 import shlex
 import sys
 
+from moedrive.cli.commands import command_names
+
 FLAGS = ("-sc", "--shell-completion")
-
-
-def _commands() -> list[str]:
-    from moedrive.cli import VERBS
-    from moedrive.cli.main import TOOLS
-
-    return [*VERBS, *TOOLS]
 
 
 def _complete_command(line: str) -> str | None:
@@ -36,7 +31,7 @@ def _complete_command(line: str) -> str | None:
         words.append("")
     if len(words) <= 2:  # "moedrive", "moedrive f"
         prefix = words[1] if len(words) == 2 else ""
-        return " ".join(c for c in _commands() if c.startswith(prefix))
+        return " ".join(c for c in command_names() if c.startswith(prefix))
     return None
 
 
@@ -71,7 +66,7 @@ def _run_hydra_completion(action: str) -> int:
     import hydra
     from omegaconf import DictConfig
 
-    from moedrive.cli.hydra_app import CONFIG_PACKAGE, register_parts_with_hydra
+    from moedrive.cli.config_groups import CONFIG_PACKAGE, register_parts_with_hydra
 
     register_parts_with_hydra()  # plugin parts complete too
 

@@ -18,13 +18,12 @@ moedrive --version                                       the installed version
 
 from __future__ import annotations
 
-import importlib
 import os
 import sys
 import traceback
-from collections.abc import Callable
 
 from moedrive.cli import VERBS
+from moedrive.cli.commands import TOOLS, command_names
 from moedrive.errors import UserError
 from moedrive.registry import PluginLoadError, RegistryError
 
@@ -39,40 +38,6 @@ def package_version() -> str:
         import moedrive
 
         return str(getattr(moedrive, "__version__", "unknown"))
-
-
-def _tool(module: str, function: str = "main") -> Callable[[list[str]], int]:
-    def run(argv: list[str]) -> int:
-        return int(getattr(importlib.import_module(module), function)(argv) or 0)
-
-    return run
-
-
-def _sim(argv: list[str]) -> int:
-    if not argv or argv[0] != "record":
-        print("usage: moedrive sim record --out DIR [--routes-per-type N] [--seed S]", file=sys.stderr)
-        return 2
-    return _tool("moedrive.cli.sim", "record_main")(argv[1:])
-
-
-def _data(argv: list[str]) -> int:
-    return _tool("moedrive.cli.data")(argv)
-
-
-TOOLS: dict[str, Callable[[list[str]], int]] = {
-    "plugins": _tool("moedrive.cli.plugins"),
-    "data": _data,
-    "b2d-score": _tool("moedrive.cli.b2d_score"),
-    "sim": _sim,
-    "drive": _tool("moedrive.cli.sim", "drive_main"),
-    "bench": _tool("moedrive.bench.cli"),
-    "demo": _tool("moedrive.demo"),
-    "study": _tool("moedrive.study.cli"),
-    "tau-sweep": _tool("moedrive.cli.tau_sweep"),
-    "summary": _tool("moedrive.cli.summary"),
-    "export": _tool("moedrive.export"),
-    "convert": _tool("moedrive.convert"),
-}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         print(f"moedrive: error: {exc}", file=sys.stderr)
         return int(getattr(exc, "exit_code", 1))
-    known = [*VERBS, *TOOLS]
+    known = command_names()
     import difflib
 
     close = difflib.get_close_matches(verb, known, n=1)

@@ -27,7 +27,7 @@ HEADER = ("GROUP", "NAME", "SOURCE", "CLASS")
 
 
 def _rows(pattern: str) -> list[tuple[str, str, str, str]]:
-    from moedrive.cli.hydra_app import PART_GROUPS, _group_parts
+    from moedrive.cli.config_groups import PART_GROUPS, _group_parts
 
     groups = [(group, registry, _group_parts(group)) for group, (registry, _) in PART_GROUPS.items()]
     groups.append(("data", DATASETS, {e.name: None for e in DATASETS.entries()}))

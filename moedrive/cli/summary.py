@@ -26,11 +26,10 @@ def compose_config(overrides: list[str]) -> Any:
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    from moedrive.cli.hydra_app import (
+    from moedrive.cli.composition import compose, composition_error
+    from moedrive.cli.config_groups import (
         ConfigSelectionError,
         check_group_overrides,
-        compose,
-        composition_error,
         register_parts_with_hydra,
     )
     from moedrive.cli.run_config import register_resolvers

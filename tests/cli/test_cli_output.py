@@ -81,7 +81,8 @@ def test_bash_completion_of_a_verb_first_command_line(line, word, expected):
 
 def test_slurm_job_names_and_the_log_file_are_named_moedrive():
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
-    from moedrive.cli.hydra_app import compose, register_parts_with_hydra
+    from moedrive.cli.composition import compose
+    from moedrive.cli.config_groups import register_parts_with_hydra
 
     register_parts_with_hydra()
     cfg = compose(["+launcher=slurm"])

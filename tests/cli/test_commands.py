@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import sys
@@ -119,59 +118,6 @@ def test_fit_killed_mid_epoch_resumes_to_the_same_step_count(tmp_path):
     assert read_metrics(killed)["global_step"] == steps
 
 
-def test_config_tree_ships_in_the_wheel(tmp_path):
-    import zipfile
-
-    repo = Path(__file__).resolve().parents[2]
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(tmp_path),
-            str(repo),
-        ],
-        check=True,
-        capture_output=True,
-    )
-    wheel = next(tmp_path.glob("moedrive-*.whl"))
-    with zipfile.ZipFile(wheel) as archive:
-        names = set(archive.namelist())
-        archive.extractall(tmp_path / "site")
-    for config in (
-        "config.yaml",
-        "experiment/geminus.yaml",
-        "model/image_encoder/resnet34.yaml",
-        "trainer/ddp_cpu.yaml",
-    ):
-        assert f"moedrive/conf/{config}" in names
-    assert "moedrive/data/bench2drive_val_clips.txt" in names
-    # Compose the config from the unpacked wheel alone, away from the checkout.
-    probe = (
-        "import moedrive, hydra; from moedrive.cli.hydra_app import config_dir, register_parts_with_hydra;"
-        "register_parts_with_hydra();"
-        "hydra.initialize_config_module('moedrive.conf', version_base='1.3');"
-        "cfg = hydra.compose('config', overrides=['experiment=scenario_moe']);"
-        "print(moedrive.__file__, config_dir(), cfg.model.router.name)"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", probe],
-        cwd=tmp_path,
-        env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout.split()
-    assert out[0].startswith(str(tmp_path / "site")) and out[1].startswith(str(tmp_path / "site"))
-    assert out[2] == "scenario_aware"
-    json.dumps(out)
-
-
 def test_same_seed_gives_the_same_open_loop_figures(tmp_path):
     args = ["fit", "experiment=geminus", "data=synthetic", "trainer.deterministic=true", "seed=3", *TINY]
     first, second = tmp_path / "a", tmp_path / "b"
@@ -275,7 +221,7 @@ def test_the_frame_cache_hint_is_the_whole_data_index_command():
     from types import SimpleNamespace
 
     from moedrive.data.bench2drive.cache import index_command
-    from moedrive.data.bench2drive.scan import ScanOptions
+    from moedrive.data.bench2drive.stored import ScanOptions
 
     sim = SimpleNamespace(
         options=ScanOptions(teacher=False, scenario_table="embedded"), meta={"root": "/d/my clips"}

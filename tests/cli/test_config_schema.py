@@ -9,7 +9,8 @@ import pytest
 import yaml
 from omegaconf import OmegaConf
 
-from moedrive.cli.hydra_app import PART_GROUPS, _group_parts, compose, config_dir, register_parts_with_hydra
+from moedrive.cli.composition import compose
+from moedrive.cli.config_groups import PART_GROUPS, _group_parts, config_dir, register_parts_with_hydra
 from moedrive.cli.schema import LossWeightsSchema, OptimizerConfig, defaults_of, schema_class
 from moedrive.models.losses import LossWeights
 from moedrive.registry import DATASETS

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from moedrive.cli.hydra_app import _save_predictions
+from moedrive.cli.running import _save_predictions
 from moedrive.runs import FileWriteError
 
 BATCHES = [

@@ -261,7 +261,8 @@ def test_optuna_minimises_the_fits_monitored_metric(tmp_path):
 
 def test_the_shipped_optuna_example_composes_lr_and_tau(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_optuna_sweeper", reason="hydra-optuna-sweeper not installed")
-    from moedrive.cli.hydra_app import compose, register_parts_with_hydra
+    from moedrive.cli.composition import compose
+    from moedrive.cli.config_groups import register_parts_with_hydra
 
     register_parts_with_hydra()
     cfg = compose(["+sweep=optuna_lr_tau", "experiment=geminus", "data=synthetic"])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from moedrive.cli.hydra_app import resolve_runtime
+from moedrive.cli.running import resolve_runtime
 
 
 def test_auto_switches_follow_the_accelerator(monkeypatch):

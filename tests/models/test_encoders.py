@@ -119,7 +119,8 @@ def test_weights_are_skipped_when_they_come_from_elsewhere(tmp_path):
 
 
 def test_paper_presets_ask_for_imagenet_and_the_cpu_presets_do_not():
-    from moedrive.cli.hydra_app import compose, register_parts_with_hydra
+    from moedrive.cli.composition import compose
+    from moedrive.cli.config_groups import register_parts_with_hydra
 
     register_parts_with_hydra()
     paper = compose(["experiment=geminus", "model/image_encoder=resnet34"]).model.image_encoder
