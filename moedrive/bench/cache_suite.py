@@ -1,6 +1,6 @@
 """The frame-cache benchmark: formats compared, the chosen one's loader against its own decode bound, worker memory.
 
-On generated clips with photo-like textured 1600x900 source JPEGs (:mod:`moedrive.bench.data`):
+On generated clips with photo-like textured 1600x900 source JPEGs (:mod:`moedrive.bench.textured_clips`):
 
 - ``cache-format`` rows: every format of :data:`~moedrive.data.bench2drive.cache.CACHE_FORMATS` (and JPEG at two
   qualities) encoding the same resized 256x900 frames: bytes per sample against the source JPEG's, and decode
@@ -8,7 +8,7 @@ On generated clips with photo-like textured 1600x900 source JPEGs (:mod:`moedriv
 - ``cache`` rows: a real cache built by ``build_index`` in the default format (``bytes`` against the source JPEGs;
   the ``cache_bytes_vs_jpeg_bytes`` target), the training loader reading it against the bare read + check +
   decode of the same entries with the same workers (``cache_loader_vs_decode_bound``; interleaved rounds, CPU
-  time of every process involved, see :mod:`moedrive.data.bench2drive.throughput`), and the peak RSS of a fresh
+  time of every process involved, see :mod:`moedrive.bench.loader_timing`), and the peak RSS of a fresh
   process doing one loader worker's job at 256x900 (``cache_worker_rss_mb``).
 """
 
@@ -25,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from moedrive.bench.suites import Log, Row, Settings, loader_vs_decode
+from moedrive.bench.loader_suite import loader_vs_decode
+from moedrive.bench.rows import Log, Row, Settings
 
 _WORKER_PROBE = """
 import json, sys
@@ -120,13 +121,13 @@ def _format_rows(frames: list[Any], source_bytes: float, source_rate: float, set
 
 
 def cache_suite(settings: Settings, log: Log) -> list[Row]:
-    from moedrive.bench.data import SOURCE_QUALITY, write_textured_clips
-    from moedrive.bench.models import PAPER
+    from moedrive.bench.setups import PAPER
+    from moedrive.bench.textured_clips import SOURCE_QUALITY, write_textured_clips
     from moedrive.data.bench2drive.cache import DEFAULT_FORMAT, DEFAULT_QUALITY, cache_directory
     from moedrive.data.bench2drive.camera import open_camera_jpeg
     from moedrive.data.bench2drive.dataset import Bench2DriveConfig
     from moedrive.data.bench2drive.index import build_index
-    from moedrive.scenarios import SCENARIO_TYPE_SUBSETS
+    from moedrive.subsets import SCENARIO_TYPE_SUBSETS
     from moedrive.training.datamodule import auto_workers
 
     workers = auto_workers()

@@ -14,7 +14,7 @@ import statistics
 import time
 from typing import Any
 
-from moedrive.bench.suites import Log, Row, Settings
+from moedrive.bench.rows import Log, Row, Settings
 
 
 class ShadowPlanner:
@@ -41,7 +41,7 @@ class ShadowPlanner:
 def closed_loop_suite(settings: Settings, log: Log) -> list[Row]:
     """Simulator (render + physics + monitor) vs the embedded GEMINUS planner, ms per frame over one route of
     each scenario type (``--quick``: two types)."""
-    from moedrive.bench.models import EMBEDDED, build_policies
+    from moedrive.bench.setups import EMBEDDED, build_policies
     from moedrive.inference import Planner
     from moedrive.sim.closed_loop import run_route
     from moedrive.sim.policies import ExpertPolicy, PlannerPolicy

@@ -21,9 +21,9 @@ from moedrive.data.bench2drive.clips import SUMMARY_FILENAME
 from moedrive.data.bench2drive.errors import ClipError, ConfigError
 from moedrive.data.bench2drive.index import build_index
 from moedrive.data.bench2drive.samples import NAN_HEADING_MODES
-from moedrive.data.bench2drive.scan import ScanOptions
+from moedrive.data.bench2drive.stored import ScanOptions
 from moedrive.data.bench2drive.summary import format_table
-from moedrive.scenarios import SCENARIO_TABLES
+from moedrive.subsets import SCENARIO_TABLES
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -327,7 +327,7 @@ def _index(args: argparse.Namespace) -> int:
 def _report_cache(args: argparse.Namespace, index: object, seconds: float) -> None:
     """Print the cache's place, size against the source JPEGs, build time and read speed."""
     from moedrive.data.bench2drive.cache import cache_directory
-    from moedrive.data.bench2drive.throughput import cache_read_report
+    from moedrive.data.bench2drive.cache_report import cache_read_report
 
     directory = cache_directory(
         index.index_dir,  # type: ignore[attr-defined]

@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 import math
 
-from moedrive.bench.cli import TARGETS, evaluate_targets, format_markdown, format_table
+from moedrive.bench.formatting import format_markdown, format_table
 from moedrive.bench.machine import describe_machine
-from moedrive.bench.suites import Row
+from moedrive.bench.rows import Row
+from moedrive.bench.suite_table import TARGETS, evaluate_targets
 from moedrive.bench.timing import Timings, interleaved
 from moedrive.testing import run_moedrive
 

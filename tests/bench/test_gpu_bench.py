@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from moedrive.bench.gpu import (
+from moedrive.bench.gpu_loader import (
     JPEG,
     CacheBytesDataset,
     collate_jpeg,

@@ -18,7 +18,7 @@ from moedrive.data.bench2drive.camera import (
     to_chw_tensor,
 )
 from moedrive.data.bench2drive.generator import frame_image
-from moedrive.data.bench2drive.throughput import DecodeTimer, LoaderTimer
+from moedrive.bench.loader_timing import DecodeTimer, LoaderTimer
 
 
 def _jpeg(tmp_path, size=(90, 160), name="f.jpg"):
@@ -88,7 +88,7 @@ def test_throughput_probes_report_samples_per_second(make_clip):
 
 
 def test_loader_and_decode_bound_alternate_over_the_same_frames(make_clip):
-    from moedrive.data.bench2drive.throughput import compare_loader_to_decode
+    from moedrive.bench.loader_timing import compare_loader_to_decode
 
     make_clip("Accident_Town01_Route1_Weather1")
     cfg = {"image_size": [16, 32], "index_workers": 0}

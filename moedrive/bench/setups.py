@@ -10,14 +10,16 @@ router still computes exactly what it computes in a trained model, only with oth
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
+from moedrive.models.losses import compute_losses
 from moedrive.models.policy import DrivingPolicy
 from moedrive.models.routers import normalized_entropy, router_tau
 from moedrive.types import Batch
@@ -57,7 +59,7 @@ def model_configs(experiments: Iterable[str], encoder: str) -> dict[str, dict[st
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
-    from moedrive.cli.hydra_app import config_dir, register_parts_with_hydra
+    from moedrive.cli.config_groups import config_dir, register_parts_with_hydra
 
     register_parts_with_hydra()  # the structured schemas conf/config.yaml names (schema/loss, schema/optimizer)
     if GlobalHydra.instance().is_initialized():
@@ -153,3 +155,54 @@ def calibrate_router(policy: DrivingPolicy, feature: Tensor, global_share: float
     counts = torch.bincount(decision.assignment, minlength=router.num_experts).float()
     share = counts / counts.sum()
     return {name: round(float(v), 3) for name, v in zip(router.expert_names, share)}
+
+
+# --- policies with a part cut out, and one training step ------------------------------------------------------
+class _Constant(nn.Module):
+    """Stands in for an encoder: returns a fixed output (what the head / composed measurements need)."""
+
+    def __init__(self, value: Tensor, out_dim: int) -> None:
+        super().__init__()
+        self.value = value
+        self.out_dim = out_dim
+
+    def forward(self, *args: Any) -> Tensor:
+        return self.value
+
+
+@contextlib.contextmanager
+def image_feature_fixed(policy: nn.Module, image_feature: Tensor) -> Iterator[None]:
+    """The policy runs everything but its image encoder, which returns ``image_feature``."""
+    encoder = policy.image_encoder
+    policy.image_encoder = _Constant(image_feature, encoder.out_dim)
+    try:
+        yield
+    finally:
+        policy.image_encoder = encoder
+
+
+@contextlib.contextmanager
+def encode_fixed(policy: nn.Module, feature: Tensor) -> Iterator[None]:
+    """``policy.encode`` returns ``feature`` (router + experts only: the head)."""
+    policy.encode = lambda batch: (feature, feature)  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        del policy.encode
+
+
+def utilisation_note(policy: nn.Module, batch: Batch) -> str:
+    with torch.inference_mode():
+        assignment = policy(batch).routing.assignment
+    counts = torch.bincount(assignment, minlength=len(policy.expert_names)).tolist()
+    return "experts used " + "/".join(str(c) for c in counts)
+
+
+def train_step(module: Any, optimizer: torch.optim.Optimizer, batch: Batch) -> None:
+    """``MoEDriveModule.training_step`` without its ``self.log`` calls (no Trainer here): forward, GEMINUS
+    losses, backward, optimiser step."""
+    output = module.policy(batch)
+    loss = compute_losses(output, batch, module.policy.router, module.loss_weights)["loss"]
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()

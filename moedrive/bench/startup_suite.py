@@ -13,9 +13,11 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from moedrive.bench.rows import Log, Row, Settings
 
 HEAVY = ("torch", "torchvision", "lightning", "pytorch_lightning", "timm", "hydra", "torchmetrics")
 RSS_LIMIT_MB = 150.0
@@ -80,10 +82,8 @@ def startup_commands(workdir: Path) -> dict[str, list[str]]:
     }
 
 
-def startup_suite(settings: Any, log: Callable[[str], None]) -> list[Any]:
+def startup_suite(settings: Settings, log: Log) -> list[Row]:
     """Rows: each light command's peak RSS against the 150 MB limit, and how many of them imported torch."""
-    from moedrive.bench.suites import Row
-
     rows, probes = [], {}
     with tempfile.TemporaryDirectory(prefix="moedrive-startup-") as tmp:
         for case, argv in startup_commands(Path(tmp)).items():
