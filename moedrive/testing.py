@@ -1,13 +1,17 @@
-"""Helpers for tests of moedrive and of plugins: tiny policy configs, random batches, a CLI runner, and a
-callback that holds a training process at a chosen step so a test can interrupt it there deterministically."""
+"""Helpers for tests of moedrive and of plugins: tiny policy configs, random batches, a CLI runner (in a
+subprocess, and in this process), and a callback that holds a training process at a chosen step so a test can interrupt it there deterministically."""
 
 from __future__ import annotations
 
+import io
 import json
+import logging
 import os
 import subprocess
 import sys
 import time
+import traceback
+from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +51,6 @@ def random_batch(batch_size: int = 4, height: int = 32, width: int = 64, teacher
     return batch
 
 
-# Small synthetic data for CLI runs (the defaults are 2000/400/400 samples).
-SMALL_DATA = "data.dataset.num_samples={train:256,val:64,test:64}"
 QUIET = ["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=1"]
 
 
@@ -60,6 +62,66 @@ def run_moedrive(
     cmd = [sys.executable, "-m", "moedrive.cli.main", *args]
     result = subprocess.run(
         cmd, cwd=cwd or os.getcwd(), env=env, capture_output=True, text=True, timeout=timeout, **popen
+    )
+    if check and result.returncode != 0:
+        raise AssertionError(
+            f"moedrive {' '.join(args)} failed ({result.returncode}):\n{result.stdout}\n{result.stderr}"
+        )
+    return result
+
+
+def moedrive_in_process(
+    *args: str, cwd: Path | str | None = None, check: bool = True
+) -> subprocess.CompletedProcess:
+    """``moedrive ARGS`` run by ``moedrive.cli.main.main`` in this process, with what :func:`run_moedrive` gives
+    (exit status, stdout, stderr) but without a new interpreter importing torch, Lightning and Hydra again.
+
+    For commands whose subprocess is not the point (fits, evaluations, help): the exit status is what ``main``
+    returns (or a ``SystemExit`` carries; an uncaught exception is status 1 with its traceback in stderr, as in
+    a subprocess). Environment as :func:`run_moedrive` sets it (``HYDRA_FULL_ERROR=1``); the working directory,
+    ``sys.argv``, the root logger's handlers and level are restored afterwards. Lines written by a logging
+    handler created before the call (Lightning's own) are not in stdout/stderr, and nothing a child process
+    writes is.
+    """
+    from moedrive.cli.main import main
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    full_error = os.environ.get("HYDRA_FULL_ERROR")
+    saved_cwd, saved_argv = os.getcwd(), sys.argv
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        os.environ["HYDRA_FULL_ERROR"] = "1"
+        if cwd is not None:
+            os.chdir(cwd)
+        sys.argv = [sys.argv[0]]
+        with redirect_stdout(out), redirect_stderr(err):
+            try:
+                status = main(list(args))
+            except SystemExit as exc:
+                code = exc.code
+                status = code if isinstance(code, int) else (0 if code is None else 1)
+                if code is not None and not isinstance(code, int):
+                    print(code, file=sys.stderr)
+            except Exception:
+                traceback.print_exc()
+                status = 1
+    finally:
+        os.chdir(saved_cwd)
+        sys.argv = saved_argv
+        if full_error is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = full_error
+        for handler in set(root.handlers) - set(handlers):  # a Hydra job's logging, onto the streams above
+            root.removeHandler(handler)
+            handler.close()
+        for handler in handlers:  # logging.config.dictConfig drops the root's handlers: put them back
+            if handler not in root.handlers:
+                root.addHandler(handler)
+        root.setLevel(level)
+    result = subprocess.CompletedProcess(
+        ["moedrive", *args], int(status or 0), out.getvalue(), err.getvalue()
     )
     if check and result.returncode != 0:
         raise AssertionError(

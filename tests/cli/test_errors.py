@@ -14,7 +14,7 @@ import torch
 from omegaconf import OmegaConf
 
 from moedrive.cli.main import main
-from moedrive.testing import QUIET, run_moedrive
+from moedrive.testing import QUIET, moedrive_in_process
 
 TINY = [
     "data=synthetic",
@@ -144,7 +144,7 @@ def test_a_python_tag_in_a_run_folders_config_is_one_line(tmp_path, moedrive):
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("finished")
-    run_moedrive("fit", *TINY, f"hydra.run.dir={run}")
+    moedrive_in_process("fit", *TINY, f"hydra.run.dir={run}")
     return run
 
 
@@ -198,27 +198,21 @@ def test_bad_values_for_test_of_a_checkpoint_are_one_line(
     assert not (tmp_path / "metrics.json").exists()
 
 
-# -- subprocesses: what only a fresh process shows ------------------------------------------------------------
-def _moedrive(*args: str) -> subprocess.CompletedProcess:
+# -- a subprocess: the exit status the shell sees ----------------------------------------------------------------
+def test_debug_shows_the_traceback_and_the_shell_sees_exit_status_2(tmp_path):
+    """The one case run as a user runs it (``python -m moedrive.cli.main``: main's status through sys.exit)."""
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-    return subprocess.run(
-        [sys.executable, "-m", "moedrive.cli.main", *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
-    )
-
-
-def test_debug_shows_the_traceback(tmp_path):
-    result = _moedrive(
-        "fit", "data=synthetic", "trainer.max_epochs=abc", "--debug", f"hydra.run.dir={tmp_path}"
-    )
+    result = subprocess.run(
+        [sys.executable, "-m", "moedrive.cli.main", "fit", "data=synthetic", "trainer.max_epochs=abc", "--debug",
+         f"hydra.run.dir={tmp_path}"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
     assert result.returncode == 2 and "Traceback" in result.stderr and "trainer.max_epochs" in result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("moedrive: error: trainer.max_epochs='abc'")
 
 
 def test_hydra_help_and_info_without_argument_work():
     for flag, expected in (("--hydra-help", "Hydra"), ("--info", "Config search path")):
-        result = _moedrive("fit", flag)
+        result = moedrive_in_process("fit", flag, check=False)
         assert result.returncode == 0, result.stderr[-2000:]
         assert expected in result.stdout

@@ -1,5 +1,6 @@
-"""The built wheel is what a user installs: it must hold every module and config of the source tree, and
-work from outside the checkout (editable installs hide a missing package)."""
+"""The built wheel (the session's ``python -m build``, tests/packaging/conftest.py) is what a user installs: it
+must hold every module and config of the source tree, and work from outside the checkout (editable installs
+hide a missing package)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,6 @@ import venv
 import zipfile
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -23,11 +22,6 @@ def _build(source: Path, out: Path) -> Path:
     )  # fmt: skip
     built = sorted(out.glob("*.whl"), key=lambda p: p.stat().st_mtime)
     return built[-1]
-
-
-@pytest.fixture(scope="module")
-def wheel(tmp_path_factory) -> Path:
-    return _build(ROOT, tmp_path_factory.mktemp("wheel"))
 
 
 def _source_files() -> set[str]:
@@ -89,3 +83,35 @@ def test_wheel_works_in_a_fresh_venv_from_outside_the_checkout(wheel, tmp_path):
         )
         assert result.returncode == 0, f"moedrive {' '.join(args)}: {result.stderr[-2000:]}"
         assert expected in result.stdout, result.stdout[-2000:]
+
+
+def test_config_tree_ships_in_the_wheel_and_composes_from_it_alone(wheel, tmp_path):
+    with zipfile.ZipFile(wheel) as archive:
+        names = set(archive.namelist())
+        archive.extractall(tmp_path / "site")
+    for config in (
+        "config.yaml",
+        "experiment/geminus.yaml",
+        "model/image_encoder/resnet34.yaml",
+        "trainer/ddp_cpu.yaml",
+    ):
+        assert f"moedrive/conf/{config}" in names
+    assert "moedrive/data/bench2drive_val_clips.txt" in names
+    # Compose the config from the unpacked wheel alone, away from the checkout.
+    probe = (
+        "import moedrive, hydra; from moedrive.cli.config_groups import config_dir, register_parts_with_hydra;"
+        "register_parts_with_hydra();"
+        "hydra.initialize_config_module('moedrive.conf', version_base='1.3');"
+        "cfg = hydra.compose('config', overrides=['experiment=scenario_moe']);"
+        "print(moedrive.__file__, config_dir(), cfg.model.router.name)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe],
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    assert out[0].startswith(str(tmp_path / "site")) and out[1].startswith(str(tmp_path / "site"))
+    assert out[2] == "scenario_aware"
