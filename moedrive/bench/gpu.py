@@ -212,6 +212,57 @@ def _generated_dataset(args: argparse.Namespace, tmp: Path, quick: bool, log: Lo
     return build_bench2drive_dataset(cfg, "train")
 
 
+def _loaders(dataset: Any, indices: list[int], batch_size: int, workers: int) -> tuple[Any, Any]:
+    """The GPU-decoding loader (JPEG bytes shipped) and the CPU loader (PIL decode in the workers), same samples."""
+    from torch.utils.data import DataLoader
+
+    from moedrive.bench.gpu_loader import CacheBytesDataset, collate_jpeg
+
+    gpu_loader = DataLoader(
+        CacheBytesDataset(dataset),
+        batch_size=batch_size,
+        sampler=indices,
+        num_workers=workers,
+        collate_fn=collate_jpeg,
+        pin_memory=True,
+        persistent_workers=workers > 0,
+    )
+    cpu_loader = DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=indices,
+        num_workers=workers,
+        pin_memory=True,
+        persistent_workers=workers > 0,
+    )
+    return gpu_loader, cpu_loader
+
+
+def _epoch(
+    loader: Any,
+    to_gpu: Callable[[Any], dict[str, Tensor]],
+    step: Callable[[dict[str, Tensor]], None] | None,
+    device: torch.device,
+) -> float:
+    """Images/s of one pass over ``loader``, each batch moved (and decoded) by ``to_gpu`` and, given ``step``,
+    trained on; the clock starts once the workers are up and the first batch is in."""
+    from moedrive.types import IMAGE
+
+    it = iter(loader)
+    first = to_gpu(next(it))  # workers started, first batch in
+    if step is not None:
+        step(first)
+    torch.cuda.synchronize(device)
+    start, images = time.perf_counter(), 0
+    for b in it:
+        g = to_gpu(b)
+        if step is not None:
+            step(g)
+        images += g[IMAGE].shape[0]
+    torch.cuda.synchronize(device)
+    return images / (time.perf_counter() - start)
+
+
 def _loader_rows(
     args: argparse.Namespace,
     geminus: Any,
@@ -225,11 +276,8 @@ def _loader_rows(
 ) -> tuple[list[Row], dict[str, float]]:
     """``gpu-loader``: end to end, loader included: the GPU-decoding loader and the CPU loader, each feeding the
     same training step, against the model bound; and the GPU-decoding loader against its decode alone."""
-    from torch.utils.data import DataLoader
-
-    from moedrive.bench.gpu_loader import CacheBytesDataset, collate_jpeg, gpu_batch
+    from moedrive.bench.gpu_loader import gpu_batch
     from moedrive.bench.setups import train_step
-    from moedrive.types import IMAGE
 
     quick = bool(args.quick)
     with tempfile.TemporaryDirectory(prefix="moedrive-gpu-bench-") as tmp:
@@ -237,40 +285,10 @@ def _loader_rows(
         n_batches = 4 if quick else args.loader_batches
         indices = [k % len(dataset) for k in range(n_batches * train_batch)]
 
-        def epoch(
-            loader: DataLoader, to_gpu: Callable[[Any], dict[str, Tensor]], train_step_on: bool
-        ) -> float:
-            it = iter(loader)
-            first = to_gpu(next(it))  # workers started, first batch in
-            if train_step_on:
-                train_step(geminus, optimizer, first)
-            torch.cuda.synchronize(device)
-            start, images = time.perf_counter(), 0
-            for b in it:
-                g = to_gpu(b)
-                if train_step_on:
-                    train_step(geminus, optimizer, g)
-                images += g[IMAGE].shape[0]
-            torch.cuda.synchronize(device)
-            return images / (time.perf_counter() - start)
+        gpu_loader, cpu_loader = _loaders(dataset, indices, train_batch, args.workers)
 
-        gpu_loader = DataLoader(
-            CacheBytesDataset(dataset),
-            batch_size=train_batch,
-            sampler=indices,
-            num_workers=args.workers,
-            collate_fn=collate_jpeg,
-            pin_memory=True,
-            persistent_workers=args.workers > 0,
-        )
-        cpu_loader = DataLoader(
-            dataset,
-            batch_size=train_batch,
-            sampler=indices,
-            num_workers=args.workers,
-            pin_memory=True,
-            persistent_workers=args.workers > 0,
-        )
+        def step(b: dict[str, Tensor]) -> None:
+            train_step(geminus, optimizer, b)
 
         def cpu_to_gpu(b: dict[str, Tensor]) -> dict[str, Tensor]:
             return {k: v.to(device, non_blocking=True) for k, v in b.items()}
@@ -281,9 +299,9 @@ def _loader_rows(
         e2e: dict[str, list[float]] = {"gpu decode": [], "cpu decode": [], "gpu decode alone": []}
         for r in range(1 if quick else 3):
             log(f"  gpu loader: round {r + 1}, {n_batches} batches of {train_batch}, {args.workers} workers")
-            e2e["gpu decode"].append(epoch(gpu_loader, gpu_to_gpu, True))
-            e2e["cpu decode"].append(epoch(cpu_loader, cpu_to_gpu, True))
-            e2e["gpu decode alone"].append(epoch(gpu_loader, gpu_to_gpu, False))
+            e2e["gpu decode"].append(_epoch(gpu_loader, gpu_to_gpu, step, device))
+            e2e["cpu decode"].append(_epoch(cpu_loader, cpu_to_gpu, step, device))
+            e2e["gpu decode alone"].append(_epoch(gpu_loader, gpu_to_gpu, None, device))
     med = {k: statistics.median(v) for k, v in e2e.items()}
     best = max(("gpu decode", "cpu decode"), key=lambda k: med[k])
     rows = [

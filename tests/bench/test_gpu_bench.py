@@ -78,3 +78,37 @@ def test_decode_jpeg_batch_and_bad_input(cached) -> None:
 
 def _cfg(dataset) -> dict:
     return {"root": str(dataset.root), "image_size": list(SIZE), "index_workers": 0}
+
+
+def test_epoch_counts_images_after_the_first_batch_and_trains_on_every_batch(cached, monkeypatch) -> None:
+    from moedrive.bench import gpu
+
+    synced: list[object] = []
+    monkeypatch.setattr(torch.cuda, "synchronize", synced.append)
+    _, cpu_loader = gpu._loaders(cached, list(range(10)), batch_size=4, workers=0)
+    stepped: list[int] = []
+    rate = gpu._epoch(cpu_loader, lambda b: b, lambda b: stepped.append(b[IMAGE].shape[0]), "cpu")
+    assert stepped == [4, 4, 2]  # the first batch is trained on too, before the clock starts
+    assert rate > 0 and synced == ["cpu", "cpu"]  # synchronised before and after the timed batches
+    assert gpu._epoch(cpu_loader, lambda b: b, None, "cpu") > 0
+
+
+def test_gpu_targets_take_the_loader_figure_from_the_run() -> None:
+    from moedrive.bench.rows import Row
+    from moedrive.bench.suite_table import GPU_TARGETS, evaluate_targets
+
+    rows = [Row("gpu-latency", "paper 256x900", 1, "geminus", "single_expert", 2.1, 2.0, "ms/frame", 1.04)]
+    targets = evaluate_targets(rows, GPU_TARGETS, {"gpu_train_images_per_s": 2400.0})
+    assert list(targets) == list(GPU_TARGETS)
+    assert targets["gpu_train_images_per_s"] == {
+        "ratio": 2400.0,
+        "target": ">= 2500.0",
+        "pass": False,
+        "title": "paper-config training images/s, loader included",
+    }
+    assert targets["gpu_geminus_vs_single_latency_b1"]["ratio"] == 1.04
+    assert targets["gpu_geminus_vs_single_latency_b1"]["pass"] is True
+    assert (
+        targets["gpu_head_vs_gru_latency_b1"]["ratio"] is None
+        and targets["gpu_head_vs_gru_latency_b1"]["pass"] is None
+    )
