@@ -124,7 +124,8 @@ def test_no_cycle_between_the_registry_and_the_model_modules():
 # --- the house's layers: every import, at module level or inside a function, points down or sideways ----------
 
 LAYERS: tuple[tuple[str, ...], ...] = (
-    # 0: the foundation: contracts, errors, the registry, run folders, the checkpoint reader, subsets, PID
+    # 0: the foundation: contracts, errors, the registry, atomic files and run folders, the checkpoint reader,
+    # GEMINUS' subsets, the PID controller
     (
         "moedrive",
         "moedrive.errors",
@@ -132,6 +133,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "moedrive.geometry",
         "moedrive.registry",
         "moedrive.runs",
+        "moedrive.run_folder",
         "moedrive.checkpoints",
         "moedrive.subsets",
         "moedrive.control",
@@ -139,11 +141,16 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("moedrive.data",),  # 1: datasets, the clip format and its reader
     ("moedrive.models", "moedrive.parts"),  # 2: the parts of a policy, and the built-in parts' declarations
     ("moedrive.training", "moedrive.inference"),  # 3: Lightning training; planning without Lightning
-    ("moedrive.evaluation", "moedrive.export", "moedrive.testing"),  # 4: figures and tables, export
+    ("moedrive.evaluation", "moedrive.export"),  # 4: metrics aggregation, tables, figures; export
     ("moedrive.sim",),  # 5: the embedded simulator (drives a Planner, scores with evaluation)
     ("moedrive.pipeline", "moedrive.demo"),  # 6: the stages of an experiment, the demo preset
     ("moedrive.study", "moedrive.agents"),  # 7: the seeds x variants study; the CARLA agent
-    ("moedrive.cli", "moedrive.bench", "moedrive.convert"),  # 8: entry points
+    (
+        "moedrive.cli",
+        "moedrive.bench",
+        "moedrive.convert",
+        "moedrive.testing",
+    ),  # 8: entry points, test harness
 )
 """Bottom to top: a module may import modules of its own layer or a lower one, never a higher one."""
 

@@ -1,6 +1,6 @@
 """Running a composed config: the job Hydra starts for ``moedrive fit|validate|test|predict``.
 
-:func:`run_verb` owns the run folder (lock, attempt record; moedrive.runs), checks the config once more with
+:func:`run_verb` owns the run folder (lock, attempt record; moedrive.run_folder), checks the config once more with
 what only the job knows (the checkpoint's own config for an evaluation, fit's resume decision), builds the
 LightningModule, the DataModule and the Trainer, runs the verb and writes ``metrics.json`` (``metrics-<verb>.json``
 beside a fit), its tables and, for ``predict``, ``predictions.npz``.
@@ -57,7 +57,8 @@ def save_hydra_files(cfg: DictConfig, run_dir: Path) -> None:
     overrides), atomically, from the rank-0 process only (see :func:`hydra_subdir_overrides`)."""
     from hydra.core.hydra_config import HydraConfig
 
-    from moedrive.runs import atomic_write_text, process_rank
+    from moedrive.run_folder import process_rank
+    from moedrive.runs import atomic_write_text
 
     subdir = os.environ.get(HYDRA_SUBDIR_ENV)
     if not subdir or process_rank() != 0 or HydraConfig.get().output_subdir is not None:
@@ -101,7 +102,7 @@ def resolve_runtime(runtime: Any, accelerator: Any) -> dict[str, Any]:
 
 
 def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
-    """Run ``cfg.command`` owning its run folder (lock, attempt record; moedrive.runs); returns the metrics.
+    """Run ``cfg.command`` owning its run folder (lock, attempt record; moedrive.run_folder); returns the metrics.
 
     A :class:`moedrive.runs.RunError` (divergence, preemption, a damaged checkpoint, a locked folder) ends the
     run with one ``moedrive: error:`` line and its exit status (1; 128+signal for a preemption). In a
@@ -110,7 +111,8 @@ def run_verb(cfg: DictConfig) -> dict[str, Any] | None:
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
-    from moedrive.runs import RunError, run_guard
+    from moedrive.run_folder import run_guard
+    from moedrive.runs import RunError
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
@@ -207,7 +209,8 @@ def _build(cfg: DictConfig, verb: str, run_dir: Path, resume_from: Path | None) 
 
 def _write_resolved_config(cfg: DictConfig, verb: str, run_dir: Path) -> None:
     """``config.yaml``; an evaluation beside a fit's checkpoints keeps the fit's (its resume rule reads it)."""
-    from moedrive.runs import atomic_write_text, metrics_path
+    from moedrive.run_folder import metrics_path
+    from moedrive.runs import atomic_write_text
 
     config_name = (
         "config.yaml"
@@ -222,7 +225,7 @@ def _fit_start(
 ) -> tuple[str | None, dict[str, Any] | None]:
     """The checkpoint fit starts from, or (a re-run of a finished fit) the metrics it already wrote."""
     from moedrive.cli.callbacks import finished_fit
-    from moedrive.runs import note_attempt
+    from moedrive.run_folder import note_attempt
     from moedrive.training.crash_safety import inspect_checkpoint, resume_checkpoint
 
     ckpt_path = cfg.ckpt_path
@@ -260,7 +263,8 @@ def _write_metrics(metrics: dict[str, Any], cfg: DictConfig, verb: str, run_dir:
     """``metrics.json`` (``metrics-<verb>.json`` beside a fit's) with the run's identity, and its tables."""
     from moedrive.cli.run_config import job_identity
     from moedrive.evaluation.tables import write_tables
-    from moedrive.runs import metrics_path, write_json
+    from moedrive.run_folder import metrics_path
+    from moedrive.runs import write_json
 
     metrics = {**metrics, "experiment": str(cfg.experiment_name), "run_dir": str(run_dir)}
     metrics.update(job_identity())

@@ -84,7 +84,7 @@ def record(
 # -- 3. open loop -------------------------------------------------------------------------------------------------
 def open_loop(prog: str, checkpoints: Mapping[str, Path], test_dir: Path) -> dict[str, dict[str, Any]]:
     """``moedrive test`` of each checkpoint (with its own saved config) into ``test_dir/<name>``; its metrics."""
-    from moedrive.runs import metrics_path
+    from moedrive.run_folder import metrics_path
 
     metrics = {}
     for name, ckpt in checkpoints.items():

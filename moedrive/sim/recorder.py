@@ -69,7 +69,7 @@ from moedrive.data.bench2drive.layout import (
     image_file,
     read_marker,
 )
-from moedrive.runs import pid_alive
+from moedrive.run_folder import pid_alive
 
 if TYPE_CHECKING:
     import numpy as np

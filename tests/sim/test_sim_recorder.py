@@ -22,7 +22,7 @@ from PIL import Image
 from moedrive.cli.sim import record_main
 from moedrive.data.bench2drive.clips import list_clip_dirs
 from moedrive.data.bench2drive.layout import CLIP_MARKER, clip_problem, read_marker
-from moedrive.runs import pid_alive
+from moedrive.run_folder import pid_alive
 from moedrive.sim.recorder import (
     MIN_FRAMES,
     RecorderConfig,

@@ -10,6 +10,7 @@ import logging
 import pytest
 import torch
 
+import moedrive.run_folder as run_folder
 import moedrive.runs as runs
 import moedrive.training.crash_safety.checkpoint_files as checkpoint_files
 from moedrive.runs import atomic_write_text, dumps_strict, write_json
@@ -177,7 +178,7 @@ def test_full_disk_inside_torchs_zip_writer_keeps_the_previous_checkpoint_in_one
         == f"could not write checkpoint {last}: No space left on device; the previous last.ckpt is kept"
     )
     assert error.disk_full and error.errno == errno.ENOSPC and error.path == last
-    assert runs.outcome_of(error) == "failed: disk full"
+    assert run_folder.outcome_of(error) == "failed: disk full"
     assert last.read_bytes() == before and (tmp_path / "last-prev.ckpt").read_bytes() == prev_before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last-prev.ckpt", "last.ckpt"]  # no temp file
 
@@ -197,7 +198,7 @@ def test_atomic_open_keeps_the_previous_file_on_any_failure_and_reraises_bugs_un
         str(caught.value)
         == f"could not write report {path}: Input/output error; the previous report.md is kept"
     )
-    assert not caught.value.disk_full and runs.outcome_of(caught.value) == "failed"
+    assert not caught.value.disk_full and run_folder.outcome_of(caught.value) == "failed"
     assert path.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["report.md"]
     with runs.atomic_open(path) as handle:
         handle.write(b"new\n")
@@ -214,7 +215,7 @@ def test_temp_files_of_killed_writes_are_removed_when_the_next_run_takes_the_fol
     kept = [run / "notes.tmp", run / ".hidden", run / "checkpoints" / "last.ckpt"]
     for path in kept:
         path.write_bytes(b"user file")
-    with runs.run_guard(run, "fit"):
+    with run_folder.run_guard(run, "fit"):
         assert not any(p.exists() for p in left) and all(p.exists() for p in kept)
     assert sorted(p.name for p in run.iterdir() if p.name.endswith(".tmp")) == ["notes.tmp"]
 

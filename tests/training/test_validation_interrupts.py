@@ -32,6 +32,7 @@ from fit_runs import (
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader, TensorDataset
 
+import moedrive.run_folder as run_folder
 import moedrive.runs as runs
 from moedrive.testing import run_moedrive
 from moedrive.training.crash_safety import AtomicCheckpointIO, Interrupted, crash_safety_callbacks
@@ -310,7 +311,7 @@ def test_ctrl_c_before_training_or_twice_stops_at_once_with_130_and_says_what_is
     trainer.num_sanity_val_steps = 1
     with pytest.raises(Interrupted) as caught:
         trainer.fit(Regressor(), data(0), data(1))
-    assert caught.value.exit_code == 130 and runs.outcome_of(caught.value) == "interrupted"
+    assert caught.value.exit_code == 130 and run_folder.outcome_of(caught.value) == "interrupted"
     assert str(caught.value) == (
         "Ctrl-C (SIGINT) received before training started: stopped without saving; no checkpoint was written"
     )

@@ -363,7 +363,7 @@ _TMP_NAME = re.compile(r"^\.(?P<clip>.+)\.extracting-(?P<pid>[0-9]+)$")
 def remove_stale_temp_folders(out_root: str | os.PathLike[str]) -> list[Path]:
     """Remove the ``.<clip>.extracting-<pid>`` folders of extractions whose process is gone (a ``kill -9``);
     returns them."""
-    from moedrive.runs import pid_alive
+    from moedrive.run_folder import pid_alive
 
     removed = []
     out = Path(out_root)

@@ -18,7 +18,7 @@ from typing import Any
 
 import lightning as L
 
-from moedrive.runs import mark_handed_over
+from moedrive.run_folder import mark_handed_over
 from moedrive.training.crash_safety.checkpoint_files import last_checkpoint_note
 from moedrive.training.crash_safety.errors import Interrupted, Preempted
 
