@@ -45,7 +45,6 @@ with the same methods), the checkpoint is loaded in :meth:`MoEDriveAgent.setup`,
 from __future__ import annotations
 
 import datetime
-import io
 import json
 import math
 import os
@@ -53,54 +52,40 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from moedrive.agents.config import AgentConfig, load_agent_config, split_agent_config_path
 from moedrive.agents.expert_log import ExpertLog
 from moedrive.agents.geo import clean_compass, gps_to_xy, solve_geo_reference
 from moedrive.agents.leaderboard_compat import AutonomousAgent, Track, make_control
 from moedrive.agents.route_planner import RoutePlanner, command_value
+from moedrive.agents.sensors import (
+    CAMERA_ID,
+    CAMERA_SENSORS,
+    DEFAULT_CAMERA,
+    GPS_ID,
+    IMU_ID,
+    SPEED_ID,
+    TCP_FRONT,
+    TCP_LEFT,
+    TCP_RIGHT,
+    SensorDataError,
+    bgra_to_rgb,
+    gps_latlon,
+    jpeg_roundtrip,
+    sensor_data,
+    tcp_three_image,
+    world_xy,
+)
 from moedrive.control import PIDController
 from moedrive.geometry import world_to_ego
 
-CAMERA_ID = "rgb_front"
-TCP_FRONT, TCP_LEFT, TCP_RIGHT = "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT"
-IMU_ID = "imu"
-GPS_ID = "gps"
-SPEED_ID = "speed"
 ROUTE_MIN_DISTANCE = 4.0
 ROUTE_MAX_DISTANCE = 50.0
-
-
-def _camera(sensor_id: str, x: float, y: float, yaw: float) -> dict[str, Any]:
-    return {
-        "type": "sensor.camera.rgb",
-        "x": x, "y": y, "z": 1.60, "roll": 0.0, "pitch": 0.0, "yaw": yaw,
-        "width": 1600, "height": 900, "fov": 70,
-        "id": sensor_id,
-    }  # fmt: skip
-
-
-CAMERA_SENSORS: dict[str, list[dict[str, Any]]] = {
-    "rgb_front": [_camera(CAMERA_ID, 0.80, 0.0, 0.0)],
-    "tcp_three": [  # Bench2DriveZoo team_code/tcp_b2d_agent.py's sensors()
-        _camera(TCP_FRONT, 0.80, 0.0, 0.0),
-        _camera(TCP_LEFT, 0.27, -0.55, -55.0),
-        _camera(TCP_RIGHT, 0.27, 0.55, 55.0),
-    ],
-}
-"""The camera sensors the agent registers for each ``data.dataset.camera`` option it can provide."""
-DEFAULT_CAMERA = "rgb_front"
-"""The camera of a checkpoint that records none (synthetic or simulator data: one front camera)."""
 
 
 def get_entry_point() -> str:
     """The leaderboard looks the agent class up by this name."""
     return "MoEDriveAgent"
-
-
-class SensorDataError(ValueError):
-    """Sensor input the agent cannot use; the message names the sensor id."""
 
 
 class AgentSetupError(ValueError):
@@ -171,94 +156,6 @@ def release_planner_cache() -> None:
         import torch
 
         torch.cuda.empty_cache()
-
-
-def _check_bgra(image: Any, sensor_id: str) -> np.ndarray:
-    image = np.asarray(image)
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] not in (3, 4):
-        raise SensorDataError(
-            f"camera {sensor_id!r}: expected uint8 [H, W, 4] BGRA, got {image.dtype} {list(image.shape)}"
-        )
-    return image
-
-
-def bgra_to_rgb(image: np.ndarray, sensor_id: str = CAMERA_ID) -> np.ndarray:
-    """CARLA camera data (``uint8 [H, W, 4]`` BGRA, or BGR) -> ``uint8 [H, W, 3]`` RGB."""
-    return np.ascontiguousarray(_check_bgra(image, sensor_id)[..., 2::-1])
-
-
-def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
-    """Encode and decode as JPEG (the dataset's frames are quality-20 JPEGs; TCP's agent does the same)."""
-    buffer = io.BytesIO()
-    Image.fromarray(rgb).save(buffer, format="JPEG", quality=int(quality))
-    buffer.seek(0)
-    with Image.open(buffer) as decoded:
-        return np.asarray(decoded.convert("RGB"))
-
-
-def opencv_order_jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
-    """Bench2DriveZoo's TCP agent's re-encoding: ``cv2.imencode('.jpg', rgb)`` + ``cv2.imdecode`` of an RGB
-    array. OpenCV reads the array's channels as B, G, R (so the colour conversion and chroma subsampling see the
-    channels swapped) and returns them in the same order; with PIL that is the JPEG round trip of the
-    channel-reversed array, reversed back. (libjpeg in both, same quantisation tables, 4:2:0, integer DCT.)"""
-    return np.ascontiguousarray(jpeg_roundtrip(np.ascontiguousarray(rgb[..., ::-1]), quality)[..., ::-1])
-
-
-def tcp_three_image(
-    front: np.ndarray,
-    left: np.ndarray,
-    right: np.ndarray,
-    image_size: tuple[int, int] = (256, 900),
-    jpeg_quality: int | None = 20,
-    crop: tuple[int, int, int, int] | None = None,
-) -> np.ndarray:
-    """Bench2DriveZoo's TCP agent's image (``TCPAgent.tick``'s ``rgb``) from three CARLA BGRA frames.
-
-    Each frame: BGR -> RGB, JPEG round trip at ``jpeg_quality`` in OpenCV's channel order
-    (:func:`opencv_order_jpeg_roundtrip`; None skips it); then ``left[:, :1400]``, ``front[:, 200:1400]``,
-    ``right[:, 200:]`` side by side (:func:`moedrive.data.bench2drive.camera.stitch_tcp_three`), then the
-    training loader's resize (:func:`moedrive.data.bench2drive.camera.resize_tcp_panorama`): the optional
-    ``crop`` (panorama coordinates), ``torch.nn.functional.interpolate(bilinear, align_corners=False)`` of the
-    float image to ``image_size`` and the ``.byte()`` cast (truncation). Returns ``uint8 [H, W, 3]`` RGB.
-    """
-    from moedrive.data.bench2drive.camera import resize_tcp_panorama, stitch_tcp_three
-
-    frames = []
-    for frame, sensor_id in ((left, TCP_LEFT), (front, TCP_FRONT), (right, TCP_RIGHT)):
-        rgb = bgra_to_rgb(frame, sensor_id)
-        if jpeg_quality is not None:
-            rgb = opencv_order_jpeg_roundtrip(rgb, jpeg_quality)
-        frames.append(rgb)
-    try:
-        panorama = stitch_tcp_three(*frames)
-    except ValueError as exc:
-        raise SensorDataError(f"cameras {[TCP_LEFT, TCP_FRONT, TCP_RIGHT]}: {exc}") from None
-    return resize_tcp_panorama(panorama, image_size, crop)
-
-
-def _sensor(input_data: dict[str, Any], sensor_id: str) -> Any:
-    try:
-        entry = input_data[sensor_id]
-    except KeyError:
-        raise SensorDataError(
-            f"sensor {sensor_id!r} missing from input_data (have {sorted(input_data)})"
-        ) from None
-    if not isinstance(entry, tuple | list) or len(entry) != 2:
-        raise SensorDataError(f"sensor {sensor_id!r}: expected (frame, data), got {type(entry).__name__}")
-    return entry[1]
-
-
-def _world_xy(transform: Any) -> tuple[float, float]:
-    location = getattr(transform, "location", None)
-    if location is not None:
-        return float(location.x), float(location.y)
-    return float(transform[0]), float(transform[1])
-
-
-def _gps_latlon(entry: Any) -> tuple[float, float]:
-    if isinstance(entry, dict):
-        return float(entry["lat"]), float(entry["lon"])
-    return float(entry[0]), float(entry[1])
 
 
 def zoo_postprocess(throttle: float, steer: float, brake: float, speed: float) -> tuple[float, float, float]:
@@ -334,14 +231,14 @@ class MoEDriveAgent(AutonomousAgent):
             raise RuntimeError("no global plan: the leaderboard calls set_global_plan before the first step")
         world = getattr(self, "_global_plan_world_coord", None)
         if world:
-            lat, lon = _gps_latlon(plan[0][0])
-            x, y = _world_xy(world[0][0])
+            lat, lon = gps_latlon(plan[0][0])
+            x, y = world_xy(world[0][0])
             try:
                 self.geo_reference = solve_geo_reference(lat, lon, x, y)
             except ValueError:
                 self.geo_reference = (0.0, 0.0)  # same offset for ego and route: target points stay right
         lat_ref, lon_ref = self.geo_reference
-        route = [(gps_to_xy(*_gps_latlon(gps), lat_ref, lon_ref), command) for gps, command in plan]
+        route = [(gps_to_xy(*gps_latlon(gps), lat_ref, lon_ref), command) for gps, command in plan]
         self.route_planner = RoutePlanner(ROUTE_MIN_DISTANCE, ROUTE_MAX_DISTANCE)
         self.route_planner.set_route(route)
 
@@ -351,13 +248,13 @@ class MoEDriveAgent(AutonomousAgent):
         """Sensor data -> the model inputs and the ego state of this step."""
         image = self.camera_image(input_data)
 
-        gps = np.asarray(_sensor(input_data, GPS_ID), dtype=np.float64).reshape(-1)
+        gps = np.asarray(sensor_data(input_data, GPS_ID), dtype=np.float64).reshape(-1)
         if gps.size < 2:
             raise SensorDataError(f"sensor {GPS_ID!r}: expected [lat, lon, alt], got {gps.tolist()}")
-        imu = np.asarray(_sensor(input_data, IMU_ID), dtype=np.float64).reshape(-1)
+        imu = np.asarray(sensor_data(input_data, IMU_ID), dtype=np.float64).reshape(-1)
         if imu.size < 1:
             raise SensorDataError(f"sensor {IMU_ID!r}: expected 7 values (compass last), got {imu.tolist()}")
-        speed_data = _sensor(input_data, SPEED_ID)
+        speed_data = sensor_data(input_data, SPEED_ID)
         try:
             speed = float(speed_data["speed"])
         except (KeyError, TypeError, ValueError):
@@ -385,14 +282,14 @@ class MoEDriveAgent(AutonomousAgent):
         """The model's ``uint8 [H, W, 3]`` image from this step's camera frame(s), for the checkpoint's camera."""
         if getattr(self, "camera", DEFAULT_CAMERA) == "tcp_three":
             return tcp_three_image(
-                _sensor(input_data, TCP_FRONT),
-                _sensor(input_data, TCP_LEFT),
-                _sensor(input_data, TCP_RIGHT),
+                sensor_data(input_data, TCP_FRONT),
+                sensor_data(input_data, TCP_LEFT),
+                sensor_data(input_data, TCP_RIGHT),
                 self.planner.image_size,
                 self.config.jpeg_quality,
                 self.planner.camera_crop,
             )
-        rgb = bgra_to_rgb(_sensor(input_data, CAMERA_ID))
+        rgb = bgra_to_rgb(sensor_data(input_data, CAMERA_ID))
         if self.config.jpeg_quality is not None:
             rgb = jpeg_roundtrip(rgb, self.config.jpeg_quality)
         # the training crop/resize; imported here because it imports torch

@@ -22,7 +22,7 @@ frames get exactly TCP's columns) and places left, front and right side by side 
 frames), and :func:`resize_tcp_panorama` resizes that with torch's
 ``interpolate(mode="bilinear", align_corners=False)`` (no antialias) of the float image to ``image_size``
 (256x900 = TCP's input) and casts back with ``.byte()`` (truncation, not rounding). :func:`prepare_tcp_three` is
-the whole chain; the CARLA agent (``moedrive.agents.bench2drive_agent.tcp_three_image``) runs the same
+the whole chain; the CARLA agent (``moedrive.agents.sensors.tcp_three_image``) runs the same
 :func:`stitch_tcp_three` and :func:`resize_tcp_panorama` after its per-camera JPEG round trip (the Zoo agent's
 ``tick`` step that stands in for the dataset's encoding). Unlike the front camera, this resize is not PIL's
 antialiased bilinear: the pixels are the ones TCP's checkpoints were trained on and are driven with.
