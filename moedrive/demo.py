@@ -19,6 +19,7 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +28,8 @@ from moedrive.pipeline.recipe import fit_recipe
 
 VARIANTS = ("single_expert", "vanilla_moe", "scenario_moe", "geminus")
 DRIVE_BATCH = 10  # routes a trained model drives in lock-step, one batched network call per step
-
-
 PROG = "moedrive demo"
-DEFAULT_TAU = 0.5  # the trained default of conf/experiment/geminus.yaml: the "geminus" row
+DEFAULT_TAU = 0.5  # the threshold the "geminus" row drives at (its trained default)
 
 
 def fit_args(data_dir: Path, runs_dir: Path, args: argparse.Namespace) -> list[str]:
@@ -47,7 +46,9 @@ def fit_args(data_dir: Path, runs_dir: Path, args: argparse.Namespace) -> list[s
             f"hydra.sweep.dir={runs_dir}", "resume=false"]  # fmt: skip
 
 
-def closed_loop_tasks(routes: list, taus: list[float], ckpt_of: Any, loop_dir: Path) -> list[dict[str, Any]]:
+def closed_loop_tasks(
+    routes: list, taus: list[float], ckpt_of: Callable[[str], Path], loop_dir: Path
+) -> list[dict[str, Any]]:
     """The expert, the zero policy, every variant and GEMINUS at each extra tau, each over all ``routes``
     in lock-step batches of ``DRIVE_BATCH``; one results file per model in ``loop_dir``."""
     tasks = [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]

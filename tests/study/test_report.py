@@ -148,3 +148,35 @@ def test_routes_must_match_between_models():
     records[model_label("single_expert", 1)] = list(reversed(records[model_label("single_expert", 0)]))
     with pytest.raises(study_report.StudyError, match="other routes"):
         study_report.model_matrices(records, [model_label("single_expert", s) for s in (0, 1)])
+
+
+def test_report_md_rows_are_pinned_to_the_digit():
+    """Table III and the open-loop table of the fixed records above, as the study printed them before its
+    tables moved to moedrive.evaluation.tables (shared with the demo)."""
+    from moedrive.study.markdown import markdown
+
+    report = _report()
+    report["settings"]["timings_s"] = {"train": 1.5}
+    md = markdown(report).splitlines()
+    head = md.index(
+        "| Method | Seeds | Routes | Driving Score | Success Rate (%) | MultiAbility Mean (%) | Merging | "
+        "Overtaking | Emergency Brake | Give Way | Traffic Sign |"
+    )
+    assert md[head + 1] == "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    assert md[head + 2 : head + 5] == [
+        "| Rule-based expert (privileged) | 1 | 20 | 100.0 [83.9, 100.0] | 100.0 [83.9, 100.0] | 100.0 [83.9, 100.0] "
+        "| 100 [51, 100] | 100 [51, 100] | 100 [51, 100] | 100 [51, 100] | 100 [51, 100] |",
+        "| SingleExpert-E2E | 3 | 20 | 81.0 [72.7, 89.3] | 63.3 [44.9, 81.8] | 63.3 [44.9, 81.8] | 58 [0, 100] "
+        "| 0 [0, 49] | 67 [0, 100] | 100 [51, 100] | 92 [64, 100] |",
+        "| GEMINUS (1+2+3) | 3 | 20 | 88.3 [80.0, 96.7] | 63.3 [44.9, 81.8] | 63.3 [44.9, 81.8] | 58 [0, 100] "
+        "| 0 [0, 49] | 67 [0, 100] | 100 [51, 100] | 92 [64, 100] |",
+    ]
+    head = md.index(
+        "| Method | Avg. L2 (m) | L2 0.5 s | L2 1.0 s | L2 1.5 s | L2 2.0 s | Router accuracy (%) |"
+    )
+    assert md[head + 1 : head + 4] == [
+        "|---|---:|---:|---:|---:|---:|---:|",
+        "| SingleExpert-E2E | 2.000 ± 1.000 | 0.500 ± 0.000 | 0.800 ± 0.000 | 1.200 ± 0.000 | 1.500 ± 0.000 | - |",
+        "| GEMINUS (1+2+3) | 2.000 ± 1.000 | 0.500 ± 0.000 | 0.800 ± 0.000 | 1.200 ± 0.000 | 1.500 ± 0.000 | - |",
+    ]
+    assert "| train | 1.5 |" in md
