@@ -9,15 +9,19 @@ same fields, types and defaults as the part's config class. The schema types the
 the real config class (with its ``__post_init__`` checks) is used when the part is built.
 ``tests/test_registry.py`` checks that every schema equals its config class, field for field.
 
-- encoders, routers, experts: :data:`BUILTIN_PARTS`;
-- datasets: the two builders below, whose data modules are imported when a dataset is built.
+- encoders, routers, experts: :data:`MODEL_PARTS`, a schema each below;
+- datasets: declared in their own files (``@register_dataset`` in ``moedrive/data/``), read here without
+  importing them (:func:`dataset_parts`): adding a dataset is its file and a ``conf/data/`` preset.
 """
 
 from __future__ import annotations
 
+import ast
+import copy
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, NamedTuple
 
 from moedrive.registry import REGISTRIES
@@ -100,38 +104,6 @@ class LoRAExpertSchema(GRUExpertSchema):
     base_expert: str | None = "global"
 
 
-@dataclass
-class SyntheticSchema:
-    num_samples: dict[str, int] = field(default_factory=lambda: {"train": 2000, "val": 400, "test": 400})
-    image_size: list[int] = field(default_factory=lambda: [32, 64])
-    seed: int = 0
-    ambiguous_fraction: float = 0.05
-    overlap_fraction: float = 0.1
-    label_rule: str = "last"
-    noise: float = 12.0
-    teacher: bool = False
-    augment: bool = False
-
-
-@dataclass
-class Bench2DriveSchema:
-    root: str | None = None
-    index_dir: str | None = None
-    camera: str = "rgb_front"
-    image_size: Sequence[int] = (256, 900)
-    crop: Sequence[int] | None = None
-    teacher: bool = True
-    scenario_table: str = "bench2drive"
-    label_rule: str = "duplicate"
-    nan_heading: str = "zero"
-    augment: bool = False
-    cache: bool = True
-    cache_dir: str | None = None
-    max_samples: int | None = None
-    val_clips: str | Sequence[str] | None = None
-    index_workers: int | None = None
-
-
 class PartSpec(NamedTuple):
     """One built-in part: registry kind, name, ``module:Class``, schema, base classes (``module.Class``)."""
 
@@ -143,7 +115,7 @@ class PartSpec(NamedTuple):
     config: str | None = None  # ``module:Class`` of the config class; default: see :func:`config_target`
 
 
-BUILTIN_PARTS: tuple[PartSpec, ...] = (
+MODEL_PARTS: tuple[PartSpec, ...] = (
     PartSpec(
         "encoders",
         "timm",
@@ -172,35 +144,8 @@ BUILTIN_PARTS: tuple[PartSpec, ...] = (
     ),
     PartSpec("experts", "gru", "moedrive.models.experts.gru:GRUExpertBank", GRUExpertSchema),
     PartSpec("experts", "lora", "moedrive.models.experts.lora:LoRAExpertBank", LoRAExpertSchema),
-    PartSpec(
-        "datasets",
-        "synthetic",
-        "moedrive.parts:synthetic",
-        SyntheticSchema,
-        config="moedrive.data.synthetic:SyntheticConfig",
-    ),
-    PartSpec(
-        "datasets",
-        "bench2drive",
-        "moedrive.parts:bench2drive",
-        Bench2DriveSchema,
-        config="moedrive.data.bench2drive.dataset:Bench2DriveConfig",
-    ),
 )
-
-
-def synthetic(config: Any, split: str) -> Any:
-    """Procedural samples whose image cue reveals the scenario (tests, first runs)."""
-    from moedrive.data.synthetic import SyntheticDrivingDataset
-
-    return SyntheticDrivingDataset(config, split)
-
-
-def bench2drive(config: Any, split: str) -> Any:
-    """Bench2Drive-format clips (the published dataset or the embedded simulator's recordings)."""
-    from moedrive.data.bench2drive.dataset import build_bench2drive_dataset
-
-    return build_bench2drive_dataset(dataclasses.asdict(config), split)
+"""The encoders, routers and experts; the datasets are read from their own files (:func:`dataset_parts`)."""
 
 
 def config_target(spec: PartSpec) -> str:
@@ -211,6 +156,104 @@ def config_target(spec: PartSpec) -> str:
     return f"{module}:{spec.schema.__name__.removesuffix('Schema')}Config"
 
 
+# -- datasets: declared in their own files -------------------------------------------------------------------
+DATA_PACKAGE = Path(__file__).with_name("data")
+"""Where moedrive's datasets live: every file there that registers one is a built-in dataset."""
+_TYPE_NAMES: dict[str, Any] = {"Any": Any, "Mapping": Mapping, "Sequence": Sequence}
+"""The names a dataset config's annotations may use beyond the builtins."""
+
+
+class DatasetDeclarationError(TypeError):
+    """A built-in dataset's file cannot be read without importing it (names the file and the field)."""
+
+
+def _is_register_dataset(node: ast.expr) -> bool:
+    func = node.func if isinstance(node, ast.Call) else None
+    name = func.id if isinstance(func, ast.Name) else func.attr if isinstance(func, ast.Attribute) else None
+    return name == "register_dataset"
+
+
+def _literal(node: ast.expr, where: str) -> Any:
+    try:
+        return ast.literal_eval(node)
+    except ValueError:
+        raise DatasetDeclarationError(
+            f"{where}: the default {ast.unparse(node)} is not a literal (a built-in dataset's config is read "
+            "from its file without importing it)"
+        ) from None
+
+
+def _schema_field(node: ast.AnnAssign, where: str) -> tuple[str, Any, Any]:
+    """``(name, type, dataclasses.field)`` of one annotated config field, from its source."""
+    name = node.target.id  # type: ignore[union-attr]
+    where = f"{where}.{name}"
+    try:
+        annotation = eval(ast.unparse(node.annotation), {"__builtins__": __builtins__, **_TYPE_NAMES})  # noqa: S307
+    except Exception as exc:  # noqa: BLE001 - named with the field
+        raise DatasetDeclarationError(
+            f"{where}: annotation {ast.unparse(node.annotation)!r}: {exc}"
+        ) from None
+    value = node.value
+    if value is None:
+        return name, annotation, field()
+    is_field_call = isinstance(value, ast.Call) and getattr(value.func, "id", None) == "field"
+    if not is_field_call:
+        return name, annotation, field(default=_literal(value, where))
+    keywords = {k.arg: k.value for k in value.keywords}  # type: ignore[union-attr]
+    if "default_factory" in keywords:
+        factory = keywords["default_factory"]
+        body = factory.body if isinstance(factory, ast.Lambda) else factory
+        template = _literal(body, where)
+        return name, annotation, field(default_factory=lambda: copy.deepcopy(template))
+    return name, annotation, field(default=_literal(keywords["default"], where))
+
+
+def declared_datasets(path: Path, module: str) -> list[PartSpec]:
+    """The datasets the file of ``module`` registers, read without importing it: ``@register_dataset("<name>",
+    config=<Config>)`` on a class, with ``<Config>`` a dataclass of the same file whose defaults are literals."""
+    text = path.read_text(encoding="utf-8")
+    if "register_dataset(" not in text:
+        return []
+    tree = ast.parse(text, filename=str(path))
+    classes = {node.name: node for node in tree.body if isinstance(node, ast.ClassDef)}
+    specs = []
+    for node in classes.values():
+        for decorator in node.decorator_list:
+            if not (isinstance(decorator, ast.Call) and _is_register_dataset(decorator)):
+                continue
+            name = ast.literal_eval(decorator.args[0])
+            config = next(k.value for k in decorator.keywords if k.arg == "config")
+            config_name = config.id  # type: ignore[attr-defined]
+            where = f"{path.name}: {config_name}"
+            fields = [
+                _schema_field(item, where)
+                for item in classes[config_name].body
+                if isinstance(item, ast.AnnAssign) and isinstance(item.target, ast.Name)
+            ]
+            schema = dataclasses.make_dataclass(f"{config_name}Schema", fields)
+            schema.__module__ = __name__
+            target = f"{module}:{node.name}"
+            specs.append(PartSpec("datasets", name, target, schema, config=f"{module}:{config_name}"))
+    return specs
+
+
+def dataset_parts() -> tuple[PartSpec, ...]:
+    """moedrive's datasets, read from the files under ``moedrive/data/`` that register one (nothing imported:
+    the schema of each is built from its config dataclass' source; ``tests/test_registry.py`` checks it equals
+    the real class)."""
+    root = DATA_PACKAGE.parent.parent
+    return tuple(
+        spec
+        for path in sorted(DATA_PACKAGE.rglob("*.py"))
+        for spec in declared_datasets(path, _module_name(path.relative_to(root)))
+    )
+
+
+def _module_name(relative: Path) -> str:
+    parts = list(relative.with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
 def _declare_all() -> None:
     for spec in BUILTIN_PARTS:
         REGISTRIES[spec.kind].declare(
@@ -218,4 +261,5 @@ def _declare_all() -> None:
         )
 
 
+BUILTIN_PARTS: tuple[PartSpec, ...] = MODEL_PARTS + dataset_parts()
 _declare_all()

@@ -142,8 +142,8 @@ def test_plugins_list_is_torch_free_and_lists_every_built_in_part() -> None:
         ("model/router", "topk", "built-in", "moedrive.models.routers.TopKRouter"),
         ("model/experts", "gru", "built-in", "moedrive.models.experts.gru.GRUExpertBank"),
         ("model/experts", "lora", "built-in", "moedrive.models.experts.lora.LoRAExpertBank"),
-        ("data", "bench2drive", "built-in", "moedrive.parts.bench2drive"),
-        ("data", "synthetic", "built-in", "moedrive.parts.synthetic"),
+        ("data", "bench2drive", "built-in", "moedrive.data.bench2drive.dataset.Bench2DriveDataset"),
+        ("data", "synthetic", "built-in", "moedrive.data.synthetic.SyntheticDrivingDataset"),
     }
     assert set(rows) == expected and len(rows) == 10
     assert "10 parts" in out["out"]

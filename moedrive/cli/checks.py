@@ -230,25 +230,43 @@ def _positive(value: Any, key: str, allow_none: bool = True) -> None:
 
 
 def check_data(data: DictConfig) -> None:
-    dataset = data.dataset
-    name = dataset.get("name")
-    if "root" in list(dataset.keys()):  # `in` on the node is False for a missing (???) value
-        if OmegaConf.is_missing(dataset, "root") or str(dataset.root) in ("???", "", "None"):
-            raise UsageError(
-                f"data.dataset.root is not set: pass data.dataset.root=/path/to/Bench2Drive-base "
-                f"(or set BENCH2DRIVE_ROOT) for data={name}"
-            )
-        root = Path(str(dataset.root)).expanduser()
-        if not root.is_dir():
-            raise UsageError(f"data.dataset.root={dataset.root}: no such folder")
+    """The dataset's own checks of its node (``check_node``, see :mod:`moedrive.data`), the loader's sizes,
+    then the dataset's config and value checks."""
+    check_dataset_node(data.dataset)
     _positive(data.get("batch_size"), "data.batch_size", allow_none=False)
     _positive(data.get("eval_batch_size"), "data.eval_batch_size")
-    _positive(dataset.get("max_samples"), "data.dataset.max_samples")
-    counts = dataset.get("num_samples")
-    if isinstance(counts, Mapping):
-        for split, value in counts.items():
-            _positive(value, f"data.dataset.num_samples.{split}", allow_none=False)
-    check_dataset_values(OmegaConf.to_container(dataset, resolve=True))
+    check_dataset_values(OmegaConf.to_container(data.dataset, resolve=True))
+
+
+def _node_values(node: DictConfig) -> dict[str, Any]:
+    """The node's values, resolved, with a missing one (``???``, or an interpolation of one) as ``"???"``."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    values: dict[str, Any] = {}
+    for key in list(node.keys()):  # noqa: SIM118 - `in`/iteration on the node skip a missing value
+        try:
+            value = "???" if OmegaConf.is_missing(node, key) else node[key]
+        except OmegaConfBaseException:  # e.g. val_clips: ${data.dataset.root}/... with root missing
+            value = "???"
+        is_container = OmegaConf.is_config(value)
+        values[str(key)] = OmegaConf.to_container(value, resolve=True) if is_container else value
+    return values
+
+
+def check_dataset_node(dataset: DictConfig) -> None:
+    """The named dataset's ``check_node`` on the composed node, if its config class has one (an unknown name is
+    left to :func:`check_dataset_values`)."""
+    from moedrive.registry import DATASETS
+
+    name = dataset.get("name")
+    if name is None or name not in DATASETS:
+        return
+    check = getattr(DATASETS.get(str(name)).config_cls, "check_node", None)
+    if callable(check):
+        try:
+            check(_node_values(dataset), str(name))
+        except (TypeError, ValueError) as exc:
+            raise UsageError(str(exc)) from exc
 
 
 def check_dataset_values(dataset: Mapping[str, Any]) -> None:

@@ -13,7 +13,7 @@ A wrong type or an unknown field then fails at composition, naming the full key:
 ``model.router.tau=abc`` -> "Value 'abc' of type 'str' could not be converted to Float ... full_key:
 model.router.tau". Plugin datasets become ``data=<name>`` options the same way (:func:`store_datasets`).
 
-Loss weights and the optimiser are typed too: :class:`OptimizerConfig` here and
+Loss weights and the optimiser are typed too: :class:`~moedrive.training.defaults.OptimizerConfig` and
 :class:`moedrive.models.losses.LossWeights` are stored as ``schema/loss`` / ``schema/optimizer`` and named in the
 defaults list of ``conf/config.yaml``, which no longer repeats their values.
 """
@@ -27,19 +27,11 @@ from dataclasses import MISSING, dataclass, field
 from typing import Any
 
 from moedrive.registry import Entry
+from moedrive.training.defaults import LoaderConfig, OptimizerConfig
+
+__all__ = ["LoaderConfig", "LossWeightsSchema", "OptimizerConfig", "defaults_of", "schema_class"]
 
 SCHEMA_GROUP = "schema"
-
-
-@dataclass
-class OptimizerConfig:
-    """Adam with a step schedule; the paper's values (Adam 1e-4, weight decay 1e-7, lr halved after epoch 30)."""
-
-    lr: float = 1.0e-4
-    weight_decay: float = 1.0e-7
-    lr_milestones: list[int] = field(default_factory=lambda: [30])
-    """Epochs after which the learning rate is multiplied by ``lr_gamma``."""
-    lr_gamma: float = 0.5
 
 
 @dataclass
@@ -127,19 +119,11 @@ def store_part(store: Any, group: str, kind: str, entry: Entry[Any], as_option: 
         store.store(group=group, name=entry.name, node=node, provider="moedrive")
 
 
-DATAMODULE_DEFAULTS: dict[str, Any] = {
-    "batch_size": 32,
-    "eval_batch_size": None,
-    "num_workers": 0,
-    "pin_memory": None,
-}
-
-
 def store_datasets(store: Any, yaml_options: set[str]) -> None:
     """``data=<name>`` for every registered dataset without a YAML in ``conf/data/`` (plugins' datasets).
 
     The option sets ``data.dataset`` to the dataset's typed defaults and the loader options to
-    :data:`DATAMODULE_DEFAULTS` (override with ``data.batch_size=...``).
+    :class:`~moedrive.training.defaults.LoaderConfig`'s defaults (override with ``data.batch_size=...``).
     """
     from omegaconf import OmegaConf
 
@@ -150,7 +134,9 @@ def store_datasets(store: Any, yaml_options: set[str]) -> None:
         store.store(group=f"{SCHEMA_GROUP}/dataset", name=entry.name, node=node, provider="moedrive")
         if entry.name in yaml_options:
             continue
-        data = OmegaConf.create({"data": {"dataset": OmegaConf.structured(node), **DATAMODULE_DEFAULTS}})
+        data = OmegaConf.create(
+            {"data": {"dataset": OmegaConf.structured(node), **dataclasses.asdict(LoaderConfig())}}
+        )
         store.store(group="data", name=entry.name, node=data, package="_global_", provider="moedrive")
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from moedrive.registry import register_dataset
 from moedrive.subsets import (
     EMERGENCY_BRAKE,
     EXPERT_COLOURS,
@@ -67,6 +68,26 @@ class SyntheticConfig:
     """Also emit teacher feature/value targets (a fixed random projection of the waypoints) to exercise distillation."""
     augment: bool = False
     """Augment ``train`` images as Bench2DriveZoo's TCP does (:mod:`moedrive.data.augment`)."""
+
+    @classmethod
+    def from_dict(cls, options: Mapping[str, Any]) -> SyntheticConfig:
+        """The config from the ``data.dataset`` node's options (without ``name``); unknown keys are an error."""
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"synthetic data has no option(s) {unknown}; its options are {sorted(known)}")
+        return cls(**options)
+
+    @staticmethod
+    def check_node(node: Mapping[str, Any], name: str) -> None:
+        """The command line's check of the composed node: every split's sample count a positive integer."""
+        counts = node.get("num_samples")
+        if isinstance(counts, Mapping):
+            for split, value in counts.items():
+                if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                    raise ValueError(
+                        f"data.dataset.num_samples.{split}={value!r}: must be a positive integer"
+                    )
 
     def validate(self) -> None:
         """One-line errors naming the key (as ``data.dataset.<key>``) for values that cannot give data."""
@@ -116,6 +137,7 @@ def manoeuvre(subset: int, speed: float, times: np.ndarray) -> np.ndarray:
     return np.stack([forward, right], axis=-1).astype(np.float32)
 
 
+@register_dataset("synthetic", config=SyntheticConfig)
 class SyntheticDrivingDataset(Dataset):
     """In-memory synthetic samples following moedrive's batch contract (see :mod:`moedrive.types`)."""
 
@@ -206,11 +228,3 @@ class SyntheticDrivingDataset(Dataset):
             sample["teacher_feature"] = self.teacher[i, :1536].clamp_min(0)
             sample["teacher_value"] = self.teacher[i, 1536:]
         return sample
-
-
-def build_synthetic_dataset(cfg: dict[str, Any], split: str) -> SyntheticDrivingDataset:
-    known = set(SyntheticConfig.__dataclass_fields__)
-    unknown = sorted(set(cfg) - known)
-    if unknown:
-        raise ValueError(f"synthetic data has no option(s) {unknown}; its options are {sorted(known)}")
-    return SyntheticDrivingDataset(SyntheticConfig(**cfg), split)

@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader, Dataset
 from moedrive.data import build_dataset
 from moedrive.data.slots import loader_collate
 from moedrive.training.crash_safety import ResumableDataLoader, ResumableSampler, StopsWorkersAtExit
+from moedrive.training.defaults import LoaderConfig
 from moedrive.training.module import _plain
 
 
@@ -48,10 +49,8 @@ class DrivingDataModule(L.LightningDataModule):
 
     Args:
         dataset: the dataset config node (``name`` plus the dataset's options).
-        batch_size: training batch size (paper: 96).
-        eval_batch_size: batch size for validation/test/predict (default: ``batch_size``).
-        num_workers: loader workers; ``-1`` picks one per spare core.
-        pin_memory: pin host memory; ``None`` pins when CUDA is available.
+        batch_size, eval_batch_size, num_workers, pin_memory: the loader options; defaults and meaning in
+            :class:`~moedrive.training.defaults.LoaderConfig` (``num_workers=-1`` picks one per spare core).
         seed: the training shuffle's seed (epoch ``e`` is permuted with ``seed + e``); default: the dataset's
             ``seed`` or 0.
     """
@@ -59,10 +58,10 @@ class DrivingDataModule(L.LightningDataModule):
     def __init__(
         self,
         dataset: dict[str, Any],
-        batch_size: int = 96,
-        eval_batch_size: int | None = None,
-        num_workers: int = -1,
-        pin_memory: bool | None = None,
+        batch_size: int = LoaderConfig.batch_size,
+        eval_batch_size: int | None = LoaderConfig.eval_batch_size,
+        num_workers: int = LoaderConfig.num_workers,
+        pin_memory: bool | None = LoaderConfig.pin_memory,
         seed: int | None = None,
     ) -> None:
         super().__init__()

@@ -8,6 +8,7 @@ only (they load with ``torch.load(weights_only=True)``).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import lightning as L
@@ -18,10 +19,11 @@ from moedrive.models.encoders import pretrained_weights_disabled
 from moedrive.models.losses import LossWeights, compute_losses
 from moedrive.models.policy import build_policy
 from moedrive.models.routers import router_tau
+from moedrive.training.defaults import OptimizerConfig
 from moedrive.training.metrics import RoutingStats, WaypointL2, metrics_dict
 from moedrive.types import SCENARIO, SCENARIO_MULTI, WAYPOINTS, Batch, PolicyOutput
 
-DEFAULT_OPTIMIZER: dict[str, Any] = {"lr": 1e-4, "weight_decay": 1e-7, "lr_milestones": [30], "lr_gamma": 0.5}
+DEFAULT_OPTIMIZER: dict[str, Any] = dataclasses.asdict(OptimizerConfig())
 
 
 def _plain(value: Any) -> Any:

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from moedrive.data import SPLITS  # ``test`` is the validation clips again: the paper's open-loop evaluation
 from moedrive.data.bench2drive.cache import FrameCache
 from moedrive.data.bench2drive.camera import camera_folders, chw_array, open_camera_frames
 from moedrive.data.bench2drive.clips import resolve_val_clips, split_of
@@ -28,6 +29,7 @@ from moedrive.data.bench2drive.layout import CAMERA_DIR
 from moedrive.data.bench2drive.samples import NAN_HEADING_MODES
 from moedrive.data.bench2drive.stored import ScanOptions, load_index
 from moedrive.data.slots import batch_array
+from moedrive.registry import register_dataset
 from moedrive.subsets import SCENARIO_TABLES, SUBSETS, single_label
 from moedrive.types import (
     COMMAND,
@@ -44,8 +46,6 @@ from moedrive.types import (
 
 log = logging.getLogger(__name__)
 
-SPLITS = ("train", "val", "test")
-"""``test`` is the validation clips again: the paper's open-loop evaluation."""
 LABEL_RULES = ("duplicate", "last", "first")
 
 
@@ -111,6 +111,22 @@ class Bench2DriveConfig:
         config.validate()
         return config
 
+    @staticmethod
+    def check_node(node: Mapping[str, Any], name: str) -> None:
+        """The command line's checks of the composed ``data.dataset`` node (a missing value reads ``"???"``):
+        ``root`` set and a folder, ``max_samples`` a positive integer or null."""
+        root = node.get("root")
+        if str(root) in ("???", "", "None"):
+            raise ValueError(
+                f"data.dataset.root is not set: pass data.dataset.root=/path/to/Bench2Drive-base "
+                f"(or set BENCH2DRIVE_ROOT) for data={name}"
+            )
+        if not Path(str(root)).expanduser().is_dir():
+            raise ValueError(f"data.dataset.root={root}: no such folder")
+        cap = node.get("max_samples")
+        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, int) or cap <= 0):
+            raise ValueError(f"data.dataset.max_samples={cap!r}: must be a positive integer")
+
     def validate(self) -> None:
         if not self.root:
             raise ConfigError("bench2drive dataset needs 'root': the folder of Bench2Drive clip folders")
@@ -151,6 +167,7 @@ class Bench2DriveConfig:
         return ScanOptions(self.camera, bool(self.teacher), self.scenario_table, self.nan_heading)
 
 
+@register_dataset("bench2drive", config=Bench2DriveConfig)
 class Bench2DriveDataset(Dataset):
     """One split of an indexed Bench2Drive tree; ``dataset[k]`` is a sample dict per :mod:`moedrive.types`.
 
