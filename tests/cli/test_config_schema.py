@@ -108,3 +108,34 @@ def test_router_tau_abc_is_one_line_exit_2():
     assert result.returncode == 2
     last = result.stderr.strip().splitlines()[-1]  # run_moedrive shows tracebacks (HYDRA_FULL_ERROR=1)
     assert last.startswith("moedrive: error:") and "model.router.tau" in last and "Float" in last
+
+
+def test_loader_and_optimizer_defaults_have_one_home():
+    """A dataset without a YAML preset gets LoaderConfig's loader keys; the optimizer node is OptimizerConfig."""
+    from hydra.core.config_store import ConfigStore
+
+    from moedrive.cli.schema import SCHEMA_GROUP, store_datasets
+    from moedrive.registry import register_dataset
+    from moedrive.training import defaults
+
+    @dataclasses.dataclass
+    class _NoPresetConfig:
+        size: int = 3
+
+    register_dataset("no_preset_for_test", config=_NoPresetConfig)(type("NoPreset", (), {}))
+    store = ConfigStore.instance()
+    try:
+        store_datasets(store, yaml_options=set())
+        node = store.load("data/no_preset_for_test.yaml").node
+        data = OmegaConf.to_container(node)["data"]
+        assert data == {
+            "dataset": {"name": "no_preset_for_test", "size": 3},
+            **dataclasses.asdict(defaults.LoaderConfig()),
+        }
+        assert data["batch_size"] == 32 and data["num_workers"] == 0
+    finally:
+        DATASETS.unregister("no_preset_for_test")
+        store.repo["data"].pop("no_preset_for_test.yaml", None)
+        store.repo[SCHEMA_GROUP]["dataset"].pop("no_preset_for_test.yaml", None)
+    assert OptimizerConfig is defaults.OptimizerConfig
+    assert DEFAULT_OPTIMIZER == {"lr": 1e-4, "weight_decay": 1e-7, "lr_milestones": [30], "lr_gamma": 0.5}
