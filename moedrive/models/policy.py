@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from moedrive.models.encoders import ImageEncoder, MeasurementEncoder
-from moedrive.models.experts import RoutedBank
+from moedrive.models.experts import ExpertBank
 from moedrive.models.routers import Router
 from moedrive.registry import ENCODERS, EXPERTS, ROUTERS
 from moedrive.types import (
@@ -99,7 +99,7 @@ class DrivingPolicy(nn.Module):
         self.feature_dim = int(join[-1]) if join else int(join_in)
         """Width of the feature the router and the expert bank read (F, or the shared join's output)."""
         self.router: Router = ROUTERS.build(router, input_dim=self.feature_dim)
-        self.experts: RoutedBank = EXPERTS.build(
+        self.experts: ExpertBank = EXPERTS.build(
             experts, names=self.router.expert_names, input_dim=self.feature_dim
         )
         self.speed_head = _mlp(
@@ -146,7 +146,7 @@ class DrivingPolicy(nn.Module):
                 # An int index is the bank's constant-expert fast path (that expert's weights, no gather/sort).
                 index = (
                     expert
-                    if isinstance(self.experts, RoutedBank)
+                    if isinstance(self.experts, ExpertBank)
                     else torch.full_like(decision.assignment, expert)
                 )
                 dense[expert] = self.experts(feature, target_point, index)

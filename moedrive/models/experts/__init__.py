@@ -3,16 +3,17 @@
 By role:
 
 - :mod:`~moedrive.models.experts.layers`: the stacked / LoRA linear layers banks are built from;
-- :mod:`~moedrive.models.experts.dispatch`: :class:`RoutedBank`, how routed samples reach their experts;
-- :mod:`~moedrive.models.experts.gru`: TCP's trajectory planner (join MLP + GRU + heads): :class:`ExpertBank`
-  (the base of planner banks, built from :meth:`~ExpertBank.make_layer`) and the ``gru`` bank;
+- :mod:`~moedrive.models.experts.dispatch`: :class:`ExpertBank`, the base of every bank (any expert maths), and
+  how routed samples reach their experts;
+- :mod:`~moedrive.models.experts.gru`: TCP's trajectory planner (join MLP + GRU + heads): :class:`PlannerBank`
+  (an :class:`ExpertBank` of TCP planners, built from :meth:`~PlannerBank.make_layer`) and the ``gru`` bank;
 - :mod:`~moedrive.models.experts.lora`: one shared planner with LoRA adapters, the ``lora`` bank.
 
-The public names are re-exported here, so ``from moedrive.models.experts import ExpertBank`` keeps working.
+The public names are offered here: ``from moedrive.models.experts import ExpertBank, PlannerBank``.
 """
 
-from moedrive.models.experts.dispatch import DISPATCH_MODES, RoutedBank
-from moedrive.models.experts.gru import ExpertBank, GRUExpertBank, GRUExpertConfig
+from moedrive.models.experts.dispatch import DISPATCH_MODES, ExpertBank
+from moedrive.models.experts.gru import GRUExpertBank, GRUExpertConfig, PlannerBank
 from moedrive.models.experts.layers import (
     BankLayer,
     LoRALinear,
@@ -26,13 +27,13 @@ from moedrive.models.experts.lora import LoRAExpertBank, LoRAExpertConfig
 __all__ = [
     "DISPATCH_MODES",
     "BankLayer",
-    "ExpertBank",
+    "PlannerBank",
     "GRUExpertBank",
     "GRUExpertConfig",
     "LoRAExpertBank",
     "LoRAExpertConfig",
     "LoRALinear",
-    "RoutedBank",
+    "ExpertBank",
     "Segments",
     "StackedLinear",
     "WeightViews",

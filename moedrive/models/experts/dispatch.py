@@ -1,7 +1,7 @@
 """How routed samples reach their experts: the dispatch schemes of an expert bank.
 
-An :class:`RoutedBank` holds every expert of a policy with their weights stacked along a leading expert dimension
-(see :mod:`moedrive.models.experts.layers`):
+An :class:`ExpertBank` (the base of every expert bank, the ``experts`` registry's contract) holds every expert of
+a policy with their weights stacked along a leading expert dimension (see :mod:`moedrive.models.experts.layers`):
 
 - ``bank(feature, target_point, index)`` runs, for each sample ``b``, only expert ``index[b]``: unchosen experts
   do no work (a batch of one costs one expert, whatever the number of experts);
@@ -26,9 +26,9 @@ Dispatch (``experts.dispatch``):
 
 Every mode computes the same function (the tests pin agreement to 1e-5, gradients included) and reads only the
 weights of experts named in ``index``, whichever layers the expert has (the join MLP of the paper layout
-included). A subclass says what one expert computes, through two methods: :meth:`RoutedBank.decode` (the expert
+included). A subclass says what one expert computes, through two methods: :meth:`ExpertBank.decode` (the expert
 written once for layers applied through a callback, which each scheme supplies) and
-:meth:`RoutedBank.decode_expert` (one expert's own weights on rows that all belong to it).
+:meth:`ExpertBank.decode_expert` (one expert's own weights on rows that all belong to it).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def check_dispatch(dispatch: str) -> None:
         raise ValueError(f"model.experts.dispatch={dispatch!r}: use one of {DISPATCH_MODES}")
 
 
-class RoutedBank(nn.Module):
+class ExpertBank(nn.Module):
     """Base of expert banks: the experts of one policy, one per name, dispatched as the module docstring says.
 
     Subclasses build their layers and implement :meth:`decode` and :meth:`decode_expert`; ``config.dispatch``

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from moedrive.models.experts.dispatch import Apply, RoutedBank, check_dispatch
+from moedrive.models.experts.dispatch import Apply, ExpertBank, check_dispatch
 from moedrive.models.experts.layers import BankLayer, StackedLinear, WeightViews
 from moedrive.registry import register_expert
 from moedrive.types import NUM_WAYPOINTS, TEACHER_FEATURE_DIM, ExpertOutput
@@ -80,7 +80,7 @@ def check_planner_dims(cfg: GRUExpertConfig, input_dim: int) -> None:
         )
 
 
-class ExpertBank(RoutedBank):
+class PlannerBank(ExpertBank):
     """Base of TCP-planner banks: one trajectory planner per expert name, built from bank layers.
 
     A subclass picks the layer form with :meth:`make_layer` (``gru``: stacked, ``lora``: shared + adapters) and
@@ -180,7 +180,7 @@ class ExpertBank(RoutedBank):
 
 
 @register_expert("gru", config=GRUExpertConfig)
-class GRUExpertBank(ExpertBank):
+class GRUExpertBank(PlannerBank):
     """Independent TCP trajectory planners, one per expert (weights stacked)."""
 
     def make_layer(self, in_dim: int, out_dim: int, init_bound: float | None = None) -> StackedLinear:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from moedrive.models.experts.gru import ExpertBank, GRUExpertConfig
+from moedrive.models.experts.gru import GRUExpertConfig, PlannerBank
 from moedrive.models.experts.layers import LoRALinear
 from moedrive.registry import register_expert
 
@@ -33,7 +33,7 @@ class LoRAExpertConfig(GRUExpertConfig):
 
 
 @register_expert("lora", config=LoRAExpertConfig)
-class LoRAExpertBank(ExpertBank):
+class LoRAExpertBank(PlannerBank):
     """One shared TCP planner built from Linear layers with a LoRA adapter per (non-base) expert."""
 
     def __init__(self, config: LoRAExpertConfig, names: list[str], input_dim: int) -> None:
