@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
+import multiprocessing
 import os
+import signal
+import time
 
 import pytest
 
@@ -15,3 +20,41 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 @pytest.fixture
 def tiny_batch():
     return random_batch()
+
+
+def _live_children() -> dict[int, str]:
+    return {child.pid: child.name for child in multiprocessing.active_children() if child.pid}
+
+
+@pytest.fixture(autouse=True)
+def no_child_process_outlives_its_test():
+    """A test that leaves a multiprocessing child (a loader worker, a pool) running fails, naming it.
+
+    Loader workers ignore SIGTERM (moedrive.training.datamodule.worker_init): one still alive when pytest exits
+    makes multiprocessing's exit handler wait on it forever, and the run never ends (a CI timeout with every
+    test green). Children are given a moment and a garbage collection to go, as an iterator's finaliser would.
+    """
+    before = set(_live_children())
+    yield
+    left = {pid: name for pid, name in _live_children().items() if pid not in before}
+    deadline = time.monotonic() + 5.0
+    while left and time.monotonic() < deadline:
+        gc.collect()
+        time.sleep(0.1)
+        left = {pid: name for pid, name in _live_children().items() if pid not in before}
+    if left:
+        for pid in left:
+            _kill(pid)
+        pytest.fail(f"the test left {len(left)} child process(es) running: {sorted(left.values())}")
+
+
+def _kill(pid: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signal.SIGKILL)
+
+
+def pytest_unconfigure(config):
+    """Whatever child is still alive at the end is killed, so that the interpreter's exit cannot hang on it."""
+    for pid in _live_children():
+        _kill(pid)
+    multiprocessing.active_children()  # reap them

@@ -15,7 +15,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader, TensorDataset
 
 from moedrive.runs import RunError
-from moedrive.testing import run_moedrive
+from moedrive.testing import moedrive_in_process
 from moedrive.training.crash_safety import (
     AtomicCheckpointIO,
     Diverged,
@@ -148,7 +148,7 @@ def test_non_finite_validation_figure_never_becomes_best_or_last(tmp_path):
 
 
 def test_diverging_learning_rate_exits_1_naming_the_loss_and_leaves_strict_json(tmp_path):
-    result = run_moedrive(
+    result = moedrive_in_process(
         "fit", "experiment=geminus", "data=synthetic", "data.dataset.num_samples={train:64,val:16,test:16}",
         "data.batch_size=16", "trainer.max_epochs=2", "optimizer.lr=1e6", "trainer.enable_progress_bar=false",
         f"hydra.run.dir={tmp_path}", check=False,
@@ -236,3 +236,27 @@ def test_workers_of_loaders_still_held_at_exit_do_not_hang_the_interpreter():
     )
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.strip() == "exiting"
+
+
+def test_workers_of_an_iterator_freed_in_a_reference_cycle_are_ended(monkeypatch):
+    """The garbage collector runs the index queues' finalisers before the iterator's own, so the stop message
+    never reaches the workers; they ignore SIGTERM, so torch's fallback cannot end them: moedrive's loaders do."""
+    import gc
+
+    from moedrive.training.datamodule import DrivingDataModule
+
+    datamodule = DrivingDataModule(
+        {"name": "synthetic"}, batch_size=2, eval_batch_size=2, num_workers=1, seed=0
+    )
+    monkeypatch.setattr(datamodule, "dataset", lambda split: SignalDispositions())
+    loader = datamodule.val_dataloader()
+    iterator = iter(loader)
+    next(iterator)
+    workers = list(iterator._workers)
+    assert all(worker.is_alive() for worker in workers)
+    iterator.cycle = iterator  # freed only by the collector
+    del iterator, loader
+    gc.collect()
+    for worker in workers:
+        worker.join(timeout=15.0)
+    assert not any(worker.is_alive() for worker in workers)

@@ -22,6 +22,7 @@ import lightning as L
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
+from torch.utils.data.dataloader import _MultiProcessingDataLoaderIter
 from torch.utils.data.distributed import DistributedSampler
 
 log = logging.getLogger("moedrive")
@@ -68,13 +69,34 @@ def _stop_live_workers() -> None:
             iterator._shutdown_workers()
 
 
+class _EndsStragglers(_MultiProcessingDataLoaderIter):
+    """torch's multi-process iterator, whose shutdown ends a worker that did not stop in time with SIGKILL.
+
+    torch falls back to SIGTERM, which moedrive's workers ignore (:func:`moedrive.training.datamodule.worker_init`).
+    A worker misses its stop message when the garbage collector frees the iterator as part of a reference cycle:
+    the collector runs the index queues' finalisers (which end their feeder threads) before the iterator's own,
+    so the ``None`` it puts on each queue is never sent, and the worker would wait for indices until the
+    interpreter's exit handler hangs on it.
+    """
+
+    def _shutdown_workers(self) -> None:
+        super()._shutdown_workers()
+        for worker in getattr(self, "_workers", ()):
+            if worker.is_alive():
+                worker.kill()
+                worker.join(timeout=5.0)
+
+
 class StopsWorkersAtExit(DataLoader):
     """A ``DataLoader`` whose worker processes are shut down when the interpreter exits (see
-    :func:`_stop_live_workers`), whoever still holds its iterator."""
+    :func:`_stop_live_workers`), whoever still holds its iterator, and also when the iterator is freed by the
+    garbage collector (see :class:`_EndsStragglers`)."""
 
     def _get_iterator(self):  # type: ignore[override]
         global _EXIT_HOOK
         iterator = super()._get_iterator()
+        if type(iterator) is _MultiProcessingDataLoaderIter:
+            iterator.__class__ = _EndsStragglers
         if self.num_workers > 0:
             _LIVE_ITERATORS.add(iterator)
             if not _EXIT_HOOK:
