@@ -57,7 +57,7 @@ class LossWeights:
             if key not in values:
                 continue
             value = values.pop(key)
-            if float(value) != default:  # a checkpoint from before the move carries the default: harmless
+            if float(value) != default:  # the paper default given as a loss key changes nothing: accepted
                 raise ValueError(
                     f"loss.{key}={value}: this weight belongs to the router now; set model.router.{field}={value}"
                 )
@@ -75,7 +75,8 @@ ROUTER_OWNED: dict[str, tuple[str, float]] = {
     "scenario": ("scenario_weight", 1.0),
     "balance": ("balance_weight", 0.01),
 }
-"""Former ``loss:`` keys now in the router's config: ``loss key -> (router field, paper default)``."""
+"""``loss:`` keys whose weight the router's config owns: ``loss key -> (router field, paper default)``; any value
+but the default is refused, naming the router field."""
 
 
 def expert_terms(
