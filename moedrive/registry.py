@@ -250,10 +250,7 @@ def builtin_presets(kind: str) -> dict[str, str]:
     """``name -> conf/<group>/<name>.yaml`` of the YAML presets in the config groups of registry ``kind``."""
     from importlib import resources
 
-    try:
-        root = resources.files(CONFIG_PACKAGE)
-    except ModuleNotFoundError:  # pragma: no cover - a build without its configs
-        return {}
+    root = resources.files(CONFIG_PACKAGE)  # conf/, shipped in every build as moedrive.conf
     presets: dict[str, str] = {}
     for group in PRESET_GROUPS.get(kind, ()):
         folder = root.joinpath(*group.split("/"))

@@ -290,11 +290,9 @@ def check_dataset_values(dataset: Mapping[str, Any]) -> None:
 
 
 def check_model(cfg: DictConfig) -> None:
-    """The parts' own value checks (tau range, waypoint count, image size vs backbone), if they offer them."""
-    try:
-        from moedrive.models.policy import validate_model_config
-    except ImportError:  # pragma: no cover - parts without a validator
-        return
+    """The parts' own value checks (tau range, waypoint count, image size vs backbone)."""
+    from moedrive.models.policy import validate_model_config
+
     model = OmegaConf.to_container(cfg.model, resolve=True)
     image_size = OmegaConf.select(cfg, "data.dataset.image_size")
     try:
