@@ -52,6 +52,16 @@ def _module_level_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]
     return found
 
 
+def _resolve(name: str, is_package: bool, node: ast.ImportFrom) -> str:
+    base = node.module or ""
+    if node.level:
+        package = name if is_package else name.rpartition(".")[0]
+        for _ in range(node.level - 1):
+            package = package.rpartition(".")[0]
+        base = f"{package}.{base}" if base else package
+    return base
+
+
 def import_graph() -> dict[str, set[str]]:
     """moedrive module -> the moedrive modules its import runs (parent packages of each target included)."""
     modules = {_module_name(p): p for p in ROOT.rglob("*.py")}
@@ -63,12 +73,7 @@ def import_graph() -> dict[str, set[str]]:
             if isinstance(node, ast.Import):
                 candidates = [alias.name for alias in node.names]
             else:
-                base = node.module or ""
-                if node.level:
-                    package = name if is_package else name.rpartition(".")[0]
-                    for _ in range(node.level - 1):
-                        package = package.rpartition(".")[0]
-                    base = f"{package}.{base}" if base else package
+                base = _resolve(name, is_package, node)
                 candidates = [base] + [f"{base}.{alias.name}" for alias in node.names]
             for candidate in candidates:
                 if candidate in modules:
@@ -165,16 +170,6 @@ def layer_of(module: str) -> int | None:
             if (module == entry or under) and len(entry) > best:
                 best, found = len(entry), index
     return found
-
-
-def _resolve(name: str, is_package: bool, node: ast.ImportFrom) -> str:
-    base = node.module or ""
-    if node.level:
-        package = name if is_package else name.rpartition(".")[0]
-        for _ in range(node.level - 1):
-            package = package.rpartition(".")[0]
-        base = f"{package}.{base}" if base else package
-    return base
 
 
 def every_import_edge() -> dict[tuple[str, str], list[str]]:
