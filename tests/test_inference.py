@@ -292,3 +292,60 @@ def test_inference_agent_and_simulator_without_lightning(tmp_path: Path, tiny_ck
     }
     assert len(result["controls"]) == 3 and result["controls"][0] == [0.0, 0.0, 0.0]
     assert result["steps"] >= 20  # 2 s at 10 Hz
+
+
+def test_every_torch_load_in_moedrive_is_the_one_reader() -> None:
+    """Checkpoints and weights files are read by moedrive.checkpoints alone (safe loading, one-line errors)."""
+    import ast
+
+    import moedrive
+
+    root = Path(moedrive.__file__).parent
+    calls = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Attribute)
+                and node.func.attr == "load"
+                and isinstance(node.func.value, ast.Name)
+                and node.func.value.id == "torch"
+            ):
+                calls.append(f"{path.relative_to(root.parent).as_posix()}:{node.lineno}")
+    # load_torch_file (weights_only=True) and convert_checkpoint (the one trusted unpickling)
+    assert [c.rpartition(":")[0] for c in calls] == ["moedrive/checkpoints.py"] * 2, calls
+
+
+def test_the_reader_s_errors_reach_resume_and_the_backbone_weights_file(
+    tmp_path: Path, tiny_ckpt: Path
+) -> None:
+    from moedrive.checkpoints import load_torch_file
+    from moedrive.models.encoders import WeightsLoadError, load_state_dict_file
+    from moedrive.training.crash_safety import DamagedCheckpoint, inspect_checkpoint
+
+    checkpoint = torch.load(tiny_ckpt, weights_only=True)
+    checkpoint["note"] = TrainingNote("me", 1e-4)
+    pickled = tmp_path / "code.ckpt"
+    torch.save(checkpoint, pickled)
+    with pytest.raises(CheckpointRefusedError) as refused:
+        load_torch_file(pickled)
+    assert refused.value.reason.startswith("Weights only load failed")
+    size = pickled.stat().st_size
+    with pytest.raises(DamagedCheckpoint) as damaged:  # resume skips it as it skips a truncated file
+        inspect_checkpoint(pickled, for_resume=True)
+    assert str(damaged.value).startswith(
+        f"checkpoint {pickled} is damaged ({size} bytes, Weights only load failed"
+    )
+    with pytest.raises(WeightsLoadError) as weights:
+        load_state_dict_file(pickled)
+    assert str(weights.value).startswith(
+        f"could not read weights from {str(pickled)!r} (weights-only load): "
+    )
+    truncated = tmp_path / "cut.ckpt"
+    truncated.write_bytes(tiny_ckpt.read_bytes()[:4096])
+    with pytest.raises(
+        CheckpointError, match=r"cut\.ckpt: cannot read the checkpoint \(truncated or not a torch"
+    ):
+        load_torch_file(truncated)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_torch_file(tmp_path / "none.ckpt")
