@@ -9,6 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
+from moedrive.bench.loader_timing import DecodeTimer, LoaderTimer
 from moedrive.data.bench2drive.camera import (
     CorruptJpegError,
     check_jpeg,
@@ -18,7 +19,6 @@ from moedrive.data.bench2drive.camera import (
     to_chw_tensor,
 )
 from moedrive.data.bench2drive.generator import frame_image
-from moedrive.bench.loader_timing import DecodeTimer, LoaderTimer
 
 
 def _jpeg(tmp_path, size=(90, 160), name="f.jpg"):
