@@ -154,19 +154,6 @@ def remove_stale_temp_files(folder: str | Path) -> list[Path]:
     return removed
 
 
-def commit_temp(temp: Path, path: Path) -> None:
-    """fsync ``temp`` and rename it over ``path`` (atomic); removes ``temp`` and re-raises on failure."""
-    try:
-        with open(temp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            temp.unlink()
-        raise
-    _fsync_dir(path.parent)
-
-
 @contextlib.contextmanager
 def atomic_open(
     path: str | Path,
