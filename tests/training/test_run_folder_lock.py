@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from moedrive.runs import (
+from moedrive.run_folder import (
     RunFolderLock,
     RunFolderLocked,
     archive_logs,
@@ -21,7 +21,7 @@ from moedrive.runs import (
 )
 from moedrive.testing import run_moedrive
 
-HOLD = "import sys, time; from moedrive.runs import RunFolderLock; RunFolderLock(sys.argv[1]).acquire(); " \
+HOLD = "import sys, time; from moedrive.run_folder import RunFolderLock; RunFolderLock(sys.argv[1]).acquire(); " \
        "print('held', flush=True); time.sleep(600)"  # fmt: skip
 
 
@@ -87,7 +87,7 @@ def test_attempts_are_recorded_and_earlier_logs_archived(tmp_path):
 
 
 def test_an_attempt_handed_over_to_submitit_is_recorded_as_preempted(tmp_path):
-    from moedrive.runs import mark_handed_over, run_guard
+    from moedrive.run_folder import mark_handed_over, run_guard
 
     with pytest.raises(SystemExit), run_guard(tmp_path, "fit"):
         mark_handed_over()
