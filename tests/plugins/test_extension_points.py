@@ -15,7 +15,7 @@ import pytest
 
 from moedrive.registry import DATASETS, ROUTERS
 from moedrive.subsets import SUBSETS
-from moedrive.testing import QUIET, read_metrics, run_moedrive
+from moedrive.testing import QUIET, moedrive_in_process, read_metrics, run_moedrive
 
 pytestmark = pytest.mark.skipif(
     "scenario_subset" not in DATASETS, reason="needs plugins/moedrive-test-plugin installed (make install)"
@@ -23,7 +23,7 @@ pytestmark = pytest.mark.skipif(
 
 
 def test_plugin_dataset_and_router_with_its_own_loss_weight_train_in_a_fit(tmp_path):
-    run_moedrive(
+    moedrive_in_process(
         "fit", "experiment=vanilla_moe", "data=scenario_subset", "model/image_encoder=small",
         "model/router=entropy_gate", "model.router.entropy_weight=0.5", "data.dataset.scenarios=[merging,give_way]",
         "data.dataset.num_samples={train:64,val:48,test:16}", "data.batch_size=32", "trainer.max_epochs=1",
@@ -52,22 +52,22 @@ def test_plugin_dataset_and_router_with_its_own_loss_weight_train_in_a_fit(tmp_p
 
 
 def test_plugin_dataset_options_are_typed_at_composition():
-    result = run_moedrive("fit", "data=scenario_subset", "data.dataset.seed=abc", check=False)
+    result = moedrive_in_process("fit", "data=scenario_subset", "data.dataset.seed=abc", check=False)
     assert result.returncode == 2
-    last = result.stderr.strip().splitlines()[-1]  # run_moedrive shows tracebacks (HYDRA_FULL_ERROR=1)
+    last = result.stderr.strip().splitlines()[-1]  # with tracebacks shown (HYDRA_FULL_ERROR=1)
     assert last.startswith("moedrive: error:") and "data.dataset.seed" in last and "Integer" in last
 
 
 def test_plugins_list_matches_substrings_and_globs():
     assert ROUTERS.list("rout") == ["random_routing"]
     assert ROUTERS.list("*_aware") == ["dual_aware", "scenario_aware"]
-    out = run_moedrive("plugins", "list", "subset").stdout
+    out = moedrive_in_process("plugins", "list", "subset").stdout
     assert "scenario_subset" in out and "plugin moedrive-test-plugin" in out and "dual_aware" not in out
 
 
 @pytest.fixture
 def broken_plugin(tmp_path, monkeypatch):
-    """A distribution whose moedrive.plugins entry point names a module that does not exist."""
+    """(Subprocesses: entry points are read once per process.) A distribution whose moedrive.plugins entry point names a module that does not exist."""
     dist = tmp_path / "broken_parts-0.1.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-parts\nVersion: 0.1\n")
