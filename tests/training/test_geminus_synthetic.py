@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from moedrive.testing import QUIET, read_metrics, run_moedrive
+from moedrive.testing import QUIET, moedrive_in_process, read_metrics
 
 DATA = ["data=synthetic", "data.dataset.num_samples={train:640,val:200,test:400}"]
 
@@ -13,14 +13,9 @@ DATA = ["data=synthetic", "data.dataset.num_samples={train:640,val:200,test:400}
 @pytest.fixture(scope="module")
 def geminus_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("geminus")
-    run_moedrive(  # the paper layout (each expert owns its join); on a loaded 2-core machine this takes minutes
-        "fit",
-        "experiment=geminus",
-        *DATA,
-        "trainer.max_epochs=6",
-        f"hydra.run.dir={run_dir}",
-        *QUIET,
-        timeout=1500,
+    # the paper layout (each expert owns its join); in process: what is shown is the figures, not the process
+    moedrive_in_process(
+        "fit", "experiment=geminus", *DATA, "trainer.max_epochs=6", f"hydra.run.dir={run_dir}", *QUIET
     )
     return run_dir
 
@@ -28,7 +23,7 @@ def geminus_run(tmp_path_factory):
 def _test(run_dir, tmp_path, *overrides):
     out = tmp_path / "test"
     ckpt = run_dir / "checkpoints" / "last.ckpt"
-    run_moedrive(
+    moedrive_in_process(
         "test", "experiment=geminus", *DATA, f"ckpt_path={ckpt}", f"hydra.run.dir={out}", *QUIET, *overrides
     )
     metrics = read_metrics(out)

@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -19,7 +18,7 @@ from moedrive.run_folder import (
     metrics_path,
     read_attempts,
 )
-from moedrive.testing import run_moedrive
+from moedrive.testing import moedrive_in_process, run_moedrive
 
 HOLD = "import sys, time; from moedrive.run_folder import RunFolderLock; RunFolderLock(sys.argv[1]).acquire(); " \
        "print('held', flush=True); time.sleep(600)"  # fmt: skip
@@ -52,13 +51,13 @@ def test_second_process_is_refused_naming_the_pid_and_a_dead_holder_is_taken_ove
 def test_fit_on_a_folder_in_use_exits_1_with_one_line(tmp_path):
     holder = hold_lock(tmp_path)
     try:
-        started = time.time()
         result = run_moedrive("fit", "experiment=single_expert", "data=synthetic", f"hydra.run.dir={tmp_path}",
-                              check=False)  # fmt: skip
+                              check=False, timeout=300)  # fmt: skip
+        refused_while_held = holder.poll() is None  # refused at once: it did not wait for the holder to end
     finally:
         holder.kill()
         holder.wait()
-    assert result.returncode == 1
+    assert refused_while_held and result.returncode == 1
     errors = [line for line in result.stderr.splitlines() if line.startswith("moedrive: error:")]
     assert errors == [
         f"moedrive: error: run folder {tmp_path} is in use by PID {holder.pid} on {os.uname().nodename} since "
@@ -66,7 +65,6 @@ def test_fit_on_a_folder_in_use_exits_1_with_one_line(tmp_path):
         + f" (lock {tmp_path / '.lock'}); wait for it to finish, stop it, or pick another folder (hydra.run.dir=...)"
     ]
     assert not (tmp_path / "checkpoints").exists() and not (tmp_path / "attempts.json").exists()
-    assert time.time() - started < 300
 
 
 def test_attempts_are_recorded_and_earlier_logs_archived(tmp_path):
@@ -119,7 +117,9 @@ def test_test_in_the_fits_folder_records_the_checkpoint_and_keeps_metrics_json(b
     fit_metrics = (run / "metrics.json").read_bytes()
     fit_config = (run / "config.yaml").read_bytes()
     last = run / "checkpoints" / "last.ckpt"
-    run_moedrive("test", f"ckpt_path={last}", f"hydra.run.dir={run}", "trainer.enable_progress_bar=false")
+    moedrive_in_process(
+        "test", f"ckpt_path={last}", f"hydra.run.dir={run}", "trainer.enable_progress_bar=false"
+    )
     assert (run / "metrics.json").read_bytes() == fit_metrics
     assert (run / "config.yaml").read_bytes() == fit_config  # the fit's resume rule still reads its own
     assert (run / "config-test.yaml").is_file()
