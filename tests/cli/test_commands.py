@@ -1,4 +1,5 @@
-"""The user-facing command lines of the core issue, run as a user runs them (subprocesses)."""
+"""The user-facing command lines of the core issue: in this process (``moedrive.cli.main.main``) where the
+figures and files are the point; in subprocesses where the process is (DDP, kill -9, the same seed twice)."""
 
 from __future__ import annotations
 
@@ -11,14 +12,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from moedrive.testing import QUIET, read_metrics, run_moedrive
+from moedrive.testing import QUIET, moedrive_in_process, read_metrics, run_moedrive
 
 TINY = ["data.dataset.num_samples={train:64,val:32,test:32}", "trainer.max_epochs=1", *QUIET]
 METRIC_KEYS = {"l2", "l2_avg", "router_accuracy", "expert_utilization"}
 
 
 def test_bad_router_name_fails_with_a_hint(tmp_path):
-    result = run_moedrive(
+    result = moedrive_in_process(
         "fit", "experiment=geminus", "data=synthetic", "model/router=dual_awar", check=False
     )
     assert result.returncode != 0
@@ -26,7 +27,7 @@ def test_bad_router_name_fails_with_a_hint(tmp_path):
 
 
 def test_plugins_list_shows_builtins_and_the_example_plugin():
-    out = run_moedrive("plugins", "list").stdout
+    out = moedrive_in_process("plugins", "list").stdout
     for name in ("timm", "tcp_measurement", "single", "topk", "scenario_aware", "dual_aware", "gru", "lora"):
         assert f" {name} " in out
     plugin_line = next(line for line in out.splitlines() if "random_routing" in line)
@@ -35,7 +36,7 @@ def test_plugins_list_shows_builtins_and_the_example_plugin():
 
 def test_ablation_multirun_writes_four_runs_with_metrics(tmp_path):
     sweep = tmp_path / "sweep"
-    result = run_moedrive(
+    result = moedrive_in_process(
         "fit", "-m", "experiment=single_expert,vanilla_moe,scenario_moe,geminus", "data=synthetic",
         f"hydra.sweep.dir={sweep}", *TINY,
     )  # fmt: skip
@@ -61,15 +62,17 @@ def test_ablation_multirun_writes_four_runs_with_metrics(tmp_path):
 
 
 def test_checkpoints_load_weights_only_with_plain_hyperparameters(tmp_path):
-    run_moedrive("fit", "experiment=geminus_lora", "data=synthetic", f"hydra.run.dir={tmp_path}", *TINY)
+    moedrive_in_process(
+        "fit", "experiment=geminus_lora", "data=synthetic", f"hydra.run.dir={tmp_path}", *TINY
+    )
     checkpoint = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
     assert checkpoint["hyper_parameters"]["model"]["experts"]["name"] == "lora"
     assert type(checkpoint["hyper_parameters"]["model"]) is dict
 
 
 def test_example_plugin_router_trains_in_a_real_fit(tmp_path):
-    run_moedrive("fit", "experiment=vanilla_moe", "model/router=random_routing", "data=synthetic",
-                 f"hydra.run.dir={tmp_path}", *TINY)  # fmt: skip
+    moedrive_in_process("fit", "experiment=vanilla_moe", "model/router=random_routing", "data=synthetic",
+                        f"hydra.run.dir={tmp_path}", *TINY)  # fmt: skip
     utilization = read_metrics(tmp_path)["expert_utilization"]
     assert list(utilization) == [f"random_{i}" for i in range(5)]
     assert sum(utilization.values()) == pytest.approx(1.0) and min(utilization.values()) > 0
@@ -89,13 +92,13 @@ def test_ddp_cpu_with_two_processes_finishes_an_epoch(tmp_path):
 
 def test_fit_killed_mid_epoch_resumes_to_the_same_step_count(tmp_path):
     args = [
-        "fit", "experiment=single_expert", "data=synthetic", "data.dataset.num_samples={train:960,val:32,test:32}",
+        "fit", "experiment=single_expert", "data=synthetic", "data.dataset.num_samples={train:320,val:32,test:32}",
         "data.batch_size=16", "trainer.max_epochs=2", "checkpoint.every_n_train_steps=5", *QUIET,
     ]  # fmt: skip
     reference = tmp_path / "reference"
-    run_moedrive(*args, f"hydra.run.dir={reference}")
+    moedrive_in_process(*args, f"hydra.run.dir={reference}")
     steps = read_metrics(reference)["global_step"]
-    assert steps == 2 * 960 // 16
+    assert steps == 2 * 320 // 16
 
     killed = tmp_path / "killed"
     held = tmp_path / "held"  # HoldAtStep: killed at step 10 exactly, however loaded the machine is
@@ -113,7 +116,7 @@ def test_fit_killed_mid_epoch_resumes_to_the_same_step_count(tmp_path):
     assert last.exists() and not (killed / "metrics.json").exists()
     assert torch.load(last, weights_only=True, map_location="cpu")["global_step"] == 10  # within epoch 0
 
-    resumed = run_moedrive(*args, f"hydra.run.dir={killed}")
+    resumed = moedrive_in_process(*args, f"hydra.run.dir={killed}")
     assert "resuming from" in resumed.stdout + resumed.stderr
     assert read_metrics(killed)["global_step"] == steps
 

@@ -1,4 +1,5 @@
-"""``logger=`` and ``callbacks=`` config groups, run as a user runs them (subprocesses)."""
+"""``logger=`` and ``callbacks=`` config groups through the command line (``moedrive.cli.main.main`` in this
+process: the files each logger writes are the point, not the process)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 import yaml
 
 from moedrive.cli.trainer_parts import build_callbacks, progress_bar
-from moedrive.testing import QUIET, read_metrics, run_moedrive
+from moedrive.testing import QUIET, moedrive_in_process, read_metrics
 
 TINY = [
     "experiment=single_expert",
@@ -24,7 +25,7 @@ TINY = [
 
 
 def _fit(run_dir: Path, *extra: str, check: bool = True):
-    return run_moedrive("fit", *TINY, f"hydra.run.dir={run_dir}", *extra, check=check)
+    return moedrive_in_process("fit", *TINY, f"hydra.run.dir={run_dir}", *extra, check=check)
 
 
 def _tensorboard_scalars(folder: Path) -> dict[str, list[float]]:
@@ -95,7 +96,7 @@ def test_logger_mlflow_works_as_installed_with_a_sqlite_store_in_the_run_folder(
     monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     run_dir = tmp_path / "experiment=single_expert,seed=0"
-    run_moedrive("fit", *TINY, f"hydra.run.dir='{run_dir}'", "logger=mlflow", cwd=tmp_path)
+    moedrive_in_process("fit", *TINY, f"hydra.run.dir='{run_dir}'", "logger=mlflow", cwd=tmp_path)
     assert (run_dir / "mlflow.db").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == [run_dir.name]  # no ./mlruns beside the run
     client = MlflowClient(tracking_uri=f"sqlite:///{run_dir}/mlflow.db")
@@ -144,7 +145,7 @@ class TouchOnFitEnd(Callback):
 
 def test_a_user_callback_added_on_the_command_line_runs(tmp_path, monkeypatch):
     (tmp_path / "my_callbacks.py").write_text(USER_CALLBACK)
-    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    monkeypatch.syspath_prepend(str(tmp_path))  # as PYTHONPATH=... for a fresh process
     marker = tmp_path / "marker.txt"
     _fit(
         tmp_path / "run",

@@ -1,5 +1,6 @@
 """Run folders of single runs and sweeps, resume only of the same run, evaluation from a checkpoint's own
-config: run as a user runs them (subprocesses), plus the naming rules as units."""
+config: through the command line (``moedrive.cli.main.main`` in this process: the folders and files are the
+point, not the process), plus the naming rules as units."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from moedrive.cli.run_config import (
     resume_decision,
     swept_keys,
 )
-from moedrive.testing import QUIET, read_metrics, run_moedrive
+from moedrive.testing import QUIET, moedrive_in_process, read_metrics
 
 TINY = [
     "data=synthetic",
@@ -99,7 +100,7 @@ def test_checkpoint_config_is_the_base_and_dotted_overrides_apply_on_top():
 # -- as a user runs them ----------------------------------------------------------------------------------
 def test_two_sweeps_into_one_folder_train_their_own_runs(tmp_path):
     sweep = tmp_path / "sweep"
-    run_moedrive("fit", "-m", "experiment=geminus", "seed=0,1", *TINY, f"hydra.sweep.dir={sweep}")
+    moedrive_in_process("fit", "-m", "experiment=geminus", "seed=0,1", *TINY, f"hydra.sweep.dir={sweep}")
     seeds = [read_metrics(sweep / f"experiment=geminus,seed={s}") for s in (0, 1)]
     assert seeds[0]["l2_avg"] != seeds[1]["l2_avg"]  # two trained runs, not one resumed twice
     first = json.loads((sweep / "ablation.json").read_text())
@@ -108,7 +109,7 @@ def test_two_sweeps_into_one_folder_train_their_own_runs(tmp_path):
     mean = first["seed_groups"][0]["l2_avg"]["mean"]
     assert mean == pytest.approx((seeds[0]["l2_avg"] + seeds[1]["l2_avg"]) / 2)
 
-    result = run_moedrive(
+    result = moedrive_in_process(
         "fit", "-m", "experiment=single_expert", "optimizer.lr=0.001,0.003", *TINY, f"hydra.sweep.dir={sweep}"
     )
     assert "resuming" not in result.stdout + result.stderr
@@ -127,9 +128,9 @@ def test_two_sweeps_into_one_folder_train_their_own_runs(tmp_path):
 
 def test_resume_refuses_another_config_and_evaluation_uses_the_checkpoints(tmp_path):
     run_dir = tmp_path / "run"
-    run_moedrive("fit", "experiment=single_expert", *TINY, f"hydra.run.dir={run_dir}")
+    moedrive_in_process("fit", "experiment=single_expert", *TINY, f"hydra.run.dir={run_dir}")
     saved_config = (run_dir / "config.yaml").read_text()
-    refused = run_moedrive(
+    refused = moedrive_in_process(
         "fit", "experiment=single_expert", *TINY, "seed=5", f"hydra.run.dir={run_dir}", check=False
     )
     assert refused.returncode == 2 and "seed: 0 -> 5" in refused.stderr and "resume=false" in refused.stderr
@@ -139,7 +140,7 @@ def test_resume_refuses_another_config_and_evaluation_uses_the_checkpoints(tmp_p
     assert checkpoint["moedrive"]["config"]["experiment_name"] == "single_expert"
 
     # no experiment=: the checkpoint's own config (SingleExpert, its data sizes) is the base
-    out = run_moedrive(
+    out = moedrive_in_process(
         "test", f"ckpt_path={run_dir}/checkpoints/last.ckpt", *QUIET, cwd=tmp_path
     )  # fmt: skip
     test_dir = tmp_path / "outputs" / "test" / "single_expert_synthetic,run"  # named by the checkpoint's run
@@ -148,7 +149,7 @@ def test_resume_refuses_another_config_and_evaluation_uses_the_checkpoints(tmp_p
     assert metrics["experiment"] == "single_expert" and list(metrics["expert_utilization"]) == ["global"]
     assert metrics["num_samples"] == 32  # the checkpoint's data.dataset.num_samples.test
 
-    mismatch = run_moedrive(
+    mismatch = moedrive_in_process(
         "test", "experiment=geminus", f"ckpt_path={run_dir}/checkpoints/last.ckpt", cwd=tmp_path, check=False
     )
     assert mismatch.returncode == 2 and "model.router.name: 'single' -> 'dual_aware'" in mismatch.stderr
@@ -156,14 +157,16 @@ def test_resume_refuses_another_config_and_evaluation_uses_the_checkpoints(tmp_p
 
 def test_paths_with_run_folder_characters_reach_hydra_quoted(tmp_path):
     sweep = tmp_path / "s"
-    run_moedrive("fit", "-m", "experiment=single_expert", "seed=3,4", *TINY, f"hydra.sweep.dir={sweep}")
+    moedrive_in_process(
+        "fit", "-m", "experiment=single_expert", "seed=3,4", *TINY, f"hydra.sweep.dir={sweep}"
+    )
     ckpt = sweep / "experiment=single_expert,seed=3" / "checkpoints" / "last.ckpt"
     assert ckpt.is_file()
-    out = run_moedrive("test", "data=synthetic", f"ckpt_path={ckpt}", *QUIET, cwd=tmp_path)
+    out = moedrive_in_process("test", "data=synthetic", f"ckpt_path={ckpt}", *QUIET, cwd=tmp_path)
     assert "test done" in out.stdout
     # the two seeds' evaluations live in two folders, named by their checkpoint's run (they were one folder)
     other = sweep / "experiment=single_expert,seed=4" / "checkpoints" / "last.ckpt"
-    run_moedrive("test", "data=synthetic", f"ckpt_path={other}", *QUIET, cwd=tmp_path)
+    moedrive_in_process("test", "data=synthetic", f"ckpt_path={other}", *QUIET, cwd=tmp_path)
     tested = {}
     for seed in (3, 4):
         folder = tmp_path / "outputs" / "test" / f"single_expert_synthetic,seed={seed}"
@@ -196,17 +199,19 @@ def test_evaluation_needs_no_imagenet_file_the_checkpoint_has_every_weight(tmp_p
     torch.save(timm.create_model("test_resnet", num_classes=256).state_dict(), weights)
     run_dir = tmp_path / "run"
     pretrained = ["model.image_encoder.pretrained=true", f"model.image_encoder.weights_path={weights}"]
-    run_moedrive("fit", "experiment=single_expert", *TINY, *pretrained, f"hydra.run.dir={run_dir}")
+    moedrive_in_process("fit", "experiment=single_expert", *TINY, *pretrained, f"hydra.run.dir={run_dir}")
     weights.unlink()
-    out = run_moedrive("test", f"ckpt_path={run_dir}/checkpoints/last.ckpt", *QUIET, cwd=tmp_path)
+    out = moedrive_in_process("test", f"ckpt_path={run_dir}/checkpoints/last.ckpt", *QUIET, cwd=tmp_path)
     assert "test done" in out.stdout
-    refused = run_moedrive("fit", "experiment=single_expert", *TINY, *pretrained, cwd=tmp_path, check=False)
+    refused = moedrive_in_process(
+        "fit", "experiment=single_expert", *TINY, *pretrained, cwd=tmp_path, check=False
+    )
     assert refused.returncode == 2 and str(weights) in refused.stderr  # a fresh fit does need the file
 
 
 def test_a_failed_job_is_one_marked_row_and_the_multirun_exits_nonzero(tmp_path):
     sweep = tmp_path / "sweep"
-    result = run_moedrive(
+    result = moedrive_in_process(
         "fit", "-m", "experiment=single_expert", "data.batch_size=16,0", f"hydra.sweep.dir={sweep}", *TINY,
         check=False,
     )  # fmt: skip
@@ -244,7 +249,7 @@ def test_optuna_minimises_the_fits_monitored_metric(tmp_path):
     import yaml
 
     sweep = tmp_path / "optuna"
-    result = run_moedrive(
+    result = moedrive_in_process(
         "fit", "-m", "experiment=geminus", "optimizer.lr=interval(1e-4,1e-2)", "hydra/sweeper=optuna",
         "hydra.sweeper.n_trials=3", "hydra.sweeper.sampler.seed=0", f"hydra.sweep.dir={sweep}", *TINY,
     )  # fmt: skip
@@ -276,12 +281,14 @@ def test_the_shipped_optuna_example_composes_lr_and_tau(tmp_path):
 
 def test_a_finished_fit_rerun_with_another_logger_says_already_finished(tmp_path):
     run = tmp_path / "run"
-    run_moedrive("fit", "experiment=single_expert", f"hydra.run.dir={run}", *TINY)
+    moedrive_in_process("fit", "experiment=single_expert", f"hydra.run.dir={run}", *TINY)
     before = read_metrics(run)
     last = run / "checkpoints" / "last.ckpt"
     stamp = last.stat().st_mtime_ns
 
-    again = run_moedrive("fit", "experiment=single_expert", f"hydra.run.dir={run}", "logger=none", *TINY)
+    again = moedrive_in_process(
+        "fit", "experiment=single_expert", f"hydra.run.dir={run}", "logger=none", *TINY
+    )
     out = again.stdout + again.stderr
     said = [line for line in out.splitlines() if "already finished" in line]
     assert said == [
@@ -295,7 +302,7 @@ def test_a_finished_fit_rerun_with_another_logger_says_already_finished(tmp_path
         k: before[k] for k in ("l2", "l2_avg", "global_step")
     }
     # a longer run is not finished: it resumes and trains the second epoch
-    longer = run_moedrive(
+    longer = moedrive_in_process(
         "fit", "experiment=single_expert", f"hydra.run.dir={run}", *TINY, "trainer.max_epochs=2"
     )
     assert "resuming from" in longer.stdout + longer.stderr
