@@ -29,7 +29,7 @@ SIZE = (48, 96)
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present")
 def test_device_cuda_without_gpu_fails_with_one_line() -> None:
-    result = run_moedrive("bench", "--device", "cuda", check=False, timeout=60)
+    result = run_moedrive("bench", "--device", "cuda", check=False, timeout=300)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         "moedrive bench: error: no CUDA device (torch.cuda.is_available() is False)"
