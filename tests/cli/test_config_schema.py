@@ -124,6 +124,13 @@ def test_loader_and_optimizer_defaults_have_one_home():
 
     register_dataset("no_preset_for_test", config=_NoPresetConfig)(type("NoPreset", (), {}))
     store = ConfigStore.instance()
+    # store_datasets re-stores every dataset's node (as if none had a YAML): put the store back afterwards, or
+    # later compositions in this process merge a preset with another copy of its schema class and fail
+    groups = (
+        store.repo.setdefault("data", {}),
+        store.repo.setdefault(SCHEMA_GROUP, {}).setdefault("dataset", {}),
+    )
+    saved = [dict(group) for group in groups]
     try:
         store_datasets(store, yaml_options=set())
         node = store.load("data/no_preset_for_test.yaml").node
@@ -135,7 +142,8 @@ def test_loader_and_optimizer_defaults_have_one_home():
         assert data["batch_size"] == 32 and data["num_workers"] == 0
     finally:
         DATASETS.unregister("no_preset_for_test")
-        store.repo["data"].pop("no_preset_for_test.yaml", None)
-        store.repo[SCHEMA_GROUP]["dataset"].pop("no_preset_for_test.yaml", None)
+        for group, before in zip(groups, saved):
+            group.clear()
+            group.update(before)
     assert OptimizerConfig is defaults.OptimizerConfig
     assert DEFAULT_OPTIMIZER == {"lr": 1e-4, "weight_decay": 1e-7, "lr_milestones": [30], "lr_gamma": 0.5}
