@@ -57,11 +57,12 @@ QUIET = ["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=1"]
 def run_moedrive(
     *args: str, cwd: Path | str | None = None, timeout: float = 600, check: bool = True, **popen: Any
 ):
-    """Run the installed ``moedrive`` command in a subprocess (as a user would)."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "HYDRA_FULL_ERROR": "1"}
-    cmd = [sys.executable, "-m", "moedrive.cli.main", *args]
-    result = subprocess.run(
-        cmd, cwd=cwd or os.getcwd(), env=env, capture_output=True, text=True, timeout=timeout, **popen
+    """Run the installed ``moedrive`` command in a subprocess (as a user would), through the package's one
+    runner (:mod:`moedrive.pipeline.runner`), with Hydra's full errors."""
+    from moedrive.pipeline import runner
+
+    result = runner.run(
+        *args, env={"HYDRA_FULL_ERROR": "1"}, cwd=cwd or os.getcwd(), capture=True, timeout=timeout, **popen
     )
     if check and result.returncode != 0:
         raise AssertionError(

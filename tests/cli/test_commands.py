@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import torch
 
+from moedrive.pipeline import runner
 from moedrive.testing import QUIET, moedrive_in_process, read_metrics, run_moedrive
 
 TINY = ["data.dataset.num_samples={train:64,val:32,test:32}", "trainer.max_epochs=1", *QUIET]
@@ -104,8 +104,9 @@ def test_fit_killed_mid_epoch_resumes_to_the_same_step_count(tmp_path):
     held = tmp_path / "held"  # HoldAtStep: killed at step 10 exactly, however loaded the machine is
     hold = ["+callbacks.hold._target_=moedrive.testing.HoldAtStep", "+callbacks.hold.step=10",
             f"+callbacks.hold.marker={held}"]  # fmt: skip
-    cmd = [sys.executable, "-m", "moedrive.cli.main", *args, *hold, f"hydra.run.dir={killed}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = runner.start(
+        *args, *hold, f"hydra.run.dir={killed}", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None and not held.exists():
         time.sleep(0.05)

@@ -14,6 +14,7 @@ import torch
 from omegaconf import OmegaConf
 
 from moedrive.cli.main import main
+from moedrive.pipeline import runner
 from moedrive.testing import QUIET, moedrive_in_process
 
 TINY = [
@@ -203,8 +204,7 @@ def test_debug_shows_the_traceback_and_the_shell_sees_exit_status_2(tmp_path):
     """The one case run as a user runs it (``python -m moedrive.cli.main``: main's status through sys.exit)."""
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
     result = subprocess.run(
-        [sys.executable, "-m", "moedrive.cli.main", "fit", "data=synthetic", "trainer.max_epochs=abc", "--debug",
-         f"hydra.run.dir={tmp_path}"],
+        runner.command("fit", "data=synthetic", "trainer.max_epochs=abc", "--debug", f"hydra.run.dir={tmp_path}"),
         capture_output=True, text=True, env=env, timeout=300,
     )  # fmt: skip
     assert result.returncode == 2 and "Traceback" in result.stderr and "trainer.max_epochs" in result.stderr

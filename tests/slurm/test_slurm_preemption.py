@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 
 import pytest
 
+from moedrive.pipeline import runner
 from moedrive.testing import QUIET, read_metrics, run_moedrive
 
 ARGS = [
@@ -42,9 +42,8 @@ def uninterrupted(tmp_path_factory, flat):
 
 
 def _start(sweep, marker, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "moedrive.cli.main", "fit", "-m", *ARGS, *ON_CLUSTER, *_hold(marker)]
-    cmd += [f"hydra.sweep.dir={sweep}", *extra]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    args = ["fit", "-m", *ARGS, *ON_CLUSTER, *_hold(marker), f"hydra.sweep.dir={sweep}", *extra]
+    return runner.start(*args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 def _wait_for(marker, proc: subprocess.Popen, timeout_s: float = 240) -> None:

@@ -7,15 +7,15 @@ with exactly its figures. 128 samples in batches of 16: 8 steps per epoch, 2 epo
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from moedrive.pipeline import runner
 
 STEPS_PER_EPOCH = 8
 EPOCHS = 2
@@ -86,12 +86,10 @@ def start_fit(
         extra = (*extra, *hold_args(run_dir, hold_at))
     if hold_in_validation is not None:
         extra = (*extra, *hold_in_validation_args(run_dir, hold_in_validation))
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "HYDRA_FULL_ERROR": "1"}
-    cmd = [sys.executable, "-m", "moedrive.cli.main", *fit_args(run_dir, *extra)]
     log = open(Path(str(run_dir) + ".log"), "w")  # noqa: SIM115 - closed with the process
-    return subprocess.Popen(
-        cmd, env=env, stdout=log, stderr=subprocess.STDOUT, text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    return runner.start(
+        *fit_args(run_dir, *extra), env={"HYDRA_FULL_ERROR": "1"}, stdout=log, stderr=subprocess.STDOUT,
+        text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
 
 
