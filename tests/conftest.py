@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import logging
 import multiprocessing
 import os
 import signal
@@ -58,3 +59,24 @@ def pytest_unconfigure(config):
     for pid in _live_children():
         _kill(pid)
     multiprocessing.active_children()  # reap them
+
+
+def _own_handlers(logger: logging.Logger) -> list[logging.Handler]:
+    """The handlers on ``logger`` that are not pytest's (its capture handlers come and go with each phase)."""
+    return [h for h in logger.handlers if not type(h).__module__.startswith("_pytest")]
+
+
+@pytest.fixture(autouse=True)
+def logging_handlers_do_not_outlive_their_test():
+    """Handlers a test's in-process run added to the root logger (Hydra's job log file and console) are closed
+    and removed when it ends: left behind, every later log record of the session is written to a file of a
+    deleted temp folder (an error at the next warning) or to a closed captured stream."""
+    root = logging.getLogger()
+    before = set(_own_handlers(root))
+    level = root.level
+    yield
+    for handler in _own_handlers(root):
+        if handler not in before:
+            root.removeHandler(handler)
+            handler.close()
+    root.setLevel(level)
