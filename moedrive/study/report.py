@@ -1,9 +1,9 @@
 """The study's report: Table III with intervals, the pairwise table, the tau curve, the paper side by side.
 
 :func:`build_report` turns the closed-loop records of every (variant, seed) model into per-route score matrices
-and hands them to :mod:`moedrive.study.stats`; every overall figure is also recomputed from the same records with
-:func:`moedrive.evaluation.b2d_score.score_results` (the Bench2Drive scorer) and the two must agree, so the
-intervals describe exactly the numbers the scorer reports. :func:`write` writes ``report.json``, ``report.md``
+and hands them to :mod:`moedrive.study.stats`; the matrices are the per-route shares of the one closed-loop metric,
+:func:`moedrive.evaluation.score.closed_loop_score`, whose means are the figures ``moedrive b2d-score`` reports
+(each model's are kept under ``scorer``). :func:`write` writes ``report.json``, ``report.md``
 (:mod:`moedrive.study.markdown`) and the plots (:mod:`moedrive.study.plots`).
 """
 
@@ -61,15 +61,10 @@ def ability_mask(records: Sequence[Mapping[str, Any]], ability: str) -> np.ndarr
     return np.array([ability in route_abilities(r["scenario_name"], "embedded") for r in records])
 
 
-def _check_scores(label: str, records: Sequence[Mapping[str, Any]], scores: Mapping[str, np.ndarray]) -> dict:
+def _scorer(label: str, records: Sequence[Mapping[str, Any]]) -> dict:
+    """``moedrive b2d-score``'s figures for one model's records (the report's ``scorer`` key)."""
     data = {"_checkpoint": {"records": list(records), "progress": [len(records), len(records)]}}
-    official = score_results(data, len(records), abilities="embedded", source=label)
-    for key, vec in (("driving_score", scores["ds"]), ("success_rate", scores["success"])):
-        if not math.isclose(official[key], float(vec.mean()), abs_tol=1e-6):
-            raise StudyError(
-                f"{label}: {key} {vec.mean()} from the records but {official[key]} from score_results"
-            )
-    return official
+    return score_results(data, len(records), abilities="embedded", source=label)
 
 
 def model_matrices(
@@ -86,7 +81,7 @@ def model_matrices(
                 f"{label}: driven over other routes than {labels[0]}; a paired study needs the same"
             )
         scores = route_scores(recs)
-        official.append(_check_scores(label, recs, scores))
+        official.append(_scorer(label, recs))
         for key in rows:
             rows[key].append(scores[key])
     return {k: np.vstack(v) for k, v in rows.items()}, official, first
