@@ -195,7 +195,9 @@ def naming_overrides(positional: list[str], multirun: bool) -> list[str]:
     if multirun:
         sweep_id = uuid.uuid4().hex[:12]
         os.environ[SWEEP_ID_ENV] = sweep_id
-        out.append(f"++hydra.job.env_set.{SWEEP_ID_ENV}={sweep_id}")
+        # quoted: Hydra reads an unquoted id such as 5e1234567890 as a float (inf), and the jobs would then
+        # carry another id than the launcher's, leaving the sweep without its ablation table
+        out.append(f"++hydra.job.env_set.{SWEEP_ID_ENV}='{sweep_id}'")
     return out
 
 

@@ -307,3 +307,44 @@ def test_a_finished_fit_rerun_with_another_logger_says_already_finished(tmp_path
     )
     assert "resuming from" in longer.stdout + longer.stderr
     assert read_metrics(run)["global_step"] == 2 * before["global_step"]
+
+
+def test_a_sweep_id_hydra_would_read_as_a_number_reaches_the_jobs_unchanged(monkeypatch):
+    import uuid
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from moedrive.cli.composition import naming_overrides
+    from moedrive.cli.run_config import SWEEP_ID_ENV
+
+    monkeypatch.delenv(SWEEP_ID_ENV, raising=False)
+    monkeypatch.setattr(uuid, "uuid4", lambda: uuid.UUID("5e123456789012345678901234567890"))
+    (env_set,) = [o for o in naming_overrides(["seed=0,1"], multirun=True) if SWEEP_ID_ENV in o]
+    parsed = OverridesParser.create().parse_override(env_set).value()
+    # unquoted, Hydra made this id the float inf: the jobs' id differed and the sweep lost its table
+    assert parsed == "5e1234567890" == __import__("os").environ[SWEEP_ID_ENV]
+
+
+def test_a_sweep_whose_jobs_carry_another_id_fails_in_one_line(tmp_path, monkeypatch, capsys):
+    from omegaconf import OmegaConf
+
+    from moedrive.cli.callbacks import AblationTable, sweep_failures
+    from moedrive.cli.run_config import SWEEP_ID_ENV
+
+    job = tmp_path / "seed=0"
+    job.mkdir()
+    (job / "metrics.json").write_text(json.dumps({"l2": {"1.0": 1.0}, "l2_avg": 1.0, "sweep_id": "other"}))
+    config = OmegaConf.create(
+        {"command": "fit", "hydra": {"sweep": {"dir": str(tmp_path)}, "overrides": {"task": ["seed=0,1"]}}}
+    )
+    monkeypatch.setenv(SWEEP_ID_ENV, "mine")
+    callback = AblationTable()
+    callback.on_multirun_start(config)
+    callback.on_multirun_end(config)
+    assert not (tmp_path / "ablation.json").exists()
+    assert [f["error"] for f in sweep_failures()] == [
+        f"no job under {tmp_path} carries this sweep's id mine (found: other)"
+    ]
+    assert "moedrive: error: no job under" in capsys.readouterr().err
+    callback.on_multirun_start(config)  # the next sweep starts clean
+    assert sweep_failures() == []
