@@ -191,9 +191,9 @@ class AblationTable(Callback):
         _last_failures[:] = [r for r in runs if is_failed(r)]
         if not runs:
             others = collect_runs(sweep_dir, None) if sweep_id is not None else []
-            if others:  # jobs measured, but none under this sweep's id: never a sweep without its table, silently
-                ids = sorted({str(r.get("sweep_id")) for r in others})
-                error = f"no job under {sweep_dir} carries this sweep's id {sweep_id} (found: {', '.join(ids)})"
+            if others:  # jobs measured, none under this sweep's id: never a sweep without its table, silently
+                ids = ", ".join(sorted({str(r.get("sweep_id")) for r in others}))
+                error = f"no job under {sweep_dir} carries this sweep's id {sweep_id} (found: {ids})"
                 _last_failures.append({"_dir": str(sweep_dir), "status": "failed", "error": error})
                 print(f"moedrive: error: {error}; no ablation table written", file=sys.stderr)
             return
