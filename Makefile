@@ -26,8 +26,12 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
+# The suite in one worker per core (pytest-xdist, a module per worker at a time), then the scheduler tests
+# (tests/slurm: one one-node SLURM cluster, started once) on their own. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= auto
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadscope --ignore=tests/slurm
+	$(PY) -m pytest -q tests/slurm
 
 demo: $(STAMP)
 	SDL_VIDEODRIVER=offscreen $(VENV)/bin/moedrive demo

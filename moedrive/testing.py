@@ -1,8 +1,10 @@
 """Helpers for tests of moedrive and of plugins: tiny policy configs, random batches, a CLI runner (in a
-subprocess, and in this process), and a callback that holds a training process at a chosen step so a test can interrupt it there deterministically."""
+subprocess, and in this process), a callback that holds a training process at a chosen step so a test can
+interrupt it there deterministically, and a folder made once per test run however many workers run it."""
 
 from __future__ import annotations
 
+import fcntl
 import io
 import json
 import logging
@@ -11,6 +13,7 @@ import subprocess
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 from typing import Any
@@ -52,6 +55,32 @@ def random_batch(batch_size: int = 4, height: int = 32, width: int = 64, teacher
 
 
 QUIET = ["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=1"]
+
+
+def once_per_run(tmp_path_factory: Any, name: str, produce: Callable[[Path], None]) -> Path:
+    """The folder ``name`` that ``produce(folder)`` fills once per pytest run, shared by every worker.
+
+    Under pytest-xdist each worker has its own session, so a session fixture runs once per worker: twice on two
+    workers, and at the same time. For work that must not run twice at once (``python -m build`` writes into
+    the source tree), the workers share the run's temp folder and the first one to take the lock produces it;
+    a ``produce`` that raised leaves no folder marked done, so the next worker tries again (and fails the same
+    way, naming the error in its own tests).
+    """
+    base = Path(tmp_path_factory.getbasetemp())
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # <run>/popen-gw0 -> <run>: the folder every worker of this run shares
+    folder, done = base / name, base / f"{name}.done"
+    with open(base / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.exists():
+            if folder.exists():
+                import shutil
+
+                shutil.rmtree(folder)
+            folder.mkdir(parents=True)
+            produce(folder)
+            done.touch()
+    return folder
 
 
 def run_moedrive(

@@ -12,7 +12,13 @@ import time
 
 import pytest
 
-from moedrive.testing import random_batch
+if os.environ.get(
+    "PYTEST_XDIST_WORKER"
+):  # `make test` runs the suite in one worker per core: one torch thread
+    os.environ["OMP_NUM_THREADS"] = "1"  # each, in this process and every subprocess it starts (two threads
+    # per worker on two cores made a torch-bound test up to 4x slower, spinning against the other worker)
+
+from moedrive.testing import random_batch  # noqa: E402  (imports torch: after the thread count is set)
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -52,6 +58,18 @@ def no_child_process_outlives_its_test():
 def _kill(pid: int) -> None:
     with contextlib.suppress(ProcessLookupError):
         os.kill(pid, signal.SIGKILL)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``slow`` first, ``slow(rank=0)`` (the study end to end, the longest module) before the other
+    slow ones, in collection order otherwise: the workers of ``make test`` start the longest modules first, so
+    that no long module is left to run alone at the end."""
+
+    def key(item: pytest.Item) -> tuple[int, int]:
+        slow = item.get_closest_marker("slow")
+        return (1, 0) if slow is None else (0, slow.kwargs.get("rank", 1))
+
+    items.sort(key=key)
 
 
 def pytest_unconfigure(config):

@@ -155,9 +155,11 @@ def test_tcp_three_image_equals_the_zoo_agents_tick() -> None:
     flat = [np.zeros((900, 1600, 4), np.uint8) for _ in range(3)]
     for k, frame in enumerate(flat):
         frame[..., 2] = 50 * (k + 1)  # red channel (BGRA): front 50, left 100, right 150
-    panorama = agent_module.tcp_three_image(*flat, jpeg_quality=None)
-    assert panorama[:, 0, 0].tolist() == [100] * 256 and panorama[:, -1, 0].tolist() == [150] * 256
-    assert panorama[:, 450, 0].tolist() == [50] * 256  # the middle of the 900 columns is the front camera
+    panorama = agent_module.tcp_three_image(*flat, jpeg_quality=None).astype(int)
+    # torch's bilinear resize of a flat image gives the value or a hair below it, depending on its thread count
+    # (the weights' float sum), and the byte cast truncates (as the Zoo's does): within 1 of each camera's value
+    for column, value in ((0, 100), (-1, 150), (450, 50)):  # the first column: left, the last: right, the
+        assert set(panorama[:, column, 0].tolist()) <= {value - 1, value}, column  # middle of 900: front
 
 
 def test_tcp_three_image_equals_opencv_zoo_tick() -> None:

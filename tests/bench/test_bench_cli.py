@@ -5,12 +5,16 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
+
 from moedrive.bench.formatting import format_markdown, format_table
 from moedrive.bench.machine import describe_machine
 from moedrive.bench.rows import Row
 from moedrive.bench.suite_table import TARGETS, evaluate_targets
 from moedrive.bench.timing import Timings, interleaved
 from moedrive.testing import run_moedrive
+
+pytestmark = pytest.mark.slow  # started first by the workers of `make test` (tests/conftest.py)
 
 TARGET_KEYS = {
     "geminus_vs_single_latency_b1",

@@ -14,6 +14,8 @@ import torch
 from moedrive.pipeline import runner
 from moedrive.testing import QUIET, moedrive_in_process, read_metrics, run_moedrive
 
+pytestmark = pytest.mark.slow  # started first by the workers of `make test` (tests/conftest.py)
+
 TINY = ["data.dataset.num_samples={train:64,val:32,test:32}", "trainer.max_epochs=1", *QUIET]
 METRIC_KEYS = {"l2", "l2_avg", "router_accuracy", "expert_utilization"}
 

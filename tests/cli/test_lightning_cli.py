@@ -8,8 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 import yaml
+
+pytestmark = pytest.mark.slow  # started first by the workers of `make test` (tests/conftest.py)
 
 
 def _moedrive_lightning(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -24,6 +27,20 @@ def _moedrive_lightning(*args: str, cwd: Path) -> subprocess.CompletedProcess:
         f"moedrive-lightning {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}"
     )
     return result
+
+
+def _lightning_in_process(*args: str, cwd: Path, capsys, monkeypatch) -> str:
+    """``moedrive-lightning ARGS`` run by its ``main`` in this process (for the verbs whose subprocess is not the
+    point: printing, help, evaluation); its stdout, after it exited 0 (``--help`` / ``--print_config`` exit)."""
+    from moedrive.cli.lightning_cli import main
+
+    monkeypatch.chdir(cwd)
+    capsys.readouterr()
+    try:
+        main(list(args))
+    except SystemExit as exc:
+        assert exc.code in (0, None), f"moedrive-lightning {' '.join(args)} exited {exc.code}"
+    return capsys.readouterr().out
 
 
 def test_fit_with_a_config_file_through_the_console_script(tmp_path):
@@ -74,8 +91,11 @@ def test_fit_with_a_config_file_through_the_console_script(tmp_path):
     ]
 
 
-def test_print_config_and_help_show_the_typed_router(tmp_path):
-    text = _moedrive_lightning("fit", "--print_config", cwd=tmp_path).stdout
+def test_print_config_and_help_show_the_typed_router(tmp_path, capsys, monkeypatch):
+    def run(*args: str) -> str:
+        return _lightning_in_process(*args, cwd=tmp_path, capsys=capsys, monkeypatch=monkeypatch)
+
+    text = run("fit", "--print_config")
     printed = yaml.safe_load(text)
     router = printed["model"]["router"]
     # under the router, each field with its type and default
@@ -85,26 +105,26 @@ def test_print_config_and_help_show_the_typed_router(tmp_path):
     ]
     assert any(line.split("#")[-1].strip() == "list[int], default [256]" for line in router_lines)
     (tmp_path / "printed.yaml").write_text(text)  # the commented config reads back as the same config
-    again = _moedrive_lightning("fit", "--config", "printed.yaml", "--print_config", cwd=tmp_path).stdout
+    again = run("fit", "--config", "printed.yaml", "--print_config")
     assert yaml.safe_load(again) == printed
     assert router["name"] == "dual_aware" and router["tau"] == 0.5 and router["scenario_weight"] == 1.0
     assert printed["model"]["experts"]["name"] == "gru" and printed["data"]["dataset"]["name"] == "synthetic"
 
-    top = _moedrive_lightning("fit", "--help", cwd=tmp_path).stdout
+    top = run("fit", "--help")
     assert "DualAwareConfig" in top and "TopkConfig" in top and "RandomRoutingConfig" in top  # plugins too
-    router_help = " ".join(
-        _moedrive_lightning("fit", "--model.router.help", "DualAwareConfig", cwd=tmp_path).stdout.split()
-    )
+    router_help = " ".join(run("fit", "--model.router.help", "DualAwareConfig").split())
     assert "--model.router.tau TAU (type: float, default: 0.5)" in router_help
     assert "--model.router.scenario_weight SCENARIO_WEIGHT (type: float, default: 1.0)" in router_help
 
 
-def test_ckpt_path_for_fit_validate_and_test_reads_the_checkpoints_hyperparameters(tmp_path):
-    from moedrive.testing import QUIET, run_moedrive
+def test_ckpt_path_for_fit_validate_and_test_reads_the_checkpoints_hyperparameters(
+    tmp_path, capsys, monkeypatch
+):
+    from moedrive.testing import QUIET, moedrive_in_process
 
     # a checkpoint of `moedrive fit` (its own hyperparameters layout: MoEDriveModule's model/loss/optimizer)
     run = tmp_path / "hydra_run"
-    run_moedrive(
+    moedrive_in_process(
         "fit", "experiment=scenario_moe", "data=synthetic", "data.dataset.num_samples={train:32,val:16,test:16}",
         "data.batch_size=8", "trainer.max_epochs=1", f"hydra.run.dir={run}", *QUIET,
     )  # fmt: skip
@@ -113,17 +133,18 @@ def test_ckpt_path_for_fit_validate_and_test_reads_the_checkpoints_hyperparamete
     data = ["--data.dataset.num_samples", "{train: 32, val: 16, test: 16}", "--data.batch_size", "8"]
     quiet = ["--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false"]
     for verb in ("validate", "test"):
-        out = _moedrive_lightning(
+        out = _lightning_in_process(
             verb, "--ckpt_path", str(ckpt), *data, *quiet, f"--trainer.default_root_dir={tmp_path / verb}",
-            cwd=tmp_path,
-        ).stdout  # fmt: skip
+            cwd=tmp_path, capsys=capsys, monkeypatch=monkeypatch,
+        )  # fmt: skip
         prefix = {"validate": "val"}.get(verb, verb)
         assert f"{prefix}/l2_avg" in out  # the checkpoint's scenario_moe model was built and loaded
     config = yaml.safe_load(next((tmp_path / "test").rglob("config.yaml")).read_text())
     assert config["model"]["router"] == {**trained["hyper_parameters"]["model"]["router"]}
     assert config["model"]["experts"]["name"] == trained["hyper_parameters"]["model"]["experts"]["name"]
 
-    # fit --ckpt_path resumes: Lightning restores the loops and trains the second epoch on top
+    # fit --ckpt_path resumes (through the console script, as a user resumes): Lightning restores the loops and
+    # trains the second epoch on top
     root = tmp_path / "resumed"
     result = _moedrive_lightning(
         "fit", "--ckpt_path", str(ckpt), *data, *quiet, "--trainer.max_epochs", "2",

@@ -1,10 +1,15 @@
-"""`moedrive fit` then `moedrive test` with data=bench2drive on generated clips writes Tables I, IV and V."""
+"""`moedrive fit` then `moedrive test` with data=bench2drive on generated clips writes Tables I, IV and V (the
+commands in this process: the data path and the tables are the point, not the process)."""
 
 from __future__ import annotations
 
+import pytest
+
 from moedrive.data.bench2drive.clips import official_val_clips
 from moedrive.data.bench2drive.generator import write_dataset
-from moedrive.testing import QUIET, read_metrics, run_moedrive
+from moedrive.testing import QUIET, moedrive_in_process, read_metrics
+
+pytestmark = pytest.mark.slow  # started first by the workers of `make test` (tests/conftest.py)
 
 TRAIN = [
     "Accident_Town03_Route1_Weather1",
@@ -27,12 +32,16 @@ def test_fit_then_test_on_bench2drive_clips_writes_the_paper_tables(tmp_path):
         "data.num_workers=0", "model/image_encoder=small", "model.image_encoder.num_features=32",
     ]  # fmt: skip
     run = tmp_path / "fit"
-    run_moedrive("fit", "experiment=geminus", *data, "trainer.max_epochs=1", f"hydra.run.dir={run}", *QUIET)
+    moedrive_in_process(
+        "fit", "experiment=geminus", *data, "trainer.max_epochs=1", f"hydra.run.dir={run}", *QUIET
+    )
     assert read_metrics(run)["stage"] == "val"
 
     out = tmp_path / "test"
     ckpt = run / "checkpoints" / "last.ckpt"
-    run_moedrive("test", "experiment=geminus", *data, f"ckpt_path={ckpt}", f"hydra.run.dir={out}", *QUIET)
+    moedrive_in_process(
+        "test", "experiment=geminus", *data, f"ckpt_path={ckpt}", f"hydra.run.dir={out}", *QUIET
+    )
     metrics = read_metrics(out)
     assert metrics["stage"] == "test" and metrics["num_samples"] == 3 * (
         39 - 25

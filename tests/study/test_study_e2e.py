@@ -14,7 +14,7 @@ import pytest
 from moedrive.evaluation.b2d_score import score_results
 from moedrive.subsets import SUBSETS
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(rank=0)  # the longest module: the first a worker of `make test` starts
 
 ARGS = [
     "--seeds", "0,1", "--variants", "single_expert,geminus", "--epochs", "1", "--max-samples", "200",

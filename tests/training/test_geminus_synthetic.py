@@ -7,6 +7,8 @@ import pytest
 
 from moedrive.testing import QUIET, moedrive_in_process, read_metrics
 
+pytestmark = pytest.mark.slow  # started first by the workers of `make test` (tests/conftest.py)
+
 DATA = ["data=synthetic", "data.dataset.num_samples={train:640,val:200,test:400}"]
 
 
