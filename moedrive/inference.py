@@ -295,6 +295,26 @@ class Planner:
     def expert_names(self) -> list[str]:
         return list(self.policy.expert_names)
 
+    @property
+    def forced_expert(self) -> str | None:
+        """The expert every frame goes through (:meth:`force_expert`), or None when the router chooses."""
+        from moedrive.models.routers import ForcedRouter
+
+        router = self.policy.router
+        return router.expert_names[router.index] if isinstance(router, ForcedRouter) else None
+
+    def force_expert(self, name: str | None) -> None:
+        """Route every frame through expert ``name`` (its trajectory unscaled); None gives the router back.
+
+        A diagnosis: whether a loss comes from the routing or from the expert itself. A name the model has not
+        is a ``ValueError`` naming the model's experts.
+        """
+        from moedrive.models.routers import ForcedRouter
+
+        router = self.policy.router
+        router = router.router if isinstance(router, ForcedRouter) else router
+        self.policy.router = router if name is None else ForcedRouter(router, name)
+
     @classmethod
     def from_checkpoint(
         cls,
@@ -302,9 +322,11 @@ class Planner:
         device: str = "cpu",
         overrides: dict[str, Any] | None = None,
         runtime: RuntimeOptions | dict[str, Any] | None = None,
+        force_expert: str | None = None,
     ) -> Planner:
         """Load a checkpoint for planning; ``runtime`` applies channels-last / bf16 / compile to the image
-        encoder (see :mod:`moedrive.models.acceleration`; default: eager fp32)."""
+        encoder (see :mod:`moedrive.models.acceleration`; default: eager fp32); ``force_expert`` routes every
+        frame through that expert (:meth:`force_expert`)."""
         policy, checkpoint = load_policy(path, overrides)
         dataset = (checkpoint.get("datamodule_hyper_parameters") or {}).get("dataset") or {}
         image_size = dataset.get("image_size")
@@ -315,6 +337,11 @@ class Planner:
             from moedrive.models.acceleration import apply_runtime
 
             apply_runtime(planner.policy, runtime)
+        if force_expert is not None:
+            try:
+                planner.force_expert(force_expert)
+            except ValueError as exc:
+                raise CheckpointError(f"{path}: {exc}") from None
         return planner
 
     def _check_size(self, inputs: PlannerInput) -> None:

@@ -349,3 +349,57 @@ def test_the_reader_s_errors_reach_resume_and_the_backbone_weights_file(
         load_torch_file(truncated)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_torch_file(tmp_path / "none.ckpt")
+
+
+def test_a_forced_expert_drives_every_frame_unscaled_and_the_router_still_reports(tiny_ckpt: Path) -> None:
+    planner = Planner.from_checkpoint(tiny_ckpt)
+    images, speeds, targets, commands = _arrays(6)
+    routed = planner.plan_batch(images, speeds, targets, commands, all_experts=True)
+    names = planner.expert_names
+    for name in ("merging", "global"):
+        planner.force_expert(name)
+        assert planner.forced_expert == name
+        forced = planner.plan_batch(images, speeds, targets, commands)
+        assert forced.experts == [name] * 6
+        # exactly that expert's own trajectory, the router's U(x) unchanged (it still runs, its choice is replaced)
+        np.testing.assert_allclose(forced.waypoints, routed.all_waypoints[names.index(name)], atol=1e-6)
+        np.testing.assert_allclose(forced.uncertainty, routed.uncertainty, atol=1e-7)
+    planner.force_expert(None)  # the router chooses again
+    assert planner.forced_expert is None
+    again = planner.plan_batch(images, speeds, targets, commands)
+    assert again.experts == routed.experts and np.array_equal(again.waypoints, routed.waypoints)
+    with pytest.raises(ValueError, match=r"no expert 'nope': the model's experts are global, merging, "):
+        planner.force_expert("nope")
+    with pytest.raises(CheckpointError, match=r"tiny\.ckpt: no expert 'nope'"):
+        Planner.from_checkpoint(tiny_ckpt, force_expert="nope")
+
+
+def test_drive_force_expert_goes_through_that_expert_only(
+    tmp_path: Path, tiny_ckpt: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from moedrive.cli.main import main
+
+    out = tmp_path / "forced.json"
+    route = ["--types", "SimSpeedLimit", "--routes-per-type", "1", "--no-progress"]
+    route += ["--camera-height", "32", "--camera-width", "64"]  # the tiny checkpoint's image size
+    assert (
+        main(["drive", "--ckpt", str(tiny_ckpt), "--force-expert", "give_way", *route, "--out", str(out)])
+        == 0
+    )
+    assert json.loads(capsys.readouterr().out)["force_expert"] == "give_way"
+    (record,) = json.loads(out.read_text())["_checkpoint"]["records"]
+    assert record["meta"]["expert_usage"] == {"give_way": 1.0} and len(record["meta"]["expert_log"]) > 10
+
+    assert main(["drive", "--ckpt", str(tiny_ckpt), "--force-expert", "nope", *route]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no expert 'nope': the model's experts are global, merging," in err
+    for bad, message in (
+        (["--policy", "expert", "--force-expert", "global"], "--force-expert needs a checkpoint"),
+        (
+            ["--ckpt", str(tiny_ckpt), "--force-expert", "global", "--tau", "0.3"],
+            "--tau would change nothing",
+        ),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(["drive", *bad, *route])
+        assert exc.value.code == 2 and message in capsys.readouterr().err

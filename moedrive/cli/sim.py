@@ -205,6 +205,13 @@ def drive_main(argv: list[str] | None = None) -> int:
         default=1,
         help="routes driven in lock-step by a checkpoint, one batched network call per step (default 1)",
     )
+    parser.add_argument(
+        "--force-expert",
+        metavar="NAME",
+        default=None,
+        help="route every frame through this expert of the checkpoint (e.g. global, merging): a diagnosis of "
+        "whether a loss comes from the routing or from the expert",
+    )
     parser.add_argument("--no-progress", action="store_true")
     _camera_args(parser)
     args = parser.parse_args(flags)
@@ -220,6 +227,10 @@ def drive_main(argv: list[str] | None = None) -> int:
         parser.error("give a checkpoint (ckpt_path=PATH or --ckpt PATH) or --policy expert|zero")
     if policy_kind == "planner" and not args.ckpt:
         parser.error("--policy planner needs a checkpoint")
+    if args.force_expert is not None and policy_kind != "planner":
+        parser.error(f"--force-expert needs a checkpoint (the {policy_kind} policy has no experts)")
+    if args.force_expert is not None and args.tau is not None:
+        parser.error("--force-expert takes every frame: --tau would change nothing")
     prog = "moedrive drive"
     if args.routes_per_type < 1:
         return _fail(prog, f"--routes-per-type must be >= 1, got {args.routes_per_type}")
@@ -232,13 +243,18 @@ def drive_main(argv: list[str] | None = None) -> int:
     from moedrive.sim.policies import policy_factory
     from moedrive.sim.scenarios import suite
 
-    factory = policy_factory(policy_kind, args.ckpt, args.tau, device=args.device)
+    factory = policy_factory(
+        policy_kind, args.ckpt, args.tau, device=args.device, force_expert=args.force_expert
+    )
+    if args.force_expert is not None:
+        factory()  # a name the checkpoint's model has not: one line naming its experts, before any route
 
     routes = suite(
         args.routes_per_type, base_seed=args.seed, types=_types(args.types), first_index=args.first_index
     )
     config = EpisodeConfig(camera=_camera(args))
     label = f"drive {policy_kind}" + (f" {Path(args.ckpt).name}" if args.ckpt else "")
+    label += f" (every frame: {args.force_expert})" if args.force_expert else ""
     data = evaluate_suite(
         factory,
         routes,
@@ -263,6 +279,7 @@ def drive_main(argv: list[str] | None = None) -> int:
             {
                 "out": str(args.out),
                 "policy": policy_kind,
+                **({"force_expert": args.force_expert} if args.force_expert else {}),
                 "routes": len(routes),
                 "driving_score": summary["driving_score"],
                 "success_rate": summary["success_rate"],

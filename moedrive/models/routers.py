@@ -349,3 +349,31 @@ class DualAwareRouter(_ScenarioClassifier):
         return torch.where(
             uncertainty >= tau, torch.zeros_like(uncertainty, dtype=torch.long), probs.argmax(-1) + 1
         )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+class ForcedRouter(Router):
+    """Every sample to one expert, with weight one: a diagnosis (``moedrive drive --force-expert NAME``).
+
+    The wrapped router still runs, so its probabilities and U(x) stay in the decision for the record; only its
+    choice is replaced (and a top-k gate's weight, which would scale the expert's trajectory). A vanilla top-k
+    expert is therefore driven as it decodes, unscaled.
+    """
+
+    def __init__(self, router: Router, name: str) -> None:
+        super().__init__()
+        if name not in router.expert_names:
+            raise ValueError(f"no expert {name!r}: the model's experts are {', '.join(router.expert_names)}")
+        self.router = router
+        self.expert_names = list(router.expert_names)
+        self.dense_experts = router.dense_experts
+        self.index = self.expert_names.index(name)
+
+    def forward(self, feature: Tensor, scenario: Tensor | None = None) -> RoutingDecision:
+        decision = self.router(feature, scenario)
+        return RoutingDecision(
+            assignment=torch.full_like(decision.assignment, self.index),
+            logits=decision.logits,
+            probs=decision.probs,
+            uncertainty=decision.uncertainty,
+        )

@@ -100,10 +100,14 @@ class PlannerPolicy:
         self.name = "planner"
 
     @classmethod
-    def from_checkpoint(cls, path: str, device: str = "cpu", overrides: dict | None = None) -> PlannerPolicy:
+    def from_checkpoint(
+        cls, path: str, device: str = "cpu", overrides: dict | None = None, force_expert: str | None = None
+    ) -> PlannerPolicy:
         from moedrive.inference import Planner
 
-        return cls(Planner.from_checkpoint(path, device=device, overrides=overrides))
+        return cls(
+            Planner.from_checkpoint(path, device=device, overrides=overrides, force_expert=force_expert)
+        )
 
     def reset(self) -> None:
         reset = getattr(self.planner, "reset", None)
@@ -160,10 +164,15 @@ POLICY_KINDS = ("planner", "expert", "zero")
 
 
 def policy_factory(
-    kind: str, ckpt: str | None = None, tau: float | None = None, device: str = "cpu"
+    kind: str,
+    ckpt: str | None = None,
+    tau: float | None = None,
+    device: str = "cpu",
+    force_expert: str | None = None,
 ) -> Callable[[], Policy]:
     """A zero-argument factory of the policy ``kind`` names (what ``evaluate_suite`` takes): ``planner`` loads
-    ``ckpt`` (optionally at threshold ``tau``), ``expert`` and ``zero`` are the two reference policies."""
+    ``ckpt`` (optionally at threshold ``tau``, or with every frame through expert ``force_expert``), ``expert``
+    and ``zero`` are the two reference policies."""
     if kind == "expert":
         return ExpertPolicy
     if kind == "zero":
@@ -172,8 +181,12 @@ def policy_factory(
         raise ValueError(f"policy kind must be one of {', '.join(POLICY_KINDS)}, got {kind!r}")
     if not ckpt:
         raise ValueError("a planner policy needs a checkpoint")
+    if force_expert is not None and tau is not None:
+        raise ValueError("a forced expert takes every frame: a tau would change nothing")
     overrides = {"tau": tau} if tau is not None else None
-    return lambda: PlannerPolicy.from_checkpoint(ckpt, device=device, overrides=overrides)
+    return lambda: PlannerPolicy.from_checkpoint(
+        ckpt, device=device, overrides=overrides, force_expert=force_expert
+    )
 
 
 def split_output(output) -> tuple[np.ndarray, dict]:
