@@ -314,6 +314,14 @@ def main(argv: list[str] | None = None) -> int:
     report["settings"]["timings_s"] = {**timings, "total": time.perf_counter() - start}
     path = study_report.write(out, report)
     print(f"\n[moedrive] study report: {path}  ({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
+    for variant, entry in report["routing_balance"].items():
+        for seed in entry["collapsed_seeds"]:
+            share = entry["max_share"][str(seed)]
+            print(
+                f"moedrive study: warning: {variant} seed {seed}: one expert drove {100 * share:.1f}% of its "
+                "closed-loop frames (a collapsed gate: it drives as that expert; see report.md)",
+                file=sys.stderr,
+            )
     return 0
 
 

@@ -210,6 +210,43 @@ def open_loop_tables(report: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def scenario_type_table(report: Mapping[str, Any]) -> str:
+    """Success rate (%) per embedded scenario type and variant: pooled over seeds, each seed's in brackets."""
+    rows = report.get("scenario_types") or {}
+    variants = list(rows)
+    if not variants:
+        return ""
+    types = sorted({t for v in variants for t in rows[v]})
+    lines = [
+        "| Scenario type | " + " | ".join(_short(v) for v in variants) + " |",
+        "|---|" + "---:|" * len(variants),
+    ]
+    for t in types:
+        cells = []
+        for v in variants:
+            row = rows[v].get(t)
+            seeds = "/".join(f"{x:.0f}" for x in row["success_rate_per_seed"]) if row else ""
+            cells.append("-" if row is None else f"{row['success_rate']:.0f} ({seeds})")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def routing_balance_lines(report: Mapping[str, Any]) -> list[str]:
+    """The largest closed-loop expert share of each routed variant and seed; a collapsed gate said plainly."""
+    balance = report.get("routing_balance") or {}
+    lines = []
+    for variant, entry in balance.items():
+        tops = ", ".join(f"seed {s}: {100 * share:.1f}%" for s, share in entry["max_share"].items())
+        lines.append(f"- {_short(variant)}: the busiest expert's share of the frames {tops}")
+        if entry["collapsed_seeds"]:
+            seeds = ", ".join(str(s) for s in entry["collapsed_seeds"])
+            lines.append(
+                f"  **Collapsed gate** (one expert above 90% of the frames) on seed(s) {seeds}: there the "
+                f"variant drives as that one expert, and its comparisons are with that expert, not a mixture."
+            )
+    return lines
+
+
 def uncertainty_section(analysis: Mapping[str, Any] | None) -> list[str]:
     if not analysis:
         return ["No GEMINUS run: no U(x) analysis.", ""]
@@ -329,6 +366,15 @@ def markdown(report: Mapping[str, Any]) -> str:
             "![DS vs tau](ds_vs_tau.png)",
             "",
         ]
+    if report.get("scenario_types"):
+        lines += [
+            "## Success per scenario type (closed loop, %; each seed's in brackets)",
+            "",
+            scenario_type_table(report),
+            "",
+        ]
+    if report.get("routing_balance"):
+        lines += ["## Closed-loop routing balance", "", *routing_balance_lines(report), ""]
     lines += ["## Open loop (validation clips, mean ± std over seeds)", "", open_loop_tables(report), ""]
     if report.get("closed_loop_utilization"):
         lines += ["## GEMINUS expert utilisation per ability (closed loop, all seeds)", "",

@@ -10,6 +10,7 @@ and hands them to :mod:`moedrive.study.stats`; the matrices are the per-route sh
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,11 @@ PAPER_ORDER = ("geminus", "scenario_moe", "single_expert", "vanilla_moe")
 
 class StudyError(RuntimeError):
     """Inconsistent study results (a scorer disagreement, a missing route): the study stops, exit non-zero."""
+
+
+#: a gate that sends more than this share of a model's closed-loop frames to one expert has collapsed: the
+#: variant then compares one expert with SingleExpert, not a mixture (issue 22)
+COLLAPSE_SHARE = 0.9
 
 
 # -- score matrices -------------------------------------------------------------------------------------------
@@ -273,6 +279,74 @@ def _holm_tau(curve: list[dict[str, Any]]) -> None:
                 e["significant"] = bool(ph < stats.ALPHA)
 
 
+def scenario_type_rows(
+    records: Mapping[str, Sequence[Mapping[str, Any]]], variants: Sequence[str], seeds: Sequence[int]
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per variant and embedded scenario type: success rate and DS over its routes (pooled over the seeds, and
+    the success rate of each seed), and the share of its closed-loop frames each expert drove.
+
+    An ability holds several scenario types (Merging: the on-ramp and the cut-in); a loss on one of them, or one
+    that moves between them by seed, shows here and not in the per-ability rows.
+    """
+    from moedrive.study.stats import model_label
+
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for variant in variants:
+        rows: dict[str, dict[str, Any]] = {}
+        for k, seed in enumerate(seeds):
+            recs = records[model_label(variant, seed)]
+            shares = route_scores(recs)
+            for rec, ds, success in zip(recs, shares["ds"], shares["success"]):
+                row = rows.setdefault(
+                    rec["scenario_name"], {"ds": [], "success": [[] for _ in seeds], "frames": Counter()}
+                )
+                row["ds"].append(float(ds))
+                row["success"][k].append(float(success))
+                row["frames"].update(rec.get("meta", {}).get("expert_log", []))
+        out[variant] = {
+            name: {
+                "routes": len(row["success"][0]),
+                "success_rate": float(np.mean([x for per_seed in row["success"] for x in per_seed])),
+                "success_rate_per_seed": [float(np.mean(x)) for x in row["success"]],
+                "driving_score": float(np.mean(row["ds"])),
+                "experts": _shares(row["frames"]),
+            }
+            for name, row in sorted(rows.items())
+        }
+    return out
+
+
+def _shares(counts: Counter) -> dict[str, float]:
+    total = sum(counts.values())
+    return {k: v / total for k, v in sorted(counts.items())} if total else {}
+
+
+def routing_balance(
+    records: Mapping[str, Sequence[Mapping[str, Any]]], variants: Sequence[str], seeds: Sequence[int]
+) -> dict[str, dict[str, Any]]:
+    """Per routed variant and seed: the share of closed-loop frames each expert drove, the largest share, and
+    whether the gate collapsed (one expert above :data:`COLLAPSE_SHARE`). Variants with one expert are left out."""
+    from moedrive.study.stats import model_label
+
+    out: dict[str, dict[str, Any]] = {}
+    for variant in variants:
+        if variant == "single_expert":
+            continue  # one expert: nothing to balance
+        per_seed = {}
+        for seed in seeds:
+            counts: Counter = Counter()
+            for rec in records[model_label(variant, seed)]:
+                counts.update(rec.get("meta", {}).get("expert_log", []))
+            per_seed[str(seed)] = _shares(counts)
+        top = {s: max(shares.values(), default=0.0) for s, shares in per_seed.items()}
+        out[variant] = {
+            "experts": per_seed,
+            "max_share": top,
+            "collapsed_seeds": [int(s) for s, share in top.items() if share > COLLAPSE_SHARE],
+        }
+    return out
+
+
 def build_report(
     *,
     records: Mapping[str, Sequence[Mapping[str, Any]]],
@@ -364,6 +438,8 @@ def build_report(
         "tau_curve": tau_curve,
         "open_loop": {v: open_loop_summary(open_loop, v, seeds) for v in variants},
         "closed_loop_utilization": utilization,
+        "scenario_types": scenario_type_rows(records, variants, seeds),
+        "routing_balance": routing_balance(records, variants, seeds),
         "uncertainty": uncertainty,
         "paper": {
             "table_iii": {v: PAPER_TABLE_III[v] for v in variants if v in PAPER_TABLE_III},

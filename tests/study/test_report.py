@@ -180,3 +180,47 @@ def test_report_md_rows_are_pinned_to_the_digit():
         "| GEMINUS (1+2+3) | 2.000 ± 1.000 | 0.500 ± 0.000 | 0.800 ± 0.000 | 1.200 ± 0.000 | 1.500 ± 0.000 | - |",
     ]
     assert "| train | 1.5 |" in md
+
+
+def test_success_per_scenario_type_and_a_collapsed_gate():
+    from moedrive.study.markdown import routing_balance_lines, scenario_type_table
+
+    types = sorted({spec.sim_type for spec in ROUTES})
+    first = ROUTES[0].sim_type
+
+    def recs(succeeding: set[str], log: list[str]) -> list[dict]:
+        out = _records(np.array([100.0 if s.sim_type in succeeding else 50.0 for s in ROUTES]))
+        for record in out:
+            record["meta"]["expert_log"] = log
+        return out
+
+    records = {
+        model_label("single_expert", 0): recs(set(types), ["global"]),
+        model_label("single_expert", 1): recs(set(types), ["global"]),
+        model_label("geminus", 0): recs({first}, ["merging"] * 99 + ["global"]),  # 99% to one expert
+        model_label("geminus", 1): recs(set(), ["merging"] * 5 + ["global"] * 5),
+    }
+    variants, seeds = ["single_expert", "geminus"], [0, 1]
+    rows = study_report.scenario_type_rows(records, variants, seeds)
+    assert set(rows["geminus"]) == set(types) and len(types) == 10
+    row = rows["geminus"][first]  # 2 routes a seed: both succeed on seed 0, none on seed 1
+    assert row["routes"] == 2 and row["success_rate_per_seed"] == [100.0, 0.0] and row["success_rate"] == 50.0
+    assert row["driving_score"] == pytest.approx(75.0)  # DS 100, 100 (seed 0) and 50, 50 (seed 1)
+    assert row["experts"] == pytest.approx({"global": 12 / 220, "merging": 208 / 220})  # 2x100 + 2x10 frames
+    assert rows["geminus"][types[1]]["success_rate"] == 0.0
+    assert all(
+        r["success_rate"] == 100.0 and r["experts"] == {"global": 1.0} for r in rows["single_expert"].values()
+    )
+
+    balance = study_report.routing_balance(records, variants, seeds)
+    assert set(balance) == {"geminus"}  # one expert: nothing to balance
+    assert balance["geminus"]["max_share"] == {"0": 0.99, "1": 0.5}
+    assert balance["geminus"]["collapsed_seeds"] == [0]  # above study_report.COLLAPSE_SHARE = 0.9
+
+    report = {"scenario_types": rows, "routing_balance": balance}
+    table = scenario_type_table(report).splitlines()
+    assert table[0] == "| Scenario type | SingleExpert-E2E | GEMINUS |"
+    assert f"| {first} | 100 (100/100) | 50 (100/0) |" in table and len(table) == 2 + 10
+    lines = routing_balance_lines(report)
+    assert lines[0] == "- GEMINUS: the busiest expert's share of the frames seed 0: 99.0%, seed 1: 50.0%"
+    assert lines[1].startswith("  **Collapsed gate** (one expert above 90% of the frames) on seed(s) 0:")

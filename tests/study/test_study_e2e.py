@@ -58,6 +58,22 @@ def test_report_structure_and_numbers_from_the_runs(study):
         assert math.isclose(
             row["success_rate"]["mean"], sum(s["success_rate"] for s in per_seed) / 2, abs_tol=1e-6
         )
+        # per scenario type: each of the 10 types' one route per seed, its success the records' own
+        types = report["scenario_types"][variant]
+        assert len(types) == 10 and all(t["routes"] == 1 for t in types.values())
+        for seed in (0, 1):
+            folder = study / "closed_loop" / f"{variant},seed={seed}"
+            for f in sorted(folder.glob("*.json")):
+                (record,) = json.loads(f.read_text())["_checkpoint"]["records"]
+                won = record["status"] in ("Completed", "Perfect") and not any(
+                    v for k, v in record["infractions"].items() if k != "min_speed_infractions"
+                )
+                assert types[record["scenario_name"]]["success_rate_per_seed"][seed] == (
+                    100.0 if won else 0.0
+                )
+    balance = report["routing_balance"]
+    assert set(balance) == {"geminus"} and set(balance["geminus"]["max_share"]) == {"0", "1"}
+    assert all(0.0 < share <= 1.0 for share in balance["geminus"]["max_share"].values())
     pair = report["pairs"]["geminus-single_expert"]
     assert set(pair["ds_diff"]) == {"mean", "lo", "hi"} and 0.0 <= pair["p_value"] <= 1.0
     assert set(pair) >= {"mean", "lo", "hi", "df", "p", "p_holm", "significant", "method"}
@@ -92,6 +108,7 @@ def test_report_structure_and_numbers_from_the_runs(study):
     assert report["settings"]["seeds"] == [0, 1] and report["settings"]["routes"] == 10
     text = (study / "report.md").read_text()
     assert "Pairwise comparisons" in text and "65.39" in text and "Ordering" in text and "## Power" in text
+    assert "## Success per scenario type" in text and "## Closed-loop routing balance" in text
     for png in (
         "ds_per_variant.png",
         "ds_vs_tau.png",
