@@ -9,6 +9,7 @@ import io
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -74,8 +75,6 @@ def once_per_run(tmp_path_factory: Any, name: str, produce: Callable[[Path], Non
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
         if not done.exists():
             if folder.exists():
-                import shutil
-
                 shutil.rmtree(folder)
             folder.mkdir(parents=True)
             produce(folder)

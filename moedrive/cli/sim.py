@@ -247,7 +247,10 @@ def drive_main(argv: list[str] | None = None) -> int:
         policy_kind, args.ckpt, args.tau, device=args.device, force_expert=args.force_expert
     )
     if args.force_expert is not None:
-        factory()  # a name the checkpoint's model has not: one line naming its experts, before any route
+        # built now: a name the checkpoint's model has not is one line naming its experts, before any route;
+        # the drive then uses this policy rather than loading the checkpoint again
+        built, make = [factory()], factory
+        factory = lambda: built.pop() if built else make()  # noqa: E731
 
     routes = suite(
         args.routes_per_type, base_seed=args.seed, types=_types(args.types), first_index=args.first_index

@@ -14,6 +14,20 @@ def ability_of(scenario_name: str) -> list[str]:
     return [SUBSETS[i] for i in EMBEDDED_SCENARIO_TYPE_SUBSETS.get(scenario_name, ())]
 
 
+def expert_shares(counts: Mapping[str, int]) -> dict[str, float]:
+    """Each expert's share of the counted policy steps (empty when none were counted)."""
+    total = sum(counts.values())
+    return {k: v / total for k, v in sorted(counts.items())} if total else {}
+
+
+def expert_steps(records: Sequence[Mapping[str, Any]]) -> Counter:
+    """How many policy steps each expert drove over ``records`` (their per-step expert logs)."""
+    counts: Counter = Counter()
+    for record in records:
+        counts.update(record.get("meta", {}).get("expert_log", []))
+    return counts
+
+
 def closed_loop_utilization(records: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float]]:
     """Per ability: fraction of policy steps each expert drove (from the routes' per-step expert logs)."""
     per_ability: dict[str, Counter] = {subset: Counter() for subset in SUBSETS}
@@ -23,8 +37,4 @@ def closed_loop_utilization(records: Sequence[Mapping[str, Any]]) -> dict[str, d
         overall.update(log)
         for subset in ability_of(record["scenario_name"]):
             per_ability[subset].update(log)
-    result = {}
-    for name, counts in [("overall", overall), *per_ability.items()]:
-        total = sum(counts.values())
-        result[name] = {k: v / total for k, v in sorted(counts.items())} if total else {}
-    return result
+    return {name: expert_shares(counts) for name, counts in [("overall", overall), *per_ability.items()]}

@@ -10,7 +10,6 @@ and hands them to :mod:`moedrive.study.stats`; the matrices are the per-route sh
 from __future__ import annotations
 
 import math
-from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,7 @@ import numpy as np
 from moedrive.evaluation.b2d_score import score_results
 from moedrive.evaluation.figures import plot_utilization_per_ability
 from moedrive.evaluation.score import closed_loop_score, route_abilities
-from moedrive.evaluation.utilization import closed_loop_utilization
+from moedrive.evaluation.utilization import closed_loop_utilization, expert_shares, expert_steps
 from moedrive.runs import write_json
 from moedrive.study import stats
 from moedrive.subsets import SUBSETS
@@ -280,64 +279,55 @@ def _holm_tau(curve: list[dict[str, Any]]) -> None:
 
 
 def scenario_type_rows(
-    records: Mapping[str, Sequence[Mapping[str, Any]]], variants: Sequence[str], seeds: Sequence[int]
+    records: Mapping[str, Sequence[Mapping[str, Any]]],
+    variants: Sequence[str],
+    seeds: Sequence[int],
+    matrices: Mapping[str, Mapping[str, np.ndarray]] | None = None,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Per variant and embedded scenario type: success rate and DS over its routes (pooled over the seeds, and
     the success rate of each seed), and the share of its closed-loop frames each expert drove.
 
     An ability holds several scenario types (Merging: the on-ramp and the cut-in); a loss on one of them, or one
-    that moves between them by seed, shows here and not in the per-ability rows.
+    that moves between them by seed, shows here and not in the per-ability rows. ``matrices`` are the variants'
+    ``[seed, route]`` score matrices when :func:`model_matrices` already made them (else made here).
     """
     from moedrive.study.stats import model_label
 
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for variant in variants:
-        rows: dict[str, dict[str, Any]] = {}
-        for k, seed in enumerate(seeds):
-            recs = records[model_label(variant, seed)]
-            shares = route_scores(recs)
-            for rec, ds, success in zip(recs, shares["ds"], shares["success"]):
-                row = rows.setdefault(
-                    rec["scenario_name"], {"ds": [], "success": [[] for _ in seeds], "frames": Counter()}
-                )
-                row["ds"].append(float(ds))
-                row["success"][k].append(float(success))
-                row["frames"].update(rec.get("meta", {}).get("expert_log", []))
-        out[variant] = {
-            name: {
-                "routes": len(row["success"][0]),
-                "success_rate": float(np.mean([x for per_seed in row["success"] for x in per_seed])),
-                "success_rate_per_seed": [float(np.mean(x)) for x in row["success"]],
-                "driving_score": float(np.mean(row["ds"])),
-                "experts": _shares(row["frames"]),
+        labels = [model_label(variant, s) for s in seeds]
+        scores = matrices[variant] if matrices is not None else model_matrices(records, labels)[0]
+        types = np.array([r["scenario_name"] for r in records[labels[0]]])  # the same routes for every seed
+        out[variant] = {}
+        for name in sorted(set(types)):
+            here = types == name
+            success = scores["success"][:, here]  # [seeds, this type's routes]
+            out[variant][name] = {
+                "routes": int(here.sum()),
+                "success_rate": float(success.mean()),
+                "success_rate_per_seed": [float(x) for x in success.mean(axis=1)],
+                "driving_score": float(scores["ds"][:, here].mean()),
+                "experts": expert_shares(
+                    expert_steps(
+                        [r for label in labels for r in records[label] if r["scenario_name"] == name]
+                    )
+                ),
             }
-            for name, row in sorted(rows.items())
-        }
     return out
-
-
-def _shares(counts: Counter) -> dict[str, float]:
-    total = sum(counts.values())
-    return {k: v / total for k, v in sorted(counts.items())} if total else {}
 
 
 def routing_balance(
     records: Mapping[str, Sequence[Mapping[str, Any]]], variants: Sequence[str], seeds: Sequence[int]
 ) -> dict[str, dict[str, Any]]:
     """Per routed variant and seed: the share of closed-loop frames each expert drove, the largest share, and
-    whether the gate collapsed (one expert above :data:`COLLAPSE_SHARE`). Variants with one expert are left out."""
+    whether the gate collapsed (one expert above :data:`COLLAPSE_SHARE`). SingleExpert (one expert) is left out."""
     from moedrive.study.stats import model_label
 
     out: dict[str, dict[str, Any]] = {}
     for variant in variants:
         if variant == "single_expert":
             continue  # one expert: nothing to balance
-        per_seed = {}
-        for seed in seeds:
-            counts: Counter = Counter()
-            for rec in records[model_label(variant, seed)]:
-                counts.update(rec.get("meta", {}).get("expert_log", []))
-            per_seed[str(seed)] = _shares(counts)
+        per_seed = {str(s): expert_shares(expert_steps(records[model_label(variant, s)])) for s in seeds}
         top = {s: max(shares.values(), default=0.0) for s, shares in per_seed.items()}
         out[variant] = {
             "experts": per_seed,
@@ -438,7 +428,7 @@ def build_report(
         "tau_curve": tau_curve,
         "open_loop": {v: open_loop_summary(open_loop, v, seeds) for v in variants},
         "closed_loop_utilization": utilization,
-        "scenario_types": scenario_type_rows(records, variants, seeds),
+        "scenario_types": scenario_type_rows(records, variants, seeds, matrices),
         "routing_balance": routing_balance(records, variants, seeds),
         "uncertainty": uncertainty,
         "paper": {
