@@ -30,6 +30,7 @@ from typing import Any, Literal, Union
 from moedrive.cli.schema import OptimizerConfig
 from moedrive.models.acceleration import RuntimeOptions
 from moedrive.models.losses import LossWeights
+from moedrive.plain import plain
 from moedrive.registry import DATASETS, Entry, Registry, load_plugins
 from moedrive.training.datamodule import DrivingDataModule
 from moedrive.training.module import MoEDriveModule
@@ -80,10 +81,6 @@ def _choices(
     }
     union = Union[tuple(nodes.values())] if len(nodes) > 1 else next(iter(nodes.values()))  # noqa: UP007
     return union, nodes
-
-
-def _plain(node: Any) -> Any:
-    return dataclasses.asdict(node) if dataclasses.is_dataclass(node) else node
 
 
 def _type_name(hint: Any) -> str:
@@ -185,19 +182,19 @@ class MoEDrivePolicy(MoEDriveModule):
         runtime: RuntimeOptions = RuntimeOptions(),  # noqa: B008
     ) -> None:
         model = {
-            "image_encoder": _plain(image_encoder),
-            "measurement_encoder": _plain(measurement_encoder),
-            "router": _plain(router),
-            "experts": _plain(experts),
+            "image_encoder": plain(image_encoder),
+            "measurement_encoder": plain(measurement_encoder),
+            "router": plain(router),
+            "experts": plain(experts),
             "join": list(join),
             "speed_head": list(speed_head),
             "speed_dropout": speed_dropout,
         }
         super().__init__(
             model=model,
-            loss=_plain(loss),
-            optimizer=_plain(optimizer),
-            runtime=_plain(runtime),
+            loss=plain(loss),
+            optimizer=plain(optimizer),
+            runtime=plain(runtime),
         )
 
 
@@ -221,7 +218,7 @@ class MoEDriveData(DrivingDataModule):
         pin_memory: bool | None = None,
     ) -> None:
         super().__init__(
-            dataset=_plain(dataset),
+            dataset=plain(dataset),
             batch_size=batch_size,
             eval_batch_size=eval_batch_size,
             num_workers=num_workers,

@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from moedrive.models.encoders import ImageEncoder, MeasurementEncoder
 from moedrive.models.experts import ExpertBank
 from moedrive.models.routers import Router
+from moedrive.plain import plain
 from moedrive.registry import ENCODERS, EXPERTS, ROUTERS
 from moedrive.types import (
     COMMAND,
@@ -180,19 +181,11 @@ def build_policy(model_cfg: Mapping[str, Any], pretrained: bool = True) -> Drivi
     """
     from moedrive.models.encoders import pretrained_weights_disabled
 
-    cfg = _plain(model_cfg)
+    cfg = plain(model_cfg)
     if pretrained:
         return DrivingPolicy(**cfg)
     with pretrained_weights_disabled():
         return DrivingPolicy(**cfg)
-
-
-def _plain(node: Mapping[str, Any]) -> dict[str, Any]:
-    from omegaconf import DictConfig, OmegaConf
-
-    if isinstance(node, DictConfig):
-        return OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
-    return dict(node)
 
 
 _POLICY_KEYS = {
@@ -219,7 +212,7 @@ def validate_model_config(model_cfg: Mapping[str, Any], image_size: Sequence[int
     """
     from moedrive.models.encoders import TimmImageEncoderConfig, check_image_size, check_weights_source
 
-    cfg = _plain(model_cfg)
+    cfg = plain(model_cfg)
     unknown = sorted(set(cfg) - _POLICY_KEYS)
     if unknown:
         raise ValueError(f"model: unknown key(s) {unknown}; known: {sorted(_POLICY_KEYS)}")

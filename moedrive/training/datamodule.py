@@ -18,9 +18,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from moedrive.data import build_dataset
 from moedrive.data.slots import loader_collate
+from moedrive.plain import plain
 from moedrive.training.crash_safety import ResumableDataLoader, ResumableSampler, StopsWorkersAtExit
 from moedrive.training.defaults import LoaderConfig
-from moedrive.training.module import _plain
 
 
 def worker_init(worker_id: int) -> None:
@@ -65,7 +65,7 @@ class DrivingDataModule(L.LightningDataModule):
         seed: int | None = None,
     ) -> None:
         super().__init__()
-        dataset = _plain(dataset)
+        dataset = plain(dataset)
         self.save_hyperparameters(
             {"dataset": dataset, "batch_size": batch_size, "eval_batch_size": eval_batch_size}
         )

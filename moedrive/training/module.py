@@ -19,24 +19,12 @@ from moedrive.models.encoders import pretrained_weights_disabled
 from moedrive.models.losses import LossWeights, compute_losses
 from moedrive.models.policy import build_policy
 from moedrive.models.routers import router_tau
+from moedrive.plain import plain
 from moedrive.training.defaults import OptimizerConfig
 from moedrive.training.metrics import RoutingStats, WaypointL2, metrics_dict
 from moedrive.types import SCENARIO, SCENARIO_MULTI, WAYPOINTS, Batch, PolicyOutput
 
 DEFAULT_OPTIMIZER: dict[str, Any] = dataclasses.asdict(OptimizerConfig())
-
-
-def _plain(value: Any) -> Any:
-    """OmegaConf containers -> plain dicts/lists (checkpoints must not pickle library objects)."""
-    from omegaconf import DictConfig, ListConfig, OmegaConf
-
-    if isinstance(value, DictConfig | ListConfig):
-        return OmegaConf.to_container(value, resolve=True)
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    return value
 
 
 class MoEDriveModule(L.LightningModule):
@@ -60,8 +48,8 @@ class MoEDriveModule(L.LightningModule):
         runtime: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        model, loss, optimizer = _plain(model), _plain(loss or {}), _plain(optimizer or {})
-        runtime = _plain(runtime or {})
+        model, loss, optimizer = plain(model), plain(loss or {}), plain(optimizer or {})
+        runtime = plain(runtime or {})
         unknown = sorted(set(optimizer) - set(DEFAULT_OPTIMIZER))
         if unknown:
             raise ValueError(f"unknown optimizer option(s) {unknown}; known: {sorted(DEFAULT_OPTIMIZER)}")
