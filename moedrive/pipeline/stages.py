@@ -5,8 +5,8 @@
    :mod:`moedrive.pipeline.recipe`), and any other verb, in a subprocess as a user would type it;
 3. :func:`open_loop`: ``moedrive test`` of each checkpoint with its own saved config;
 4. :func:`drive`: closed-loop tasks (one model over a list of routes each) in spawned processes
-   (:mod:`moedrive.pipeline.pool`), a results file per task, reused when complete for the same settings
-   (:func:`fingerprint`, :func:`reusable`);
+   (:mod:`moedrive.pipeline.pool`), a model's small tasks packed into one lock-step batch (:func:`pack`), a
+   results file per task, reused when complete for the same settings (:func:`fingerprint`, :func:`reusable`);
 5. the report: each preset formats its own (``moedrive.evaluation.report`` for the demo,
    ``moedrive.study.report`` for the study) from the shared tables and figures of ``moedrive.evaluation``.
 
@@ -132,56 +132,109 @@ def reusable(path: Path, fingerprint: Mapping[str, Any]) -> dict[str, Any] | Non
     return data
 
 
-def drive_task(task: Mapping[str, Any]) -> dict[str, Any]:
-    """One closed-loop task in a worker process: ``task["kind"]`` (``planner`` with ``ckpt`` and ``tau``,
-    ``expert``, ``zero``) over ``task["routes"]``, ``task["batch"]`` routes in lock-step; writes the
-    leaderboard-format results to ``task["out_json"]`` (with the task's fingerprint when it has one)."""
+def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """One closed-loop job in a worker process: its tasks (``job["parts"]``, all the same model: ``kind``
+    ``planner`` with ``ckpt`` and ``tau``, ``expert``, ``zero``) over their routes, ``batch`` routes in
+    lock-step; writes each task's leaderboard-format results to its ``out_json`` (with its fingerprint when it
+    has one). Returns ``[{"key", "data"}]``, one per task."""
     import torch
 
     torch.set_num_threads(1)
     from moedrive.runs import write_json
-    from moedrive.sim.closed_loop import evaluate_suite
+    from moedrive.sim.closed_loop import evaluate_suite, results_file
     from moedrive.sim.policies import policy_factory
     from moedrive.sim.scenarios import RouteSpec
 
-    routes = [RouteSpec(**r) for r in task["routes"]]
-    factory = policy_factory(task["kind"], task.get("ckpt"), task.get("tau"))
+    parts = job["parts"]
+    first = parts[0]
+    routes = [RouteSpec(**r) for part in parts for r in part["routes"]]
+    factory = policy_factory(first["kind"], first.get("ckpt"), first.get("tau"))
     start = time.perf_counter()
-    data = evaluate_suite(factory, routes, progress=False, batch=task.get("batch", 1))
-    if "fingerprint" in task:
-        data["study"] = task["fingerprint"]
-        data["study_wall_s"] = time.perf_counter() - start
-    write_json(task["out_json"], data)
-    return {"key": task["key"], "data": data}
+    records = evaluate_suite(factory, routes, progress=False, batch=first.get("batch", 1))["_checkpoint"][
+        "records"
+    ]
+    wall = time.perf_counter() - start
+    out, at = [], 0
+    for part in parts:
+        n = len(part["routes"])
+        mine = [
+            {**record, "index": i} for i, record in enumerate(records[at : at + n])
+        ]  # its own routes' order
+        data = results_file(mine, n)
+        at += n
+        if "fingerprint" in part:
+            data["study"] = part["fingerprint"]
+            data["study_wall_s"] = wall * n / len(routes)  # the job's time, shared by its routes
+        write_json(part["out_json"], data)
+        out.append({"key": part["key"], "data": data})
+    return out
+
+
+def _same_model(task: Mapping[str, Any]) -> tuple:
+    return (task["kind"], task.get("ckpt"), task.get("tau"), task.get("batch", 1))
+
+
+def pack(tasks: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Jobs of tasks: consecutive tasks of one model share a job while their routes fit one lock-step batch
+    (a study with one route per scenario type drives a model's ten types in one batch of ten, not ten batches of
+    one route and nine pads).
+
+    A route's frames go through the network in a batch of the same shape whichever routes share it, but a
+    dispatching model's experts see sub-batches whose sizes depend on them, which moves the float rounding: a
+    job's routes are part of each of its tasks' fingerprints (:func:`drive`), and the jobs are packed from the
+    whole task list, so a resumed run drives the same jobs as a fresh one."""
+    jobs: list[dict[str, Any]] = []
+    for task in tasks:
+        last = jobs[-1]["parts"] if jobs else None
+        batch = task.get("batch", 1)
+        if (
+            last
+            and batch > 1
+            and _same_model(last[-1]) == _same_model(task)
+            and sum(len(t["routes"]) for t in last) + len(task["routes"]) <= batch
+        ):
+            last.append(task)
+        else:
+            jobs.append({"parts": [task]})
+    return jobs
 
 
 def drive(tasks: list[dict[str, Any]], workers: int, reuse: bool = True) -> dict[Any, dict[str, Any]]:
-    """Run every task (``reuse``: or take its complete results file) in ``workers`` spawned processes; a
-    progress bar over routes with the time left. Returns ``task["key"]`` -> its results."""
+    """Run every task (``reuse``: or take its complete results file) in ``workers`` spawned processes, tasks
+    of one model packed into lock-step batches (:func:`pack`); a progress bar over routes with the time left.
+    Returns ``task["key"]`` -> its results."""
     from tqdm import tqdm
 
     from moedrive.pipeline.pool import imap_spawned
 
     results: dict[Any, dict[str, Any]] = {}
-    todo = []
-    for task in tasks:
-        data = None
+    jobs = []
+    for job in pack(tasks):
+        parts, found = job["parts"], []
         if reuse:
-            task["fingerprint"] = fingerprint(task)
-            data = reusable(Path(task["out_json"]), task["fingerprint"])
-        if data is None:
-            todo.append(task)
+            together = [r["route_id"] for part in parts for r in part["routes"]] if len(parts) > 1 else None
+            for part in parts:
+                part["fingerprint"] = {**fingerprint(part), **({"job_routes": together} if together else {})}
+                found.append(reusable(Path(part["out_json"]), part["fingerprint"]))
+        if reuse and all(data is not None for data in found):
+            results.update((part["key"], data) for part, data in zip(parts, found))
         else:
-            results[task["key"]] = data
+            jobs.append(job)  # a job is driven whole: its tasks' results depend on each other's routes
     total = sum(len(t["routes"]) for t in tasks)
+    todo = [part for job in jobs for part in job["parts"]]
     done = total - sum(len(t["routes"]) for t in todo)
-    print(f"[moedrive] closed loop: {len(tasks)} tasks, {len(tasks) - len(todo)} reused", flush=True)
+    print(
+        f"[moedrive] closed loop: {len(tasks)} tasks, {len(tasks) - len(todo)} reused, "
+        f"{len(todo)} to drive in {len(jobs)} jobs",
+        flush=True,
+    )
     bar = tqdm(total=total, initial=done, desc="closed loop", unit="route", smoothing=0)
     try:
-        if todo:
-            for out in imap_spawned(drive_task, todo, min(workers, len(todo))):  # always ends its workers
-                results[out["key"]] = out["data"]
-                bar.update(len(out["data"]["_checkpoint"]["records"]))
+        if jobs:
+            for outs in imap_spawned(drive_task, jobs, min(workers, len(jobs))):  # always ends its workers
+                for out in outs:
+                    results[out["key"]] = out["data"]
+                    bar.update(len(out["data"]["_checkpoint"]["records"]))
     finally:
         bar.close()
     return results

@@ -357,7 +357,9 @@ def drive_lockstep(
     For a stateless policy (it has ``act_batch``; :class:`~moedrive.sim.policies.PlannerPolicy`): the policy
     runs batched instead of frame by frame, the simulator calls of each route are those of :func:`run_route`.
     Every call is padded to ``batch`` frames, so a route's frames always go through the network in a batch of
-    the same shape, whichever routes share it. A finished route's slot takes the next route. A policy error
+    the same shape, whichever routes share it (a dispatching model's experts still see sub-batches whose sizes
+    depend on them: its float rounding, and so its records, depend on the routes driven together). A finished
+    route's slot takes the next route. A policy error
     in a batched call is retried frame by frame, so that only the route whose frame raises is ``Agent crashed``.
     Returns the records in the order of ``routes``.
     """
@@ -505,6 +507,26 @@ def global_record(records: Sequence[dict], routes_total: int | None = None) -> d
     }
 
 
+def results_file(records: Sequence[dict], routes_total: int) -> dict:
+    """The leaderboard's results layout of ``records`` (of ``routes_total`` routes), scored under
+    ``"b2d_scores"`` by :func:`moedrive.evaluation.b2d_score.score_results`."""
+    records = list(records)
+    data = {
+        "_checkpoint": {
+            "records": records,
+            "global_record": global_record(records, routes_total),
+            "progress": [len(records), routes_total],
+        },
+        "entry_status": "Finished",
+        "eligible": True,
+        "sensors": ["top_down_camera"],
+        "values": [],
+        "labels": [],
+    }
+    data["b2d_scores"] = score_results(data, routes_total, abilities="embedded")
+    return data
+
+
 def evaluate_suite(
     policy_factory: Callable[[], object],
     routes: Sequence[RouteSpec],
@@ -545,19 +567,7 @@ def evaluate_suite(
                 bar.update()
     if bar is not None:
         bar.close()
-    data = {
-        "_checkpoint": {
-            "records": records,
-            "global_record": global_record(records, len(routes)),
-            "progress": [len(records), len(routes)],
-        },
-        "entry_status": "Finished",
-        "eligible": True,
-        "sensors": ["top_down_camera"],
-        "values": [],
-        "labels": [],
-    }
-    data["b2d_scores"] = score_results(data, len(routes), abilities="embedded")
+    data = results_file(records, len(routes))
     if out_json is not None:
         out_json = Path(out_json)
         out_json.parent.mkdir(parents=True, exist_ok=True)
