@@ -80,6 +80,10 @@ class _EndsStragglers(_MultiProcessingDataLoaderIter):
     """
 
     def _shutdown_workers(self) -> None:
+        for worker in getattr(self, "_workers", ()):
+            # torch's last resort is SIGTERM, then a 5 s join: our workers ignore SIGTERM, so that wait would
+            # always run out; SIGKILL ends them at once
+            worker.terminate = worker.kill
         super()._shutdown_workers()
         for worker in getattr(self, "_workers", ()):
             if worker.is_alive():
