@@ -130,6 +130,7 @@ def test_no_cycle_between_the_registry_and_the_model_modules():
 
 LAYERS: tuple[tuple[str, ...], ...] = (
     # 0: the foundation: contracts, errors, the registry, atomic files and run folders, the checkpoint reader,
+    # the config -> plain containers conversion,
     # GEMINUS' subsets, the PID controller
     (
         "moedrive",
@@ -140,6 +141,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "moedrive.runs",
         "moedrive.run_folder",
         "moedrive.checkpoints",
+        "moedrive.plain",
         "moedrive.subsets",
         "moedrive.control",
     ),

@@ -156,6 +156,11 @@ class TopKRouterConfig:
     name_prefix: str = "expert_"
     balance_weight: float = 0.01
     """Weight of the Switch load-balancing term ``balance`` (paper: 0.01)."""
+    input_norm: str = "none"
+    """``none``: the gate reads the shared feature as it is; ``batch``: standardised per feature (a BatchNorm
+    without affine terms). The shared features of driving frames are nearly parallel (mean pairwise cosine about
+    0.96 at initialisation), so a linear gate on them sends 85-100% of the frames to one expert from the first
+    step (docs/study.md, "Why VanillaMoE's gate collapses")."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.num_experts, int) or self.num_experts < 1:
@@ -164,6 +169,8 @@ class TopKRouterConfig:
             raise ValueError(f"model.router.k={self.k}: must lie in [1, num_experts={self.num_experts}]")
         if self.gate_scaling not in ("value", "none"):
             raise ValueError(f"model.router.gate_scaling={self.gate_scaling!r}: use 'value' or 'none'")
+        if self.input_norm not in ("none", "batch"):
+            raise ValueError(f"model.router.input_norm={self.input_norm!r}: use 'none' or 'batch'")
         _check_weight("balance_weight", self.balance_weight)
 
 
@@ -176,9 +183,12 @@ class TopKRouter(Router):
         self.config = config
         self.expert_names = [f"{config.name_prefix}{i}" for i in range(config.num_experts)]
         self.gate = mlp(input_dim, list(config.hidden), config.num_experts)
+        self.input_norm = (
+            nn.BatchNorm1d(input_dim, affine=False) if config.input_norm == "batch" else nn.Identity()
+        )
 
     def forward(self, feature: Tensor, scenario: Tensor | None = None) -> RoutingDecision:
-        logits = self.gate(feature)
+        logits = self.gate(self.input_norm(feature))
         probs = logits.softmax(-1)
         top_p, top_i = probs.topk(self.config.k, dim=-1)
         if self.config.k > 1:  # renormalise among the chosen experts

@@ -72,6 +72,29 @@ def test_topk_gate_scaling_and_switch_balance_loss():
     assert router.losses(decision, None)["balance"].item() == pytest.approx(expected.item(), rel=1e-6)
 
 
+def test_a_standardised_gate_input_spreads_nearly_parallel_features_over_the_experts():
+    """Frames whose features share one large common part (as driving frames' do) all reach one expert through
+    a plain linear gate; standardised per feature (``input_norm: batch``) they spread over the experts."""
+    torch.manual_seed(0)
+    common = 3.0 * torch.rand(64)  # non-negative, like the join's ReLU output
+    feature = common + 0.2 * torch.randn(256, 64)  # mean pairwise cosine about 0.99
+    cos = torch.nn.functional.cosine_similarity(feature[:, None], feature[None], dim=-1).mean()
+    assert cos > 0.95
+    max_shares = {}
+    for norm in ("none", "batch"):
+        shares = []
+        for seed in range(5):
+            torch.manual_seed(seed)
+            router = ROUTERS.build({"name": "topk", "num_experts": 5, "input_norm": norm}, input_dim=64)
+            assignment = router.train()(feature).assignment
+            shares.append(torch.bincount(assignment, minlength=5).max().item() / len(assignment))
+        max_shares[norm] = shares
+    assert min(max_shares["none"]) > 0.8, max_shares  # one expert takes (nearly) every frame
+    assert max(max_shares["batch"]) < 0.5, max_shares
+    with pytest.raises(ValueError, match=r"model.router.input_norm='layer'"):
+        ROUTERS.build({"name": "topk", "input_norm": "layer"}, input_dim=8)
+
+
 def test_topk_with_k2_runs_two_slots_with_renormalised_gates():
     router = ROUTERS.build({"name": "topk", "num_experts": 4, "k": 2}, input_dim=8)
     decision = router(torch.randn(5, 8))
