@@ -56,7 +56,26 @@ def test_version_and_help_name_moedrive():
     assert "hydra_app" not in help_text and "logger: csv, many, mlflow, none, tensorboard, wandb" in help_text
 
 
-@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def _bash_env() -> dict[str, str]:
+    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
+    env.pop("HYDRA_FULL_ERROR", None)
+    return env
+
+
+@pytest.fixture(scope="module")
+def bash_completion_script() -> str:
+    """What ``eval "$(moedrive -sc install=bash)"`` evaluates (the same for every line completed below)."""
+    if shutil.which("bash") is None:
+        pytest.skip("needs bash")
+    if not (BIN / "moedrive").exists():
+        pytest.skip("needs the installed moedrive console script")
+    result = subprocess.run(
+        ["bash", "-c", "moedrive -sc install=bash"], capture_output=True, text=True, env=_bash_env(), timeout=300
+    )
+    assert result.returncode == 0 and "hydra_bash_completion" in result.stdout, result.stderr
+    return result.stdout
+
+
 @pytest.mark.parametrize(
     ("line", "word", "expected"),
     [
@@ -66,16 +85,10 @@ def test_version_and_help_name_moedrive():
         ("moedrive test model.router.ta", 2, "model.router.tau="),
     ],
 )
-def test_bash_completion_of_a_verb_first_command_line(line, word, expected):
-    if not (BIN / "moedrive").exists():
-        pytest.skip("needs the installed moedrive console script")
-    script = (
-        f'eval "$(moedrive -sc install=bash)"\nCOMP_LINE="{line}" COMP_CWORD={word} hydra_bash_completion\n'
-    )
+def test_bash_completion_of_a_verb_first_command_line(bash_completion_script, line, word, expected):
+    script = f'{bash_completion_script}\nCOMP_LINE="{line}" COMP_CWORD={word} hydra_bash_completion\n'
     script += 'printf "%s\\n" "${COMPREPLY[@]}"'
-    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
-    env.pop("HYDRA_FULL_ERROR", None)
-    result = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    result = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=_bash_env(), timeout=300)
     assert expected in result.stdout.split("\n"), result.stdout + result.stderr
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -112,8 +113,9 @@ def test_evaluations_never_overwrite_a_fits_metrics(tmp_path):
     )  # a fit's folder, no metrics yet
 
 
-def test_test_in_the_fits_folder_records_the_checkpoint_and_keeps_metrics_json(baseline):
-    run = baseline["dir"]
+def test_test_in_the_fits_folder_records_the_checkpoint_and_keeps_metrics_json(baseline, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(baseline["dir"], run)  # the shared baseline is only read
     fit_metrics = (run / "metrics.json").read_bytes()
     fit_config = (run / "config.yaml").read_bytes()
     last = run / "checkpoints" / "last.ckpt"
