@@ -284,7 +284,43 @@ def uncertainty_section(analysis: Mapping[str, Any] | None) -> list[str]:
         for k, c in enumerate(per):
             interval = "" if c.get("lo") is None else f" [{c['lo']:.3f}, {c['hi']:.3f}]"
             lines.append(f"| {k + 1} | {c['frames']} | {c['clips']} | {c['rho']:.3f}{interval} |")
-    return [*lines, "", "![U(x) reliability](uncertainty_reliability.png)", ""]
+    return [
+        *lines,
+        "",
+        "![U(x) reliability](uncertainty_reliability.png)",
+        "",
+        *expert_subset_lines(analysis),
+    ]
+
+
+def expert_subset_lines(analysis: Mapping[str, Any]) -> list[str]:
+    """Each expert's open-loop L2 on each subset's validation frames (the row's best in bold)."""
+    table = analysis.get("l2_per_subset")
+    if not table:
+        return []
+    experts = table["experts"]
+    lines = [
+        "Each expert's mean L2 (m) on the validation frames of each subset (mean over the checkpoints; an expert "
+        "best on its own subset has specialised, one worse everywhere is starved):",
+        "",
+        "| subset | frames | " + " | ".join(experts) + " |",
+        "|---|---:|" + "---:|" * len(experts),
+    ]
+    for subset in table["subsets"]:
+        row = table["mean"][subset]
+        known = [v for v in row.values() if v is not None]
+        best = min(known) if known else None
+        cells = ["-" if v is None else (f"**{v:.3f}**" if v == best else f"{v:.3f}") for v in row.values()]
+        lines.append(f"| {subset} | {table['frames'][subset]} | " + " | ".join(cells) + " |")
+    trained = (analysis.get("training_samples") or {}).get("per_subset")
+    if trained:
+        total = analysis["training_samples"]["total"]
+        shares = ", ".join(f"{s} {n} ({100 * n / total:.0f}%)" for s, n in trained.items())
+        lines += [
+            "",
+            f"Training samples per subset (each scene expert's; the Global Expert's: all {total}): {shares}.",
+        ]
+    return [*lines, ""]
 
 
 def markdown(report: Mapping[str, Any]) -> str:

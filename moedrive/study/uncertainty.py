@@ -132,6 +132,7 @@ def bin_errors(
         "experts": names,
         "frames": int(len(u)),
         "checkpoints": len(frames),
+        "l2_per_subset": None if labels is None else l2_per_subset(frames),
         "bins": table,
         "spearman_u_vs_gap": corr,
         "mean_l2": {name: float(l2[:, i].mean()) for i, name in enumerate(names)},
@@ -139,8 +140,66 @@ def bin_errors(
     }
 
 
+def l2_per_subset(frames: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The open-loop half of the expert x subset matrix: each expert's mean L2 on the validation frames of each
+    subset (a frame's subset is its label), per checkpoint and their mean, with the frame counts. An expert
+    that is best on its own subset and worse elsewhere has specialised; one that is worse everywhere is starved."""
+    names = frames[0]["experts"]
+    scene = [n for n in names if n != "global"]
+    per_checkpoint: list[dict[str, dict[str, float | None]]] = []
+    counts: dict[str, int] = dict.fromkeys(scene, 0)
+    for frame in frames:
+        table: dict[str, dict[str, float | None]] = {}
+        for subset in scene:
+            mask = frame["label"] == names.index(subset)
+            counts[subset] += int(mask.sum())
+            table[subset] = {
+                name: float(frame["l2"][mask, i].mean()) if mask.any() else None
+                for i, name in enumerate(names)
+            }
+        per_checkpoint.append(table)
+
+    def mean(values: list[float | None]) -> float | None:
+        xs = [v for v in values if v is not None]
+        return float(np.mean(xs)) if xs else None
+
+    return {
+        "subsets": scene,
+        "experts": names,
+        "frames": counts,
+        "mean": {
+            subset: {name: mean([t[subset][name] for t in per_checkpoint]) for name in names}
+            for subset in scene
+        },
+        "per_checkpoint": per_checkpoint,
+        "method": "mean L2 over the K waypoints (m) of each expert's decode of every validation frame of the "
+        "subset, per checkpoint; the mean over checkpoints (they decode the same frames)",
+    }
+
+
+def training_samples(ckpt: str | Path) -> dict[str, Any]:
+    """The training samples of each subset for the checkpoint's own data config (its split, its sample cap): what
+    each label-dispatched scene expert trained on; the Global Expert (and SingleExpert) trained on ``total``."""
+    from moedrive.checkpoints import load_checkpoint
+    from moedrive.data import build_dataset
+    from moedrive.subsets import SUBSETS
+
+    checkpoint = load_checkpoint(ckpt)
+    dataset_cfg = (checkpoint.get("datamodule_hyper_parameters") or {}).get("dataset")
+    if not dataset_cfg:
+        raise ValueError(f"{ckpt}: records no data.dataset config to count its training samples")
+    labels = getattr(build_dataset(dict(dataset_cfg), "train"), "scenario_labels", None)
+    if labels is None:
+        return {"total": None, "per_subset": None}
+    counts = np.bincount(np.asarray(labels, dtype=np.int64), minlength=len(SUBSETS))
+    return {"total": int(counts.sum()), "per_subset": {s: int(n) for s, n in zip(SUBSETS, counts)}}
+
+
 def reliability(
     ckpts: Sequence[str | Path], bins: int = 10, n_resamples: int = N_RESAMPLES
 ) -> dict[str, Any]:
-    """:func:`bin_errors` over the validation frames of every checkpoint in ``ckpts``."""
-    return bin_errors([frame_errors(c) for c in ckpts], bins=bins, n_resamples=n_resamples)
+    """:func:`bin_errors` over the validation frames of every checkpoint in ``ckpts``, with the training samples
+    of each subset (:func:`training_samples` of the first; the study's runs share one data config)."""
+    out = bin_errors([frame_errors(c) for c in ckpts], bins=bins, n_resamples=n_resamples)
+    out["training_samples"] = training_samples(ckpts[0])
+    return out

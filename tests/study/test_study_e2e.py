@@ -103,6 +103,13 @@ def test_report_structure_and_numbers_from_the_runs(study):
     per = u["spearman_u_vs_gap"]["per_checkpoint"]
     assert len(per) == 2 and sum(c["frames"] for c in per) == u["frames"]
     assert all("p_value" not in c for c in per)  # no pooled iid p-value
+    matrix = u["l2_per_subset"]  # every expert on every subset's frames: each frame's label is one subset
+    assert sum(matrix["frames"].values()) == u["frames"] and set(matrix["subsets"]) == set(SUBSETS)
+    assert all(v is None or v > 0 for row in matrix["mean"].values() for v in row.values())
+    trained = u["training_samples"]
+    assert (
+        0 < trained["total"] <= 200 and sum(trained["per_subset"].values()) == trained["total"]
+    )  # --max-samples
     vs_trained = report["tau_curve"][0]["driving_score_vs_trained"]  # tau 0 against the trained 0.5, paired
     assert vs_trained["lo"] < vs_trained["hi"] and 0.0 <= vs_trained["p_holm"] <= 1.0
     assert report["settings"]["seeds"] == [0, 1] and report["settings"]["routes"] == 10
