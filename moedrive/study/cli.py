@@ -63,8 +63,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--routes-per-type", type=int, default=10, help="held-out routes per scenario type")
     parser.add_argument("--first-index", type=int, default=HELD_OUT_FIRST_INDEX, help="held-out route index")
     parser.add_argument("--epochs", type=int, default=5)
-    parser.add_argument("--train-routes-per-type", type=int, default=6, help="recorded expert clips per type")
-    parser.add_argument("--val-routes-per-type", type=int, default=1)
+    parser.add_argument(
+        "--train-routes-per-type",
+        type=int,
+        default=6,
+        help="recorded expert clips per type (validation included)",
+    )
+    parser.add_argument(
+        "--val-routes-per-type",
+        type=int,
+        default=1,
+        help="of those, the validation clips per type (default 1)",
+    )
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the recorded routes")
     parser.add_argument(
         "--max-samples", type=int, default=3000, help="samples per split, evenly spread (default 3000)"
@@ -143,6 +153,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     for key in ("routes_per_type", "epochs", "train_routes_per_type", "max_samples", "workers", "bins"):
         if getattr(args, key) < 1:
             parser.error(f"--{key.replace('_', '-')} must be >= 1, got {getattr(args, key)}")
+    if args.val_routes_per_type < 1 or args.val_routes_per_type >= args.train_routes_per_type:
+        parser.error(
+            f"--val-routes-per-type {args.val_routes_per_type} must be >= 1 and below --train-routes-per-type "
+            f"{args.train_routes_per_type} (the validation clips are the last recorded clips of each type)"
+        )
     if args.first_index < args.train_routes_per_type * 2 + args.val_routes_per_type * 2:
         parser.error(
             "--first-index overlaps the recorded routes (recording may use indices up to 2 x per type)"

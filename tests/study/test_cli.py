@@ -16,6 +16,11 @@ def test_bad_options_end_in_one_line(capsys):
         (["--variants", "single_expert"], "--taus needs geminus"),
         (["--routes-per-type", "0"], "--routes-per-type must be >= 1"),
         (["--first-index", "3"], "overlaps the recorded routes"),
+        (
+            ["--train-routes-per-type", "1"],
+            "--val-routes-per-type 1 must be >= 1 and below --train-routes-per-type 1",
+        ),
+        (["--val-routes-per-type", "0"], "--val-routes-per-type 0 must be >= 1"),
     ):
         with pytest.raises(SystemExit) as exc:
             cli.parse_args(argv)
