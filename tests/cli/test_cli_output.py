@@ -70,7 +70,11 @@ def bash_completion_script() -> str:
     if not (BIN / "moedrive").exists():
         pytest.skip("needs the installed moedrive console script")
     result = subprocess.run(
-        ["bash", "-c", "moedrive -sc install=bash"], capture_output=True, text=True, env=_bash_env(), timeout=300
+        ["bash", "-c", "moedrive -sc install=bash"],
+        capture_output=True,
+        text=True,
+        env=_bash_env(),
+        timeout=300,
     )
     assert result.returncode == 0 and "hydra_bash_completion" in result.stdout, result.stderr
     return result.stdout
@@ -88,7 +92,9 @@ def bash_completion_script() -> str:
 def test_bash_completion_of_a_verb_first_command_line(bash_completion_script, line, word, expected):
     script = f'{bash_completion_script}\nCOMP_LINE="{line}" COMP_CWORD={word} hydra_bash_completion\n'
     script += 'printf "%s\\n" "${COMPREPLY[@]}"'
-    result = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=_bash_env(), timeout=300)
+    result = subprocess.run(
+        ["bash", "-c", script], capture_output=True, text=True, env=_bash_env(), timeout=300
+    )
     assert expected in result.stdout.split("\n"), result.stdout + result.stderr
 
 
