@@ -303,7 +303,7 @@ def expert_subset_lines(analysis: Mapping[str, Any]) -> list[str]:
         "Each expert's mean L2 (m) on the validation frames of each subset (mean over the checkpoints; an expert "
         "best on its own subset has specialised, one worse everywhere is starved):",
         "",
-        "| subset | frames | " + " | ".join(experts) + " |",
+        "| subset | frames (all checkpoints) | " + " | ".join(experts) + " |",
         "|---|---:|" + "---:|" * len(experts),
     ]
     for subset in table["subsets"]:
