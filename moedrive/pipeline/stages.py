@@ -150,18 +150,16 @@ def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
     routes = [RouteSpec(**r) for part in parts for r in part["routes"]]
     factory = policy_factory(first["kind"], first.get("ckpt"), first.get("tau"))
     start = time.perf_counter()
-    records = evaluate_suite(factory, routes, progress=False, batch=first.get("batch", 1))["_checkpoint"][
-        "records"
-    ]
+    driven = evaluate_suite(factory, routes, progress=False, batch=first.get("batch", 1))
+    records = driven["_checkpoint"]["records"]
     wall = time.perf_counter() - start
     out, at = [], 0
     for part in parts:
         n = len(part["routes"])
-        mine = [
-            {**record, "index": i} for i, record in enumerate(records[at : at + n])
-        ]  # its own routes' order
-        data = results_file(mine, n)
+        own = records[at : at + n]
         at += n
+        own = [{**record, "index": i} for i, record in enumerate(own)]  # the indices of its own routes
+        data = results_file(own, n)
         if "fingerprint" in part:
             data["study"] = part["fingerprint"]
             data["study_wall_s"] = wall * n / len(routes)  # the job's time, shared by its routes
