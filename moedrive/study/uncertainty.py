@@ -25,7 +25,8 @@ from moedrive.study.spearman import N_RESAMPLES, clustered_spearman
 
 
 def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
-    """Per validation frame of one checkpoint: U(x), each expert's L2, the router's top scene expert, the label."""
+    """Per validation frame of one checkpoint: U(x), each expert's L2, the router's top scene expert, the label;
+    its data config (``dataset``)."""
     import torch
 
     from moedrive.data import build_dataset
@@ -40,7 +41,8 @@ def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
     dataset_cfg = (checkpoint.get("datamodule_hyper_parameters") or {}).get("dataset")
     if not dataset_cfg:
         raise ValueError(f"{ckpt}: records no data.dataset config to find its validation clips")
-    dataset = build_dataset(dict(dataset_cfg), "val")
+    dataset_cfg = dict(dataset_cfg)
+    dataset = build_dataset(dataset_cfg, "val")
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
     offset = names.index("global") + 1 if names[0] == "global" else 0
     clip_of = getattr(dataset, "_clip", None)  # the validation clip of each sample (bench2drive-format data)
@@ -66,6 +68,7 @@ def frame_errors(ckpt: str | Path, batch_size: int = 128) -> dict[str, Any]:
         "l2": np.concatenate(l2_all),
         "top": np.concatenate(top_all),
         "label": labels,
+        "dataset": dataset_cfg,
     }
 
 
@@ -177,17 +180,12 @@ def l2_per_subset(frames: Sequence[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def training_samples(ckpt: str | Path) -> dict[str, Any]:
-    """The training samples of each subset for the checkpoint's own data config (its split, its sample cap): what
-    each label-dispatched scene expert trained on; the Global Expert (and SingleExpert) trained on ``total``."""
-    from moedrive.checkpoints import load_checkpoint
+def training_samples(dataset_cfg: dict[str, Any]) -> dict[str, Any]:
+    """The training samples of each subset under a run's data config (its split, its sample cap): what each
+    label-dispatched scene expert trained on; the Global Expert (and SingleExpert) trained on ``total``."""
     from moedrive.data import build_dataset
     from moedrive.subsets import SUBSETS
 
-    checkpoint = load_checkpoint(ckpt)
-    dataset_cfg = (checkpoint.get("datamodule_hyper_parameters") or {}).get("dataset")
-    if not dataset_cfg:
-        raise ValueError(f"{ckpt}: records no data.dataset config to count its training samples")
     labels = getattr(build_dataset(dict(dataset_cfg), "train"), "scenario_labels", None)
     if labels is None:
         return {"total": None, "per_subset": None}
@@ -199,7 +197,8 @@ def reliability(
     ckpts: Sequence[str | Path], bins: int = 10, n_resamples: int = N_RESAMPLES
 ) -> dict[str, Any]:
     """:func:`bin_errors` over the validation frames of every checkpoint in ``ckpts``, with the training samples
-    of each subset (:func:`training_samples` of the first; the study's runs share one data config)."""
-    out = bin_errors([frame_errors(c) for c in ckpts], bins=bins, n_resamples=n_resamples)
-    out["training_samples"] = training_samples(ckpts[0])
+    of each subset (:func:`training_samples` of the first one's data config; the study's runs share one)."""
+    frames = [frame_errors(c) for c in ckpts]
+    out = bin_errors(frames, bins=bins, n_resamples=n_resamples)
+    out["training_samples"] = training_samples(frames[0]["dataset"])
     return out
