@@ -224,3 +224,28 @@ class HoldInValidation(L.Callback):
         deadline = time.monotonic() + self.timeout_s
         while time.monotonic() < deadline and not any(cb.received is not None for cb in preemption):
             time.sleep(0.01)
+
+
+class FollowTarget:
+    """A stateless, image-free test policy of the observation alone: head for the target point at 9 m/s, blind
+    to traffic (it reaches some goals and runs into the obstacles of other routes). ``act_batch`` records each
+    call's ``(frames, pad_to)`` in ``calls``."""
+
+    needs_image = False
+    name = "follow"
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[int, int | None]] = []
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: Any) -> tuple[Any, dict[str, str]]:
+        import numpy as np
+
+        direction = np.asarray(obs.target_point) / max(float(np.linalg.norm(obs.target_point)), 1e-6)
+        return (np.arange(1, 5)[:, None] * 4.5 * direction[None]).astype(np.float32), {"expert": "global"}
+
+    def act_batch(self, observations: list[Any], pad_to: int | None = None) -> list[Any]:
+        self.calls.append((len(observations), pad_to))
+        return [self.act(o) for o in observations]

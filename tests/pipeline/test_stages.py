@@ -6,6 +6,7 @@ import json
 
 from moedrive.pipeline import stages
 from moedrive.runs import dumps_strict
+from moedrive.testing import FollowTarget
 
 
 def _results(route_ids, fingerprint):
@@ -68,29 +69,10 @@ def test_a_models_small_tasks_share_one_lockstep_batch_and_nothing_else_does():
     assert [len(j["parts"]) for j in stages.pack([_task("a", 1), other_tau])] == [1, 1]
 
 
-class _Follow:
-    """A stateless batched policy of the observation alone (heads for the target point at 9 m/s)."""
-
-    needs_image = False
-    name = "follow"
-
-    def reset(self):
-        pass
-
-    def act(self, obs):
-        import numpy as np
-
-        direction = np.asarray(obs.target_point) / max(float(np.linalg.norm(obs.target_point)), 1e-6)
-        return (np.arange(1, 5)[:, None] * 4.5 * direction[None]).astype(np.float32), {"expert": "global"}
-
-    def act_batch(self, observations, pad_to=None):
-        return [self.act(o) for o in observations]
-
-
 def test_a_packed_job_writes_each_task_the_file_it_would_have_alone(tmp_path, monkeypatch):
     import moedrive.sim.policies as policies
 
-    monkeypatch.setattr(policies, "policy_factory", lambda kind, ckpt=None, tau=None: _Follow)
+    monkeypatch.setattr(policies, "policy_factory", lambda kind, ckpt=None, tau=None: FollowTarget)
     types = ["SimSpeedLimit", "SimStaticObstacle", "SimCutIn"]
 
     def tasks(folder):
@@ -142,7 +124,7 @@ def test_a_packed_job_is_reused_whole_or_driven_whole(tmp_path, monkeypatch):
             driven.append([part["key"] for part in job["parts"]])
             yield fn(job)
 
-    monkeypatch.setattr(policies, "policy_factory", lambda kind, ckpt=None, tau=None: _Follow)
+    monkeypatch.setattr(policies, "policy_factory", lambda kind, ckpt=None, tau=None: FollowTarget)
     monkeypatch.setattr(pool, "imap_spawned", in_process)
     ckpt = tmp_path / "last.ckpt"
     ckpt.write_bytes(b"weights")

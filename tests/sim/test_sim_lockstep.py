@@ -8,6 +8,7 @@ from moedrive.inference import BatchPlan
 from moedrive.sim.closed_loop import drive_lockstep, evaluate_suite
 from moedrive.sim.policies import PlannerPolicy
 from moedrive.sim.scenarios import RouteSpec
+from moedrive.testing import FollowTarget as Follow
 
 ROUTES = [
     RouteSpec("SimSpeedLimit", seed=0, route_id=0),
@@ -16,31 +17,6 @@ ROUTES = [
     RouteSpec("SimTrafficLight", seed=3, route_id=3),
     RouteSpec("SimSpeedLimit", seed=4, route_id=4),
 ]
-
-
-def follow(obs) -> np.ndarray:
-    """Head for the target point at 9 m/s, blind to traffic (a function of the observation only): it reaches
-    some goals and runs into the obstacles of other routes."""
-    direction = np.asarray(obs.target_point) / max(float(np.linalg.norm(obs.target_point)), 1e-6)
-    return (np.arange(1, 5)[:, None] * 4.5 * direction[None]).astype(np.float32)
-
-
-class Follow:
-    needs_image = False
-    name = "follow"
-
-    def __init__(self):
-        self.calls: list[tuple[int, int | None]] = []
-
-    def reset(self):
-        pass
-
-    def act(self, obs):
-        return follow(obs), {"expert": "global"}
-
-    def act_batch(self, observations, pad_to=None):
-        self.calls.append((len(observations), pad_to))
-        return [self.act(o) for o in observations]
 
 
 def comparable(record: dict) -> dict:
