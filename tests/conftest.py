@@ -24,6 +24,19 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def user_cache_in_the_runs_temp_folder(tmp_path_factory):
+    """The frame cache's default base (``$XDG_CACHE_HOME/moedrive``) in pytest's temp folder, for this process and
+    the commands it starts: a test run leaves nothing in the user's ~/.cache (a study test builds a cache there)."""
+    previous = os.environ.get("XDG_CACHE_HOME")
+    os.environ["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("xdg-cache"))
+    yield
+    if previous is None:
+        os.environ.pop("XDG_CACHE_HOME", None)
+    else:
+        os.environ["XDG_CACHE_HOME"] = previous
+
+
 @pytest.fixture
 def tiny_batch():
     return random_batch()

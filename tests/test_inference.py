@@ -6,12 +6,12 @@ import json
 import subprocess
 import sys
 import textwrap
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from pickled_note import TrainingNote
 
 from moedrive.inference import (
     BatchPlan,
@@ -142,14 +142,6 @@ def test_bad_checkpoints_get_one_line(tmp_path: Path, tiny_ckpt: Path) -> None:
     torch.save(checkpoint, wrong)
     with pytest.raises(CheckpointError, match="weights do not fit the model its config builds"):
         Planner.from_checkpoint(wrong)
-
-
-@dataclass
-class TrainingNote:
-    """A custom class pickled into a checkpoint (as a training script's callback state might be)."""
-
-    author: str
-    lr: float
 
 
 def test_a_pickled_class_is_refused_with_a_working_conversion_command(

@@ -12,7 +12,7 @@ from moedrive.bench.machine import describe_machine
 from moedrive.bench.rows import Row
 from moedrive.bench.suite_table import TARGETS, evaluate_targets
 from moedrive.bench.timing import Timings, interleaved
-from moedrive.testing import run_moedrive
+from moedrive.testing import moedrive_in_process
 
 pytestmark = pytest.mark.slow  # started first by the workers of `make test` (tests/conftest.py)
 
@@ -35,7 +35,7 @@ ABSOLUTE = {"startup_torch_imported"}  # a count: 0 is the goal
 
 def test_bench_quick_writes_every_target_ratio(tmp_path):
     out = tmp_path / "bench.json"
-    result = run_moedrive("bench", "--quick", "--clock", "cpu", "--out", str(out), timeout=300)  # ~40 s
+    result = moedrive_in_process("bench", "--quick", "--clock", "cpu", "--out", str(out))  # ~30 s
     report = json.loads(out.read_text())
     assert set(TARGETS) == TARGET_KEYS
     for key in TARGET_KEYS:

@@ -1,5 +1,5 @@
 """The user-facing command lines of the core issue: in this process (``moedrive.cli.main.main``) where the
-figures and files are the point; in subprocesses where the process is (DDP, kill -9, the same seed twice)."""
+figures and files are the point; in subprocesses where the process is (DDP, kill -9, the same seed in a fresh interpreter)."""
 
 from __future__ import annotations
 
@@ -127,8 +127,8 @@ def test_fit_killed_mid_epoch_resumes_to_the_same_step_count(tmp_path):
 def test_same_seed_gives_the_same_open_loop_figures(tmp_path):
     args = ["fit", "experiment=geminus", "data=synthetic", "trainer.deterministic=true", "seed=3", *TINY]
     first, second = tmp_path / "a", tmp_path / "b"
-    run_moedrive(*args, f"hydra.run.dir={first}")
-    run_moedrive(*args, f"hydra.run.dir={second}")
+    run_moedrive(*args, f"hydra.run.dir={first}")  # a fresh interpreter
+    moedrive_in_process(*args, f"hydra.run.dir={second}")  # one that has run other tests' fits before
     a, b = read_metrics(first), read_metrics(second)
     assert a["l2"] == b["l2"] and a["router_accuracy"] == b["router_accuracy"]
     assert a["expert_utilization"] == b["expert_utilization"]

@@ -9,6 +9,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, default_collate
 
 from moedrive.data.slots import DEFAULT_SLOTS, SlotCollate, batch_array, loader_collate, slots_supported
+from moedrive.training.crash_safety import StopsWorkersAtExit
 
 pytestmark = pytest.mark.skipif(not slots_supported(), reason="needs os.memfd_create (Linux)")
 
@@ -46,8 +47,10 @@ class Recording(SlotCollate):
 
 
 def _loader(dataset: Dataset, **kw: object) -> DataLoader:
+    """The training loaders' class (moedrive's: an iterator freed with an exception's traceback ends its
+    workers at once, where torch's would wait 5 s for a stop message that never arrives)."""
     kw.setdefault("collate_fn", Recording(min_bytes=1 << 14))
-    return DataLoader(dataset, batch_size=8, num_workers=1, persistent_workers=True, **kw)
+    return StopsWorkersAtExit(dataset, batch_size=8, num_workers=1, persistent_workers=True, **kw)
 
 
 def _right(batch: dict[str, torch.Tensor]) -> bool:

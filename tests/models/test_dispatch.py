@@ -342,7 +342,16 @@ def test_compiled_encoder_matches_eager_fp32():
     policy, batch = _tiny_policy("single"), random_batch(batch_size=2, height=16, width=32)
     ref_image, ref = _outputs(policy, batch)
     fast = apply_runtime(copy.deepcopy(policy), RuntimeOptions(compile=True))
-    image, out = _outputs(fast, batch)
+    # Inductor's own code-generation choices, not moedrive's: one C++ translation unit for the graph and scalar
+    # kernels compile in 25 CPU-s instead of 57 (about 20 C++ files with vectorised kernels). What is checked
+    # is moedrive's part: the encoder the policy runs is the compiled one and gives eager's figures.
+    import torch._inductor.config as inductor
+    from torch._dynamo.utils import counters
+
+    counters.clear()
+    with inductor.patch({"cpp_wrapper": True, "cpp.vec_isa_ok": False}):
+        image, out = _outputs(fast, batch)
+    assert counters["stats"]["unique_graphs"] >= 1  # the encoder was traced and compiled, not run eagerly
     torch.testing.assert_close(image, ref_image, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(out.waypoints, ref.waypoints, atol=1e-4, rtol=1e-4)
 

@@ -9,14 +9,16 @@ from typing import Any
 import pytest
 from fit_runs import fit_args, results
 
-from moedrive.testing import once_per_run, run_moedrive
+from moedrive.testing import moedrive_in_process, once_per_run
 
 
 @pytest.fixture(scope="session")
 def baseline(tmp_path_factory) -> dict[str, Any]:
     """The uninterrupted run's figures (and folder)."""
     run_dir = (
-        once_per_run(tmp_path_factory, "baseline", lambda folder: run_moedrive(*fit_args(folder / "run")))
+        once_per_run(
+            tmp_path_factory, "baseline", lambda folder: moedrive_in_process(*fit_args(folder / "run"))
+        )
         / "run"
     )
     return {"dir": run_dir, "results": results(run_dir)}

@@ -9,7 +9,7 @@ import pytest
 import torch
 from fit_runs import STEPS_PER_EPOCH, fit_args, interrupt, results, saved_step, start_fit
 
-from moedrive.testing import run_moedrive
+from moedrive.testing import moedrive_in_process
 from moedrive.training.crash_safety import ResumableDataLoader, ResumableSampler
 
 
@@ -84,7 +84,7 @@ def test_kill9_mid_epoch_then_damaged_last_then_sigterm_resumes_to_the_uninterru
     assert f"moedrive: error: SIGTERM received: saved {last} at step {stopped_at}" in log
     assert not (run / "metrics.json").exists()
 
-    resumed = run_moedrive(*fit_args(run))
+    resumed = moedrive_in_process(*fit_args(run))  # the re-run command (the kill above was a real process)
     assert f"resuming from {last} (step {stopped_at})" in resumed.stdout + resumed.stderr
     assert results(run) == baseline["results"]  # exactly equal, float32 on CPU
     attempts = json.loads((run / "attempts.json").read_text())
@@ -99,5 +99,5 @@ def test_kill9_at_an_epoch_boundary_resumes_to_the_uninterrupted_figures(baselin
     rc = interrupt(start_fit(run, hold_at=STEPS_PER_EPOCH), run, STEPS_PER_EPOCH, signal.SIGKILL)
     assert rc == -signal.SIGKILL and (run / "checkpoints" / "best.ckpt").is_file()
     assert saved_step(run / "checkpoints" / "last.ckpt") == STEPS_PER_EPOCH  # after epoch 0's validation
-    run_moedrive(*fit_args(run))
+    moedrive_in_process(*fit_args(run))
     assert results(run) == baseline["results"]

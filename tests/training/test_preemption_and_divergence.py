@@ -238,6 +238,22 @@ def test_workers_of_loaders_still_held_at_exit_do_not_hang_the_interpreter():
     assert result.stdout.strip() == "exiting"
 
 
+def test_a_queue_whose_finaliser_ran_is_known_to_send_nothing_more():
+    """What tells moedrive's shutdown that a worker's stop message cannot arrive (so that it kills the worker at
+    once, where torch waits 5 s per worker): the queue's feeder thread has been told to stop."""
+    import multiprocessing
+
+    from moedrive.training.crash_safety.data_order import _cannot_send
+
+    queue = multiprocessing.get_context("fork").Queue()
+    assert not _cannot_send(queue)  # no feeder thread yet: a put starts one
+    queue.put(1)
+    assert queue.get(timeout=10) == 1 and not _cannot_send(queue)
+    queue._close()  # what the garbage collector's finaliser does (close() without marking the queue closed)
+    assert _cannot_send(queue)
+    queue.cancel_join_thread()
+
+
 def test_workers_of_an_iterator_freed_in_a_reference_cycle_are_ended(monkeypatch):
     """The garbage collector runs the index queues' finalisers before the iterator's own, so the stop message
     never reaches the workers; they ignore SIGTERM, so torch's fallback cannot end them: moedrive's loaders do."""

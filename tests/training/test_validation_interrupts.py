@@ -34,7 +34,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 import moedrive.run_folder as run_folder
 import moedrive.runs as runs
-from moedrive.testing import run_moedrive
+from moedrive.testing import moedrive_in_process
 from moedrive.training.crash_safety import AtomicCheckpointIO, Interrupted, crash_safety_callbacks
 
 FINAL_STEP = EPOCHS * STEPS_PER_EPOCH
@@ -61,7 +61,7 @@ def test_kill9_during_the_final_validation_after_the_last_batchs_checkpoint_resu
     assert last["global_step"] == FINAL_STEP and last["callbacks"]["ValidationState"]["validation_pending"]
     assert saved_step(checkpoints / "best.ckpt") == STEPS_PER_EPOCH and not (run / "metrics.json").exists()
 
-    resumed = run_moedrive(*fit_args(run))
+    resumed = moedrive_in_process(*fit_args(run))  # the re-run command (the kill above was a real process)
     log = resumed.stdout + resumed.stderr
     assert (
         f"the checkpoint was saved at step {FINAL_STEP} before epoch {final}'s validation ended: "
@@ -97,7 +97,7 @@ def test_sigterm_during_the_final_validation_saves_after_it_then_a_zeroed_last_f
 
     # the saved last.ckpt then loses its tensor bytes (zip structure intact): refused in one line, last-prev used
     assert zero_tensor_bytes(last_path) > 0
-    resumed = run_moedrive(*fit_args(run))
+    resumed = moedrive_in_process(*fit_args(run))  # the re-run command (the kill above was a real process)
     out = resumed.stdout + resumed.stderr
     damaged = [line for line in out.splitlines() if "is damaged" in line]
     assert len(damaged) == 1 and f"checkpoint {last_path} is damaged: its tensor bytes changed" in damaged[0]

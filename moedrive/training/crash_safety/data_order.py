@@ -13,6 +13,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import logging
+import multiprocessing.queues
 import random
 import weakref
 from collections.abc import Mapping
@@ -53,6 +54,7 @@ class ResumableSampler(DistributedSampler):
 
 
 _LIVE_ITERATORS: weakref.WeakSet[Any] = weakref.WeakSet()
+_QUEUE_SENTINEL = getattr(multiprocessing.queues, "_sentinel", object())
 _EXIT_HOOK = False
 
 
@@ -69,6 +71,27 @@ def _stop_live_workers() -> None:
             iterator._shutdown_workers()
 
 
+def _cannot_send(queue: Any) -> bool:
+    """Whether ``queue`` (a ``multiprocessing.Queue``) will never send what is put on it now: its finaliser has
+    run (the feeder thread's stop sentinel is queued, or the thread has ended). False where the internals differ."""
+    thread, buffer = getattr(queue, "_thread", None), getattr(queue, "_buffer", None)
+    if thread is None or buffer is None:
+        return False
+    return not thread.is_alive() or any(item is _QUEUE_SENTINEL for item in list(buffer))
+
+
+def _first_join_skipped(worker: Any) -> Any:
+    """``worker.join`` that returns at once the first time (and restores itself): torch's shutdown then goes on
+    to its fallback, which (with ``terminate = kill``) kills and joins the worker after it has stopped watching
+    the workers' exits, so that the kill is not reported as a failed worker."""
+    join = worker.join
+
+    def skipped(timeout: float | None = None) -> None:
+        worker.join = join
+
+    return skipped
+
+
 class _EndsStragglers(_MultiProcessingDataLoaderIter):
     """torch's multi-process iterator, whose shutdown ends a worker that did not stop in time with SIGKILL.
 
@@ -76,14 +99,18 @@ class _EndsStragglers(_MultiProcessingDataLoaderIter):
     A worker misses its stop message when the garbage collector frees the iterator as part of a reference cycle:
     the collector runs the index queues' finalisers (which end their feeder threads) before the iterator's own,
     so the ``None`` it puts on each queue is never sent, and the worker would wait for indices until the
-    interpreter's exit handler hangs on it.
+    interpreter's exit handler hangs on it. Such workers are killed at once (torch would first wait 5 s for each).
     """
 
     def _shutdown_workers(self) -> None:
-        for worker in getattr(self, "_workers", ()):
+        workers = getattr(self, "_workers", ())
+        unreachable = any(_cannot_send(q) for q in getattr(self, "_index_queues", ()))
+        for worker in workers:
             # torch's last resort is SIGTERM, then a 5 s join: our workers ignore SIGTERM, so that wait would
             # always run out; SIGKILL ends them at once
             worker.terminate = worker.kill
+            if unreachable:  # freed in a cycle: the stop message never arrives, so torch's first 5 s join
+                worker.join = _first_join_skipped(worker)  # would run out too
         super()._shutdown_workers()
         for worker in getattr(self, "_workers", ()):
             if worker.is_alive():
