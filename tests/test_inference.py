@@ -395,3 +395,28 @@ def test_drive_force_expert_goes_through_that_expert_only(
         with pytest.raises(SystemExit) as exc:
             main(["drive", *bad, *route])
         assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_drive_force_expert_scene_takes_each_routes_scene_expert_in_lock_step(
+    tmp_path: Path, tiny_ckpt: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The oracle router: routes of two subsets driven in one lock-step batch, each through its own subset's
+    expert; a model without an expert per subset is one line naming its experts."""
+    from moedrive.cli.main import main
+
+    out = tmp_path / "scene.json"
+    args = ["--types", "SimSpeedLimit,SimCutIn", "--routes-per-type", "1", "--batch", "2", "--no-progress"]
+    args += ["--camera-height", "32", "--camera-width", "64"]
+    assert main(["drive", "--ckpt", str(tiny_ckpt), "--force-expert", "scene", *args, "--out", str(out)]) == 0
+    assert json.loads(capsys.readouterr().out)["force_expert"] == "scene"
+    usage = {
+        r["scenario_name"]: r["meta"]["expert_usage"]
+        for r in json.loads(out.read_text())["_checkpoint"]["records"]
+    }
+    assert usage == {"SimSpeedLimit": {"traffic_sign": 1.0}, "SimCutIn": {"merging": 1.0}}
+
+    single = tmp_path / "single.ckpt"
+    save_tiny_checkpoint(single, router={"name": "single"})
+    assert main(["drive", "--ckpt", str(single), "--force-expert", "scene", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs an expert per subset" in err and "experts are global" in err

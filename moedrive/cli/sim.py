@@ -209,7 +209,8 @@ def drive_main(argv: list[str] | None = None) -> int:
         "--force-expert",
         metavar="NAME",
         default=None,
-        help="route every frame through this expert of the checkpoint (e.g. global, merging): a diagnosis of "
+        help="route every frame through this expert of the checkpoint (e.g. global, merging; scene: each route "
+        "through the expert of its scenario type's subset): a diagnosis of "
         "whether a loss comes from the routing or from the expert",
     )
     parser.add_argument("--no-progress", action="store_true")

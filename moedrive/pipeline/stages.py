@@ -109,6 +109,8 @@ def fingerprint(task: Mapping[str, Any]) -> dict[str, Any]:
         "route_seeds": [r["seed"] for r in task["routes"]],  # another data seed moves the seeds, not the ids
         "batch": task.get("batch", 1),  # lock-step batches change the network's float rounding
     }
+    if task.get("force_expert"):
+        fp["force_expert"] = task["force_expert"]
     if task.get("ckpt"):
         stat = Path(task["ckpt"]).stat()
         fp.update(ckpt=str(task["ckpt"]), ckpt_size=stat.st_size, ckpt_mtime_ns=stat.st_mtime_ns)
@@ -134,7 +136,7 @@ def reusable(path: Path, fingerprint: Mapping[str, Any]) -> dict[str, Any] | Non
 
 def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
     """One closed-loop job in a worker process: its tasks (``job["parts"]``, all the same model: ``kind``
-    ``planner`` with ``ckpt`` and ``tau``, ``expert``, ``zero``) over their routes, ``batch`` routes in
+    ``planner`` with ``ckpt`` and ``tau`` or ``force_expert``, ``expert``, ``zero``) over their routes, ``batch`` routes in
     lock-step; writes each task's leaderboard-format results to its ``out_json`` (with its fingerprint when it
     has one). Returns ``[{"key", "data"}]``, one per task."""
     import torch
@@ -148,7 +150,9 @@ def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
     parts = job["parts"]
     first = parts[0]
     routes = [RouteSpec(**r) for part in parts for r in part["routes"]]
-    factory = policy_factory(first["kind"], first.get("ckpt"), first.get("tau"))
+    factory = policy_factory(
+        first["kind"], first.get("ckpt"), first.get("tau"), force_expert=first.get("force_expert")
+    )
     start = time.perf_counter()
     driven = evaluate_suite(factory, routes, progress=False, batch=first.get("batch", 1))
     records = driven["_checkpoint"]["records"]
@@ -169,7 +173,7 @@ def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
 
 
 def _same_model(task: Mapping[str, Any]) -> tuple:
-    return (task["kind"], task.get("ckpt"), task.get("tau"), task.get("batch", 1))
+    return (task["kind"], task.get("ckpt"), task.get("tau"), task.get("force_expert"), task.get("batch", 1))
 
 
 def pack(tasks: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -6,6 +6,8 @@ waypoints are ``[K, 2]`` (forward, right) metres at 0.5 s spacing and ``info`` m
 at the camera sets ``needs_image = False`` so the loop skips rendering.
 
 * :class:`PlannerPolicy` drives a trained model through ``moedrive.inference.Planner``;
+* :class:`SceneForcedPolicy` drives it with the scenario label for a router (``force_expert="scene"``): each
+  route's frames through the expert of its scenario type's subset, a diagnosis of routing against experts;
 * :class:`ExpertPolicy` is the privileged rule expert (reads ``obs.world``);
 * :class:`ZeroPolicy` predicts zero waypoints: the PID brakes, nothing moves (a floor for the scores).
 """
@@ -18,7 +20,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 from moedrive.types import NUM_WAYPOINTS
+
+SCENE = "scene"
+"""The ``force_expert`` value of :class:`SceneForcedPolicy`: each route through its scenario's scene expert."""
 
 
 @dataclass
@@ -160,6 +166,64 @@ class PlannerPolicy:
         ]
 
 
+class SceneForcedPolicy:
+    """A planner whose router is the scenario label (an oracle): every frame of a route goes through the expert
+    named after the subset its scenario type trains under (``merging`` for ``SimOnRampMerge``, ...), read from
+    the privileged ``obs.world``. With the routed model and the Global Expert forced beside it, it tells a loss
+    of routing from a starved or weak expert (``moedrive drive --force-expert scene``, the study's forced rows).
+
+    A batch of frames is planned one expert at a time (the frames of each expert together, unpadded)."""
+
+    needs_image = True
+
+    def __init__(self, inner: PlannerPolicy) -> None:
+        missing = [name for name in SUBSETS if name not in inner.planner.expert_names]
+        if missing:
+            raise ValueError(
+                f"--force-expert {SCENE} needs an expert per subset ({', '.join(SUBSETS)}); the model's experts "
+                f"are {', '.join(inner.planner.expert_names)}"
+            )
+        self.inner = inner
+        self.name = "planner"
+
+    @staticmethod
+    def expert_for(obs: DrivingObservation) -> str:
+        """The scene expert of the route ``obs`` belongs to (its simulator's scenario type)."""
+        sim_type = getattr(obs.world, "sim_type", None)
+        if sim_type not in EMBEDDED_SCENARIO_TYPE_SUBSETS:
+            raise ValueError(f"--force-expert {SCENE}: the route's scenario type {sim_type!r} has no subset")
+        return SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[sim_type][0]]
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def act(self, obs: DrivingObservation) -> tuple[np.ndarray, dict]:
+        self.inner.planner.force_expert(self.expert_for(obs))
+        return self.inner.act(obs)
+
+    def act_batch(
+        self, observations: list[DrivingObservation], pad_to: int | None = None
+    ) -> list[tuple[np.ndarray, dict]]:
+        experts = [self.expert_for(obs) for obs in observations]
+        out: list[Any] = [None] * len(observations)
+        for name in dict.fromkeys(experts):  # in order of first appearance: the same calls on a re-run
+            rows = [i for i, e in enumerate(experts) if e == name]
+            self.inner.planner.force_expert(name)
+            for i, result in zip(rows, self.inner.act_batch([observations[i] for i in rows])):
+                out[i] = result
+        return out
+
+
+def _scene_forced(ckpt: str, device: str) -> SceneForcedPolicy:
+    from moedrive.inference import CheckpointError
+
+    inner = PlannerPolicy.from_checkpoint(ckpt, device=device)
+    try:
+        return SceneForcedPolicy(inner)
+    except ValueError as exc:
+        raise CheckpointError(f"{ckpt}: {exc}") from None
+
+
 POLICY_KINDS = ("planner", "expert", "zero")
 
 
@@ -171,7 +235,8 @@ def policy_factory(
     force_expert: str | None = None,
 ) -> Callable[[], Policy]:
     """A zero-argument factory of the policy ``kind`` names (what ``evaluate_suite`` takes): ``planner`` loads
-    ``ckpt`` (optionally at threshold ``tau``, or with every frame through expert ``force_expert``), ``expert``
+    ``ckpt`` (optionally at threshold ``tau``, or with every frame through expert ``force_expert``; ``"scene"``:
+    each route's scene expert, :class:`SceneForcedPolicy`), ``expert``
     and ``zero`` are the two reference policies."""
     if kind == "expert":
         return ExpertPolicy
@@ -184,6 +249,8 @@ def policy_factory(
     if force_expert is not None and tau is not None:
         raise ValueError("a forced expert takes every frame: a tau would change nothing")
     overrides = {"tau": tau} if tau is not None else None
+    if force_expert == SCENE:
+        return lambda: _scene_forced(ckpt, device)
     return lambda: PlannerPolicy.from_checkpoint(
         ckpt, device=device, overrides=overrides, force_expert=force_expert
     )

@@ -8,6 +8,8 @@
 3. drive every trained model, GEMINUS also at several thresholds tau, the privileged expert and a zero policy
    over the same held-out routes (``suite(first_index=...)``, disjoint from the recorded ones), in parallel
    processes; one results file per (model, scenario type), reused when it is complete for the same checkpoint;
+   the scenario-routed models of ``--forced-seeds`` also with each route's scene expert forced, and GEMINUS's
+   Global Expert forced (:mod:`moedrive.study.forced`);
 4. U(x) against each expert's L2 on the validation clips (every GEMINUS seed);
 5. statistics (``moedrive.study.stats``) and ``<out>/report.md`` / ``report.json`` / plots
    (``moedrive.study.report``).
@@ -92,6 +94,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="how many of --seeds (the first ones) are driven at the extra taus (default 1; 0: all)",
     )
     parser.add_argument(
+        "--forced-seeds",
+        default="0,1",
+        help="seeds whose scenario-routed models are also driven with the router replaced: each route's scene "
+        "expert, and GEMINUS's Global Expert (the forced rows and the expert x subset matrix; default 0,1; "
+        "'' for none)",
+    )
+    parser.add_argument(
         "--launcher", choices=LAUNCHERS, default="joblib", help="Hydra launcher of the fits (default joblib)"
     )
     parser.add_argument(
@@ -134,12 +143,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.seed_list = _csv(args.seeds, int, "seeds")
         args.variant_list = _csv(args.variants, str, "variants")
         args.tau_list = _csv(args.taus, float, "taus")
+        args.forced_seed_list = _csv(args.forced_seeds, int, "forced-seeds")
     except ValueError as exc:
         parser.error(str(exc))
     known = _known_experiments()
     for v in args.variant_list:
         if v not in known:
             parser.error(f"--variants: unknown experiment {v!r}; known: {', '.join(sorted(known))}")
+    stray = [s for s in args.forced_seed_list if s not in args.seed_list]
+    if stray:
+        parser.error(f"--forced-seeds {args.forced_seeds!r}: {stray} not among --seeds {args.seeds!r}")
     if args.tau_seeds < 0:
         parser.error(f"--tau-seeds must be >= 0, got {args.tau_seeds}")
     args.tau_seed_list = list(args.seed_list[: args.tau_seeds] if args.tau_seeds else args.seed_list)
@@ -178,9 +191,12 @@ def closed_loop_tasks(
     runs: dict[tuple[str, int], Path],
     loop_dir: Path,
     taus_default: dict[int, float],
+    open_loop: dict[tuple[str, int], dict[str, Any]] | None = None,
 ) -> tuple[list[dict[str, Any]], list, list[str]]:
-    """(chunk tasks, routes, model labels): one chunk per (model, scenario type)."""
+    """(chunk tasks, routes, model labels): one chunk per (model, scenario type); the forced rows
+    (:mod:`moedrive.study.forced`) for the models of ``--forced-seeds`` whose experts (``open_loop``) allow them."""
     from moedrive.sim.scenarios import suite
+    from moedrive.study.forced import forced_models
 
     routes = suite(args.routes_per_type, base_seed=args.data_seed, first_index=args.first_index)
     by_type: dict[str, list[dict[str, Any]]] = {}
@@ -199,6 +215,8 @@ def closed_loop_tasks(
                 models.append(
                     {"label": model_label(variant, seed, tau), "kind": "planner", "ckpt": ckpt, "tau": tau}
                 )
+    if open_loop is not None:
+        models += forced_models(runs, open_loop, args.forced_seed_list)
     tasks = []
     for model in models:
         for sim_type, chunk in by_type.items():
@@ -269,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # 3. closed loop ------------------------------------------------------------------------------------------
     t = time.perf_counter()
-    tasks, routes, labels = closed_loop_tasks(args, runs, loop_dir, taus_default)
+    tasks, routes, labels = closed_loop_tasks(args, runs, loop_dir, taus_default, open_loop)
     results = stages.drive(tasks, args.workers)
     records = {label: stages.merged_records(results, label, routes) for label in labels}
     timings["closed loop"] = time.perf_counter() - t
@@ -302,6 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         "val_clips": summary.get("val_clips"),
         "taus": args.tau_list,
         "tau_seeds": args.tau_seed_list,
+        "forced_seeds": args.forced_seed_list,
         "default_tau": sorted(set(taus_default.values())),
         "launcher": args.launcher,
         "workers": args.workers,

@@ -8,6 +8,7 @@ from typing import Any
 
 from moedrive.evaluation import tables
 from moedrive.evaluation.tables import VARIANT_TITLES
+from moedrive.study.forced import forced_lines
 from moedrive.subsets import SUBSET_TITLES, SUBSETS
 
 
@@ -411,6 +412,7 @@ def markdown(report: Mapping[str, Any]) -> str:
         ]
     if report.get("routing_balance"):
         lines += ["## Closed-loop routing balance", "", *routing_balance_lines(report), ""]
+    lines += forced_lines(report)
     lines += ["## Open loop (validation clips, mean ± std over seeds)", "", open_loop_tables(report), ""]
     if report.get("closed_loop_utilization"):
         lines += ["## GEMINUS expert utilisation per ability (closed loop, all seeds)", "",

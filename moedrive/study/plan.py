@@ -27,7 +27,9 @@ def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
     fit = FIT_STARTUP_CPU_S + (args.epochs * args.max_samples + val) * FIT_CPU_S_PER_SAMPLE_EPOCH  # val: once
     routes = 10 * args.routes_per_type
     n_tau = len(args.tau_list) * len(args.tau_seed_list) if "geminus" in args.variant_list else 0
-    drive_cpu = routes * ((n_runs + n_tau) * ROUTE_CPU_S["planner"])
+    forced = getattr(args, "forced_seed_list", [])
+    n_forced = len(forced) * (("scenario_moe" in args.variant_list) + 2 * ("geminus" in args.variant_list))
+    drive_cpu = routes * ((n_runs + n_tau + n_forced) * ROUTE_CPU_S["planner"])
     if not args.no_references:
         drive_cpu += routes * (ROUTE_CPU_S["expert"] + ROUTE_CPU_S["zero"])
     return {"train": n_runs * fit / cores / 60, "closed loop": drive_cpu / cores / 60}

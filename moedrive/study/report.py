@@ -22,6 +22,7 @@ from moedrive.evaluation.score import closed_loop_score, route_abilities
 from moedrive.evaluation.utilization import closed_loop_utilization, expert_shares, expert_steps
 from moedrive.runs import write_json
 from moedrive.study import stats
+from moedrive.study.forced import forced_rows
 from moedrive.subsets import SUBSETS
 from moedrive.types import HORIZONS
 
@@ -412,6 +413,9 @@ def build_report(
                 }
             )
         _holm_tau(tau_curve)
+    forced, expert_matrix = forced_rows(
+        records, variants, seeds, (uncertainty or {}).get("l2_per_subset") if uncertainty else None
+    )
     utilization = None
     if "geminus" in variants:
         pooled = [r for s in seeds for r in records[model_label("geminus", s)]]
@@ -430,6 +434,8 @@ def build_report(
         "closed_loop_utilization": utilization,
         "scenario_types": scenario_type_rows(records, variants, seeds, matrices),
         "routing_balance": routing_balance(records, variants, seeds),
+        "forced": forced,
+        "expert_matrix": expert_matrix,
         "uncertainty": uncertainty,
         "paper": {
             "table_iii": {v: PAPER_TABLE_III[v] for v in variants if v in PAPER_TABLE_III},

@@ -72,7 +72,9 @@ def test_a_models_small_tasks_share_one_lockstep_batch_and_nothing_else_does():
 def test_a_packed_job_writes_each_task_the_file_it_would_have_alone(tmp_path, monkeypatch):
     import moedrive.sim.policies as policies
 
-    monkeypatch.setattr(policies, "policy_factory", lambda kind, ckpt=None, tau=None: FollowTarget)
+    monkeypatch.setattr(
+        policies, "policy_factory", lambda kind, ckpt=None, tau=None, force_expert=None: FollowTarget
+    )
     types = ["SimSpeedLimit", "SimStaticObstacle", "SimCutIn"]
 
     def tasks(folder):
@@ -124,7 +126,9 @@ def test_a_packed_job_is_reused_whole_or_driven_whole(tmp_path, monkeypatch):
             driven.append([part["key"] for part in job["parts"]])
             yield fn(job)
 
-    monkeypatch.setattr(policies, "policy_factory", lambda kind, ckpt=None, tau=None: FollowTarget)
+    monkeypatch.setattr(
+        policies, "policy_factory", lambda kind, ckpt=None, tau=None, force_expert=None: FollowTarget
+    )
     monkeypatch.setattr(pool, "imap_spawned", in_process)
     ckpt = tmp_path / "last.ckpt"
     ckpt.write_bytes(b"weights")

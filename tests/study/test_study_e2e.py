@@ -1,4 +1,5 @@
-"""One tiny ``moedrive study``: 2 variants x 2 seeds, 1 epoch, 1 route per type, 1 extra tau.
+"""One tiny ``moedrive study``: 2 variants x 2 seeds, 1 epoch, 1 route per type, 1 extra tau, the forced rows of
+one seed.
 
 Asserts the report's structure and that its numbers are the runs' numbers (the closed-loop results files, the run
 folders' metrics.json), then re-runs it to check that every piece is reused.
@@ -12,14 +13,14 @@ import math
 import pytest
 
 from moedrive.evaluation.b2d_score import score_results
-from moedrive.subsets import SUBSETS
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 
 pytestmark = pytest.mark.slow(rank=0)  # the longest module: the first a worker of `make test` starts
 
 ARGS = [
     "--seeds", "0,1", "--variants", "single_expert,geminus", "--epochs", "1", "--max-samples", "200",
     "--train-routes-per-type", "2", "--val-routes-per-type", "1", "--routes-per-type", "1", "--taus", "0.0", "--tau-seeds", "0",
-    "--workers", "2", "--resamples", "199", "--no-references", "--bins", "5",
+    "--workers", "2", "--resamples", "199", "--no-references", "--bins", "5", "--forced-seeds", "1",
 ]  # fmt: skip
 
 
@@ -113,9 +114,34 @@ def test_report_structure_and_numbers_from_the_runs(study):
     vs_trained = report["tau_curve"][0]["driving_score_vs_trained"]  # tau 0 against the trained 0.5, paired
     assert vs_trained["lo"] < vs_trained["hi"] and 0.0 <= vs_trained["p_holm"] <= 1.0
     assert report["settings"]["seeds"] == [0, 1] and report["settings"]["routes"] == 10
+    # the forced rows: GEMINUS seed 1 again with each route's scene expert, then with the Global Expert
+    for forced, expected in (("scene", None), ("global", {"global": 1.0})):
+        folder = study / "closed_loop" / f"geminus,seed=1,forced={forced}"
+        records = [
+            r
+            for f in sorted(folder.glob("*.json"))
+            for r in json.loads(f.read_text())["_checkpoint"]["records"]
+        ]
+        assert len(records) == 10
+        for record in records:
+            subset = SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[record["scenario_name"]][0]]
+            assert record["meta"]["expert_usage"] == (expected or {subset: 1.0})
+            won = record["status"] in ("Completed", "Perfect") and not any(
+                v for k, v in record["infractions"].items() if k != "min_speed_infractions"
+            )
+            row = report["forced"]["rows"]["geminus"][record["scenario_name"]]
+            assert row[forced]["per_seed"] == [100.0 if won else 0.0]
+            routed = report["scenario_types"]["geminus"][record["scenario_name"]]["success_rate_per_seed"][1]
+            assert row["routed"]["per_seed"] == [routed]
+    assert report["forced"]["seeds"] == [1] and set(report["forced"]["rows"]) == {"geminus"}
+    assert set(report["expert_matrix"]["closed_loop_success"]["geminus"]) == {
+        "routed", "scene", "global", "single_expert",
+    }  # fmt: skip
+    assert report["expert_matrix"]["open_loop_l2"] == matrix["mean"]
     text = (study / "report.md").read_text()
     assert "Pairwise comparisons" in text and "65.39" in text and "Ordering" in text and "## Power" in text
     assert "## Success per scenario type" in text and "## Closed-loop routing balance" in text
+    assert "the forced rows" in text and "| Global Expert forced |" in text
     for png in (
         "ds_per_variant.png",
         "ds_vs_tau.png",
