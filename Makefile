@@ -8,6 +8,11 @@ STAMP := $(VENV)/.moedrive-installed
 
 .PHONY: install test lint format demo study bench clean
 
+# Python may cache compiled modules here even where the environment says not to (CI machines set
+# PYTHONDONTWRITEBYTECODE=1): the suite and the pipelines start many interpreters, and each would otherwise compile
+# moedrive's sources again (about 2.5 CPU-s an interpreter). The caches are __pycache__/ folders (.gitignore).
+unexport PYTHONDONTWRITEBYTECODE
+
 $(STAMP): pyproject.toml setup.py plugins/moedrive-example-plugin/pyproject.toml plugins/moedrive-test-plugin/pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade --quiet pip
