@@ -72,7 +72,7 @@ def _qualitative(ckpt: Path, routes: list, out_dir: Path) -> list:
     from moedrive.sim.camera import CameraConfig
     from moedrive.sim.closed_loop import EpisodeConfig, run_route
     from moedrive.sim.policies import PlannerPolicy
-    from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSET_TITLES, SUBSETS
+    from moedrive.subsets import SUBSET_TITLES, embedded_subset
 
     policy = PlannerPolicy.from_checkpoint(str(ckpt))
     policy.all_experts = True
@@ -80,7 +80,7 @@ def _qualitative(ckpt: Path, routes: list, out_dir: Path) -> list:
     panels, done = [], set()
     short = EpisodeConfig(time_limit_s=6.0)  # a frame from the first seconds of each route is enough
     for spec in tqdm(routes, desc="qualitative frames", unit="route"):
-        subset = SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[spec.sim_type][0]]
+        subset = embedded_subset(spec.sim_type)
         if subset in done:
             continue
         frames: list = []

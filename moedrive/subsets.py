@@ -139,6 +139,12 @@ EMBEDDED_SCENARIO_TYPE_SUBSETS: dict[str, tuple[int, ...]] = {
 }
 """The embedded simulator's scenario types and the GEMINUS subset each trains (and is scored) under."""
 
+
+def embedded_subset(sim_type: str) -> str:
+    """The subset (and scene expert) name of an embedded scenario type: ``merging`` for ``SimOnRampMerge``."""
+    return SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[sim_type][0]]
+
+
 SCENARIO_TABLES: dict[str, dict[str, tuple[int, ...]]] = {
     "bench2drive": SCENARIO_TYPE_SUBSETS,
     "embedded": EMBEDDED_SCENARIO_TYPE_SUBSETS,

@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS, embedded_subset
 from moedrive.types import NUM_WAYPOINTS
 
 SCENE = "scene"
@@ -192,7 +192,7 @@ class SceneForcedPolicy:
         sim_type = getattr(obs.world, "sim_type", None)
         if sim_type not in EMBEDDED_SCENARIO_TYPE_SUBSETS:
             raise ValueError(f"--force-expert {SCENE}: the route's scenario type {sim_type!r} has no subset")
-        return SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[sim_type][0]]
+        return embedded_subset(sim_type)
 
     def reset(self) -> None:
         self.inner.reset()

@@ -26,7 +26,7 @@ import numpy as np
 
 from moedrive.evaluation.score import closed_loop_score
 from moedrive.study.stats import model_label
-from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
+from moedrive.subsets import SUBSETS, embedded_subset
 
 FORCED = ("scene", "global")
 """The forced rows: each route's scene expert, the Global Expert."""
@@ -75,13 +75,9 @@ def _success_by_type(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     return {name: float(success[types == name].mean()) for name in sorted(set(types))}
 
 
-def _subset(scenario_type: str) -> str:
-    return SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[scenario_type][0]]
-
-
 def forced_rows(
     records: Mapping[str, Sequence[Mapping[str, Any]]],
-    variants: Sequence[str],
+    scenario_types: Mapping[str, Mapping[str, Mapping[str, Any]]],
     seeds: Sequence[int],
     l2_per_subset: Mapping[str, Any] | None = None,
 ) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
@@ -89,7 +85,9 @@ def forced_rows(
 
     ``forced[variant][scenario type]``: success (%) per seed of ``routed``, each forced row and, when studied,
     ``single_expert``, with their means; ``expert_matrix``: per variant, the closed-loop success per subset of
-    each row (``scene`` is its subset's own expert), beside ``l2_per_subset`` (the open-loop half, GEMINUS)."""
+    each row (``scene`` is its subset's own expert), beside ``l2_per_subset`` (the open-loop half, GEMINUS).
+    The routed and SingleExpert columns are the report's ``scenario_types`` rows (``seeds`` their order)."""
+    variants = list(scenario_types)
     rows: dict[str, dict[str, dict[str, Any]]] = {}
     matrix: dict[str, dict[str, dict[str, float]]] = {}
     open_loop_l2 = None if l2_per_subset is None else l2_per_subset.get("mean")
@@ -99,18 +97,25 @@ def forced_rows(
     if not forced_seeds:
         no_rows = {"seeds": [], "closed_loop_success": {}, "open_loop_l2": open_loop_l2}
         return None, (no_rows if open_loop_l2 is not None else None)
+    at = [list(seeds).index(s) for s in forced_seeds]
+
+    def studied(variant: str) -> list[dict[str, float]]:
+        return [
+            {t: row["success_rate_per_seed"][i] for t, row in scenario_types[variant].items()} for i in at
+        ]
+
     compare = ["single_expert"] if "single_expert" in variants else []
     for variant in variants:
         kinds = [f for f in FORCED if all(forced_label(variant, s, f) in records for s in forced_seeds)]
         if not kinds:
             continue
         columns: dict[str, list[dict[str, float]]] = {
-            "routed": [_success_by_type(records[model_label(variant, s)]) for s in forced_seeds],
+            "routed": studied(variant),
             **{
                 f: [_success_by_type(records[forced_label(variant, s, f)]) for s in forced_seeds]
                 for f in kinds
             },
-            **{c: [_success_by_type(records[model_label(c, s)]) for s in forced_seeds] for c in compare},
+            **{c: studied(c) for c in compare},
         }
         types = sorted(columns["routed"][0])
         rows[variant] = {
@@ -126,10 +131,10 @@ def forced_rows(
         matrix[variant] = {
             column: {
                 subset: float(
-                    np.mean([rows[variant][t][column]["mean"] for t in types if _subset(t) == subset])
+                    np.mean([rows[variant][t][column]["mean"] for t in types if embedded_subset(t) == subset])
                 )
                 for subset in SUBSETS
-                if any(_subset(t) == subset for t in types)
+                if any(embedded_subset(t) == subset for t in types)
             }
             for column in columns
         }

@@ -413,8 +413,9 @@ def build_report(
                 }
             )
         _holm_tau(tau_curve)
+    scenario_types = scenario_type_rows(records, variants, seeds, matrices)
     forced, expert_matrix = forced_rows(
-        records, variants, seeds, (uncertainty or {}).get("l2_per_subset") if uncertainty else None
+        records, scenario_types, seeds, (uncertainty or {}).get("l2_per_subset")
     )
     utilization = None
     if "geminus" in variants:
@@ -432,7 +433,7 @@ def build_report(
         "tau_curve": tau_curve,
         "open_loop": {v: open_loop_summary(open_loop, v, seeds) for v in variants},
         "closed_loop_utilization": utilization,
-        "scenario_types": scenario_type_rows(records, variants, seeds, matrices),
+        "scenario_types": scenario_types,
         "routing_balance": routing_balance(records, variants, seeds),
         "forced": forced,
         "expert_matrix": expert_matrix,

@@ -10,6 +10,7 @@ import pytest
 from moedrive.evaluation.score import make_route_record
 from moedrive.sim.scenarios import suite
 from moedrive.study.forced import forced_kinds, forced_label, forced_lines, forced_models, forced_rows
+from moedrive.study.report import scenario_type_rows
 from moedrive.study.stats import model_label
 from moedrive.subsets import SUBSETS
 
@@ -46,9 +47,11 @@ def test_forced_rows_per_type_and_per_subset_are_the_records_successes():
         won = everything if seed == 0 else everything - {"SimOnRampMerge"}
         records[forced_label("geminus", seed, "scene")] = _records(won)
         records[forced_label("geminus", seed, "global")] = _records(everything - {"SimCutIn"}, {"SimCutIn"})
-    records[model_label("geminus", 2)] = _records(everything)  # seed 2: not forced
+    for variant in ("single_expert", "geminus"):
+        records[model_label(variant, 2)] = _records(everything)  # seed 2: not forced
     l2 = {"mean": {"merging": {"global": 1.0, "merging": 0.8}}}
-    forced, matrix = forced_rows(records, ["single_expert", "geminus"], [0, 1, 2], l2)
+    types = scenario_type_rows(records, ["single_expert", "geminus"], [0, 1, 2])
+    forced, matrix = forced_rows(records, types, [0, 1, 2], l2)
     assert forced["seeds"] == [0, 1] and list(forced["rows"]) == ["geminus"]
     ramp = forced["rows"]["geminus"]["SimOnRampMerge"]
     assert ramp["routed"] == {"mean": 0.0, "per_seed": [0.0, 0.0]}
@@ -68,11 +71,12 @@ def test_forced_rows_per_type_and_per_subset_are_the_records_successes():
 
 def test_no_forced_model_gives_no_rows_and_the_open_loop_half_alone():
     records = {model_label("geminus", 0): _records(set(TYPES))}
-    forced, matrix = forced_rows(records, ["geminus"], [0], {"mean": {"merging": {"global": 1.0}}})
+    types = scenario_type_rows(records, ["geminus"], [0])
+    forced, matrix = forced_rows(records, types, [0], {"mean": {"merging": {"global": 1.0}}})
     assert forced is None and matrix == {
         "seeds": [], "closed_loop_success": {}, "open_loop_l2": {"merging": {"global": 1.0}},
     }  # fmt: skip
-    assert forced_rows(records, ["geminus"], [0], None) == (None, None)
+    assert forced_rows(records, types, [0], None) == (None, None)
     assert forced_lines({"forced": None}) == []
 
 

@@ -20,7 +20,7 @@ from moedrive.sim.scenarios.highway import (
     SimStaticObstacle,
 )
 from moedrive.sim.scenarios.junctions import SimRoundabout, SimTrafficLight, SimUnsignalizedIntersection
-from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, embedded_subset
 
 SCENARIO_CLASSES: dict[str, type[SimEnv]] = {
     cls.sim_type: cls
@@ -63,7 +63,7 @@ class RouteSpec:
 
     @property
     def ability(self) -> str:
-        return SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[self.sim_type][0]]
+        return embedded_subset(self.sim_type)
 
     @property
     def clip_name(self) -> str:
