@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from moedrive.pipeline import stages
-from moedrive.study.plan import estimate_minutes, plan, print_plan
+from moedrive.study.plan import N_TYPES, estimate_minutes, plan, print_plan
 from moedrive.study.stats import model_label
 from moedrive.study.training import PROG, fit_overrides, fit_threads, train
 
@@ -108,6 +108,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--no-references", action="store_true", help="skip the expert / zero-policy rows")
     parser.add_argument(
+        "--allow-collapse",
+        action="store_true",
+        help="accept a collapsed gate (one expert above 90%% of a model's closed-loop frames) with a warning; "
+        "without it the study writes the report and exits 3",
+    )
+    parser.add_argument(
         "--drive-batch",
         type=int,
         default=10,
@@ -130,6 +136,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         metavar="DIR",
         default=None,
         help="with --plan: the variance components of a previous study's DIR/report.json (default: the README's)",
+    )
+    parser.add_argument(
+        "--scales",
+        default=None,
+        metavar="S1,S2,...",
+        help="run the study at several training-set sizes: S times the training clips per type and the sample "
+        "cap, one study each in OUT/scale-<S>x, then OUT/scales.md (e.g. 1,3,9; with --plan: the cost only)",
+    )
+    parser.add_argument(
+        "--scale-seeds",
+        action="append",
+        default=[],
+        metavar="SCALE:SEEDS",
+        help="with --scales: the seeds of one scale when fewer than --seeds (repeatable), e.g. 9:0,1",
     )
     parser.add_argument(
         "--fit-override",
@@ -156,6 +176,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.tau_seeds < 0:
         parser.error(f"--tau-seeds must be >= 0, got {args.tau_seeds}")
     args.tau_seed_list = list(args.seed_list[: args.tau_seeds] if args.tau_seeds else args.seed_list)
+    args.scale_list, args.scale_seed_map = None, {}
+    if args.scales is not None:
+        from moedrive.study.scales import parse_scale_seeds, parse_scales
+
+        args.scale_list = parse_scales(args.scales)
+        args.scale_seed_map = parse_scale_seeds(args.scale_seeds, args.scale_list)
+    elif args.scale_seeds:
+        parser.error("--scale-seeds needs --scales")
     if not args.seed_list or not args.variant_list:
         parser.error("--seeds and --variants need at least one value each")
     if args.taus.strip() and "geminus" not in args.variant_list:
@@ -236,9 +264,18 @@ def closed_loop_tasks(
 # -- main -----------------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.scales:
+        from moedrive.study.scales import run_scales
+
+        return run_scales(args, run_study)
     if args.plan:
         print_plan(plan(args))
         return 0
+    return run_study(args)
+
+
+def run_study(args: argparse.Namespace) -> int:
+    """One study with parsed settings (steps 1-5 of the module docstring); its exit status."""
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
     from moedrive.study import report as study_report
     from moedrive.study.uncertainty import reliability
@@ -251,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     n_runs = len(args.variant_list) * len(args.seed_list)
     print(
         f"[study] {len(args.variant_list)} variants x {len(args.seed_list)} seeds = {n_runs} trained models, "
-        f"{10 * args.routes_per_type} held-out routes, taus {args.tau_list or '-'}; output {out}",
+        f"{N_TYPES * args.routes_per_type} held-out routes, taus {args.tau_list or '-'}; output {out}",
         flush=True,
     )
 
@@ -348,15 +385,32 @@ def main(argv: list[str] | None = None) -> int:
     report["settings"]["timings_s"] = {**timings, "total": time.perf_counter() - start}
     path = study_report.write(out, report)
     print(f"\n[moedrive] study report: {path}  ({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
-    for variant, entry in report["routing_balance"].items():
+    lines, rc = collapse_verdict(report, allow=args.allow_collapse)
+    for line in lines:
+        print(line, file=sys.stderr)
+    return rc
+
+
+def collapse_verdict(report: dict[str, Any], allow: bool = False) -> tuple[list[str], int]:
+    """The lines and exit status for the report's collapsed gates (``routing_balance``): a gate that sent more
+    than 90% of a model's closed-loop frames to one expert makes that variant one expert, not a mixture, so the
+    study exits 3 (the report is written) unless ``--allow-collapse`` accepts it (then a warning per seed)."""
+    lines = []
+    for variant, entry in (report.get("routing_balance") or {}).items():
         for seed in entry["collapsed_seeds"]:
             share = entry["max_share"][str(seed)]
-            print(
-                f"moedrive study: warning: {variant} seed {seed}: one expert drove {100 * share:.1f}% of its "
-                "closed-loop frames (a collapsed gate: it drives as that expert; see report.md)",
-                file=sys.stderr,
+            lines.append(
+                f"moedrive study: {'warning' if allow else 'error'}: {variant} seed {seed}: one expert drove "
+                f"{100 * share:.1f}% of its closed-loop frames (a collapsed gate: it drives as that expert; "
+                "see report.md)"
             )
-    return 0
+    if lines and not allow:
+        lines.append(
+            "moedrive study: the report is written, but a collapsed gate compares one expert, not a mixture: "
+            "exit 3 (--allow-collapse accepts it)"
+        )
+        return lines, 3
+    return lines, 0
 
 
 if __name__ == "__main__":

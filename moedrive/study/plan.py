@@ -9,6 +9,10 @@ from pathlib import Path
 from typing import Any
 
 from moedrive.study.training import fail
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS
+
+N_TYPES = len(EMBEDDED_SCENARIO_TYPE_SUBSETS)
+"""Scenario types of the embedded suite: a study drives ``--routes-per-type`` routes of each."""
 
 # CPU-seconds measured on this project's 2-core x86_64 machines (docs/study.md, "Cost and defaults")
 FIT_STARTUP_CPU_S = 9.0
@@ -23,9 +27,9 @@ def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
     """Rough wall minutes per stage on an idle machine with ``os.cpu_count()`` cores (the unit costs above)."""
     cores = max(1, min(os.cpu_count() or 1, args.workers))
     n_runs = len(args.variant_list) * len(args.seed_list)
-    val = min(args.max_samples, 10 * args.val_routes_per_type * VAL_FRAMES_PER_CLIP)
+    val = min(args.max_samples, N_TYPES * args.val_routes_per_type * VAL_FRAMES_PER_CLIP)
     fit = FIT_STARTUP_CPU_S + (args.epochs * args.max_samples + val) * FIT_CPU_S_PER_SAMPLE_EPOCH  # val: once
-    routes = 10 * args.routes_per_type
+    routes = N_TYPES * args.routes_per_type
     n_tau = len(args.tau_list) * len(args.tau_seed_list) if "geminus" in args.variant_list else 0
     forced = getattr(args, "forced_seed_list", [])
     n_forced = len(forced) * (("scenario_moe" in args.variant_list) + 2 * ("geminus" in args.variant_list))
@@ -61,10 +65,10 @@ def plan(args: argparse.Namespace) -> dict[str, Any]:
     from moedrive.study.stats import power_analysis
 
     comps, source = plan_components(args.plan_from)
-    n_seeds, routes = len(args.seed_list), 10 * args.routes_per_type
+    n_seeds, routes = len(args.seed_list), N_TYPES * args.routes_per_type
     if n_seeds < 2:
         raise fail("--plan needs 2+ --seeds (one seed has no seed variance)")
-    power = power_analysis(comps, n_seeds, routes, 10 if args.routes_per_type > 1 else 1,
+    power = power_analysis(comps, n_seeds, routes, N_TYPES if args.routes_per_type > 1 else 1,
                            n_var=max(2, len(args.variant_list)))  # fmt: skip
     return {"components": comps, "source": source, "power": power, "estimate_min": estimate_minutes(args)}
 

@@ -84,3 +84,19 @@ def test_plan_from_a_folder_without_components_ends_in_one_line(tmp_path, capsys
     with pytest.raises(SystemExit) as exc:
         cli.main(["--plan", "--plan-from", str(tmp_path)])
     assert exc.value.code == 2 and "has no components.driving_score" in capsys.readouterr().err
+
+
+def test_a_collapsed_gate_exits_3_unless_accepted():
+    balance = {
+        "vanilla_moe": {"max_share": {"0": 0.42, "1": 0.996}, "collapsed_seeds": [1]},
+        "geminus": {"max_share": {"0": 0.31, "1": 0.35}, "collapsed_seeds": []},
+    }
+    lines, rc = cli.collapse_verdict({"routing_balance": balance})
+    assert rc == 3 and len(lines) == 2
+    assert lines[0].startswith("moedrive study: error: vanilla_moe seed 1: one expert drove 99.6%")
+    assert "exit 3" in lines[1] and "--allow-collapse" in lines[1]
+    lines, rc = cli.collapse_verdict({"routing_balance": balance}, allow=True)
+    assert rc == 0 and len(lines) == 1 and lines[0].startswith("moedrive study: warning: vanilla_moe seed 1")
+    balance["vanilla_moe"]["collapsed_seeds"] = []
+    assert cli.collapse_verdict({"routing_balance": balance}) == ([], 0)
+    assert cli.parse_args(["--allow-collapse"]).allow_collapse and not cli.parse_args([]).allow_collapse
