@@ -73,6 +73,7 @@ class ScenarioAwareRouterSchema:
     hidden: list[int] = field(default_factory=lambda: [256])
     train_routing: str = "label"
     scenario_weight: float = 1.0
+    detach_input: bool = False
 
 
 @dataclass
@@ -83,6 +84,7 @@ class DualAwareRouterSchema:
     global_name: str = "global"
     train_routing: str = "label"
     scenario_weight: float = 1.0
+    detach_input: bool = False
 
 
 @dataclass

@@ -222,6 +222,10 @@ class ScenarioAwareRouterConfig:
     """How training samples are dispatched: ``label`` (to their subset's expert) or ``router`` (argmax)."""
     scenario_weight: float = 1.0
     """Weight of the scenario cross-entropy term ``scenario`` (paper: 1.0)."""
+    detach_input: bool = False
+    """``True``: the scenario classifier reads the shared feature detached (a stop-gradient), so the scenario
+    cross-entropy trains the classifier only and the shared encoder learns from the waypoint losses alone (an
+    ablation of the Global Expert's gap, docs/study.md; the paper trains the encoder with both: ``False``)."""
 
     def __post_init__(self) -> None:
         _check_scenario_config(self.scenarios, self.train_routing, self.scenario_weight)
@@ -243,7 +247,12 @@ class _ScenarioClassifier(Router):
     scene_offset: int = 0  # index of the first scene expert in expert_names
 
     def _init_classifier(
-        self, scenarios: list[str], hidden: list[int], input_dim: int, train_routing: str
+        self,
+        scenarios: list[str],
+        hidden: list[int],
+        input_dim: int,
+        train_routing: str,
+        detach_input: bool = False,
     ) -> None:
         if train_routing not in ("label", "router"):
             raise ValueError(f"train_routing={train_routing!r}; use 'label' or 'router'")
@@ -251,10 +260,11 @@ class _ScenarioClassifier(Router):
             raise ValueError("a scenario-aware router needs at least two scene experts")
         self.num_scenarios = len(scenarios)
         self.train_routing = train_routing
+        self.detach_input = bool(detach_input)
         self.classifier = mlp(input_dim, list(hidden), len(scenarios))
 
     def _scores(self, feature: Tensor) -> tuple[Tensor, Tensor]:
-        logits = self.classifier(feature)
+        logits = self.classifier(feature.detach() if self.detach_input else feature)
         return logits, logits.softmax(-1)
 
     def _train_scene(self, probs: Tensor, scenario: Tensor | None) -> Tensor:
@@ -283,7 +293,9 @@ class ScenarioAwareRouter(_ScenarioClassifier):
         super().__init__()
         self.config = config
         self.expert_names = list(config.scenarios)
-        self._init_classifier(list(config.scenarios), list(config.hidden), input_dim, config.train_routing)
+        self._init_classifier(
+            list(config.scenarios), list(config.hidden), input_dim, config.train_routing, config.detach_input
+        )
 
     def forward(self, feature: Tensor, scenario: Tensor | None = None) -> RoutingDecision:
         logits, probs = self._scores(feature)
@@ -304,6 +316,10 @@ class DualAwareRouterConfig:
     train_routing: str = "label"
     scenario_weight: float = 1.0
     """Weight of the scenario cross-entropy term ``scenario`` (paper: 1.0)."""
+    detach_input: bool = False
+    """``True``: the scenario classifier reads the shared feature detached (a stop-gradient), so the scenario
+    cross-entropy trains the classifier only and the shared encoder learns from the waypoint losses alone (an
+    ablation of the Global Expert's gap, docs/study.md; the paper trains the encoder with both: ``False``)."""
 
     def __post_init__(self) -> None:
         check_tau(self.tau)
@@ -329,7 +345,9 @@ class DualAwareRouter(_ScenarioClassifier):
         self.config = config
         self.tau = config.tau
         self.expert_names = [config.global_name, *config.scenarios]
-        self._init_classifier(list(config.scenarios), list(config.hidden), input_dim, config.train_routing)
+        self._init_classifier(
+            list(config.scenarios), list(config.hidden), input_dim, config.train_routing, config.detach_input
+        )
 
     @property
     def tau(self) -> float:

@@ -119,3 +119,27 @@ def test_summary_is_a_moedrive_command(tmp_path):
     assert counts["router_input_dim"] == 256 and len(counts["experts"]) == 5  # data=synthetic: small backbone
     assert sum(counts["parts"].values()) == counts["total"]
     assert "router input width: 256" in result.stdout and "merging" in result.stdout
+
+
+def test_the_documented_ablations_are_geminus_with_one_key_changed():
+    from omegaconf import OmegaConf
+
+    from moedrive.cli.summary import compose_config
+
+    def model(experiment: str) -> dict:
+        return OmegaConf.to_container(compose_config([f"experiment={experiment}"]).model, resolve=True)
+
+    geminus = model("geminus")
+    assert geminus["router"]["scenario_weight"] == 1.0 and geminus["router"]["detach_input"] is False
+    for experiment, key, value in (
+        ("geminus_stop_gradient", "detach_input", True),
+        ("geminus_no_scenario_loss", "scenario_weight", 0.0),
+    ):
+        ablation = model(experiment)
+        assert ablation["router"].pop(key) == value
+        assert ablation["router"] == {k: v for k, v in geminus["router"].items() if k != key}
+        assert {k: v for k, v in ablation.items() if k != "router"} == {
+            k: v for k, v in geminus.items() if k != "router"
+        }
+    # VanillaMoE's gate reads the standardised feature (docs/study.md, "Why VanillaMoE's gate collapses")
+    assert model("vanilla_moe")["router"]["input_norm"] == "batch"

@@ -57,6 +57,23 @@ def test_label_routing_in_training_and_scenario_loss():
         _dual(0.5).train()(feature)
 
 
+def test_a_detached_classifier_input_keeps_the_scenario_loss_out_of_the_shared_feature():
+    labels = torch.tensor([4, 0, 2])
+    for name in ("dual_aware", "scenario_aware"):
+        grads = {}
+        for detach in (False, True):
+            torch.manual_seed(0)
+            router = ROUTERS.build({"name": name, "detach_input": detach}, input_dim=5).train()
+            feature = torch.randn(3, 5, requires_grad=True)
+            decision = router(feature, labels)
+            router.losses(decision, labels)["scenario"].backward()
+            grads[detach] = (feature.grad, router.classifier[0].weight.grad)
+        # the classifier learns the same either way; only the attached feature gets the scenario gradient
+        assert grads[False][0] is not None and grads[False][0].abs().sum() > 0
+        assert grads[True][0] is None
+        assert torch.allclose(grads[True][1], grads[False][1])
+
+
 def test_topk_gate_scaling_and_switch_balance_loss():
     router = ROUTERS.build({"name": "topk", "num_experts": 2, "hidden": []}, input_dim=2)
     with torch.no_grad():
