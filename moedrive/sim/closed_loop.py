@@ -31,6 +31,7 @@ from moedrive.sim.camera import CameraConfig, TopDownCamera
 from moedrive.sim.control import ControlMapping
 from moedrive.sim.conventions import compass_from_heading, world_to_ego
 from moedrive.sim.policies import DrivingObservation, split_output
+from moedrive.sim.route import STOP_SPEED, STOP_ZONE
 from moedrive.sim.scenarios import RouteSpec, make_env
 from moedrive.sim.world import LIGHT_CODES, RED
 
@@ -112,6 +113,7 @@ class RouteMonitor:
         self.status: str | None = None
         self.termination: str | None = None
         self.goal_time: float | None = None
+        self.stopped_at: set[int] = set()  # stop signs' lines the ego came to a full stop at
         self._last_position = env.vehicle.position.copy()
 
     @property
@@ -143,13 +145,20 @@ class RouteMonitor:
         self.max_over_limit = max(self.max_over_limit, over)
 
         front_before, front_now = previous_s + ego.LENGTH / 2.0, self.s + ego.LENGTH / 2.0
-        for stop in self.route.stop_lines:
+        for k, stop in enumerate(self.route.stop_lines):
             if stop.kind == "light" and front_before < stop.s <= front_now and stop.light.state == RED:
                 self.infractions["red_light"].append(
                     scoring.leaderboard_message(
                         "red_light", id="-".join(map(str, stop.light.approach_lane)), x=x, y=y
                     )
                 )
+            elif stop.kind == "stop":
+                if ego.speed < STOP_SPEED and stop.s - STOP_ZONE <= front_now <= stop.s + 0.5:
+                    self.stopped_at.add(k)
+                if front_before < stop.s <= front_now and k not in self.stopped_at:
+                    self.infractions["stop_infraction"].append(
+                        scoring.leaderboard_message("stop", id=k, x=x, y=y)
+                    )
 
         if self.goal_time is None and self.s >= self.route.goal_s - 0.5:
             self.goal_time = env.sim_time

@@ -32,8 +32,11 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import Landmark, Obstacle
 
 from moedrive.sim.conventions import compass_from_heading, world_to_ego
-from moedrive.sim.route import OffsetZone, Route, StopLine
-from moedrive.sim.world import RED, YELLOW, Pedestrian, StaticObstacle, idm_acceleration
+from moedrive.sim.route import STOP_SPEED, STOP_ZONE, OffsetZone, Route, StopLine
+from moedrive.sim.world import RED, YELLOW, Pedestrian, PriorityHold, StaticObstacle, idm_acceleration
+
+GIVE_WAY_KINDS = ("yield", "stop")
+"""Stop-line kinds the expert gives way at (a stop sign's line after a full stop)."""
 
 WAYPOINT_TIMES = (0.5, 1.0, 1.5, 2.0)
 PREDICTION_TIMES = np.arange(0.0, 4.01, 0.5)
@@ -104,6 +107,7 @@ class RuleExpert:
         self.s, _ = route.project(env.vehicle.position)
         self.committed_zones: set[int] = set()
         self.committed_yields: set[int] = set()
+        self.stopped_at: set[int] = set()  # stop signs' lines the ego has come to a full stop at
         self._curve_speed = self._curve_speeds(route)
         self.cruise_speed = float(getattr(env, "cruise_speed", 10.0))
 
@@ -213,7 +217,7 @@ class RuleExpert:
                 continue
             if np.linalg.norm(obj.position - ego.position) > 110.0:
                 continue
-            points = predict_positions(obj, PREDICTION_TIMES)
+            points = predict_positions(obj, PREDICTION_TIMES, stop_at_holds=True)
             ps, lat, dist = route.project_many(points, s - 40.0, s + 110.0)
             near = dist < 12.0
             heading = route.directions_at(ps)
@@ -269,7 +273,7 @@ class RuleExpert:
     def _approach_speed(self, s: float) -> float:
         c = self.config
         for k, stop in enumerate(self.route.stop_lines):
-            if stop.kind == "yield" and k not in self.committed_yields and stop.s > s:
+            if stop.kind in GIVE_WAY_KINDS and k not in self.committed_yields and stop.s > s:
                 return math.sqrt(
                     c.junction_approach_speed**2 + 2.0 * c.limit_braking * max(stop.s - s - 6.0, 0.0)
                 )
@@ -278,7 +282,7 @@ class RuleExpert:
     def _in_junction(self, s: float) -> bool:
         for k, stop in enumerate(self.route.stop_lines):
             if (
-                stop.kind == "yield"
+                stop.kind in GIVE_WAY_KINDS
                 and k in self.committed_yields
                 and s < (stop.conflict_end_s or stop.s) + 6.0
             ):
@@ -356,16 +360,24 @@ class RuleExpert:
         reason = None
         for k, stop in enumerate(self.route.stop_lines):
             if front > stop.s + 0.5:
-                if stop.kind == "yield" and front < (stop.conflict_end_s or stop.s):
+                if stop.kind in GIVE_WAY_KINDS and front < (stop.conflict_end_s or stop.s):
                     self.committed_yields.add(k)
                 continue
+            if stop.kind == "stop" and k not in self.stopped_at:
+                # A stop sign: stand at the line (front in the zone, below the stop speed) before giving way.
+                if v < 0.5 * STOP_SPEED and stop.s - STOP_ZONE + 1.0 <= front:
+                    self.stopped_at.add(k)
+                elif stop.s - front <= 45.0:
+                    stops.append(stop.s)
+                    reason = reason or "stop_sign"
+                    continue
             if stop.kind == "light":
                 state = stop.light.state
                 gap = stop.s - front - c.stop_line_margin
                 if state == RED or (state == YELLOW and gap > v * v / (2.0 * 4.0) + 1.0):
                     stops.append(stop.s)
                     reason = "red_light" if state == RED else "yellow_light"
-            elif stop.kind == "yield" and k not in self.committed_yields:
+            elif stop.kind in GIVE_WAY_KINDS and k not in self.committed_yields:
                 if stop.s - front > 45.0:
                     continue
                 if self._junction_clear(env, stop, s, v, tracks):
@@ -400,7 +412,7 @@ class RuleExpert:
                 and track.s[0] > s
             ):
                 continue  # my own leader on the approach: IDM handles it
-            others = predict_positions(obj, t)
+            others = predict_positions(obj, t, min_speed=stop.others_min_speed)
             gaps = np.linalg.norm(ego_points[:, None, :] - others[None, :, :], axis=2)
             close_in_time = np.abs(ego_times[:, None] - t[None, :]) <= c.yield_time_margin
             if (gaps[close_in_time] < c.yield_distance).any():
@@ -430,11 +442,20 @@ class RuleExpert:
         return False, max(float(blocker.along_speed[0]), 0.0)
 
 
-def predict_positions(obj, times: np.ndarray) -> np.ndarray:
+def predict_positions(
+    obj, times: np.ndarray, min_speed: float = 0.0, stop_at_holds: bool = False
+) -> np.ndarray:
     """Constant-speed prediction ``[T, 2]``: IDM vehicles along their lanes (and into a lane they are changing
-    to), anything else in a straight line."""
+    to), anything else in a straight line.
+
+    ``min_speed``: an IDM vehicle is predicted at least this fast (a standing car with the right of way may go).
+    ``stop_at_holds``: an NPC held by a :class:`~moedrive.sim.world.PriorityHold` (it gives way to the ego) is
+    predicted to stop at its line (privileged knowledge of its rule).
+    """
     position = np.asarray(obj.position, dtype=np.float64)
     speed = max(float(getattr(obj, "speed", 0.0)), 0.0)
+    if min_speed > 0.0 and isinstance(obj, IDMVehicle):
+        speed = max(speed, min_speed)
     if speed < 1e-3 or obj.road is None:
         return np.repeat(position[None], len(times), axis=0)
     if not isinstance(obj, IDMVehicle) or obj.lane is None:
@@ -444,6 +465,10 @@ def predict_positions(obj, times: np.ndarray) -> np.ndarray:
     lane_index = obj.target_lane_index or obj.lane_index
     lane = network.get_lane(lane_index)
     longitudinal, lateral = lane.local_coordinates(position)
+    stop_at = math.inf
+    hold = getattr(obj, "lights", {}).get(lane_index) if stop_at_holds else None
+    if isinstance(hold, PriorityHold) and hold.state == RED:
+        stop_at = max(longitudinal, lane.length - float(obj.LENGTH) / 2.0)
     chain = [lane]
     if obj.route:
         rest = list(obj.route)
@@ -471,7 +496,7 @@ def predict_positions(obj, times: np.ndarray) -> np.ndarray:
             chain.append(lanes[_id])
     out = np.empty((len(times), 2))
     for k, t in enumerate(times):
-        distance = longitudinal + speed * t
+        distance = min(longitudinal + speed * t, stop_at)
         for j, segment in enumerate(chain):
             if distance <= segment.length or j == len(chain) - 1:
                 out[k] = segment.position(distance, lateral * math.exp(-t / 1.0))

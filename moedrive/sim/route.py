@@ -39,14 +39,24 @@ class OffsetZone:
     offset_to: float
 
 
+STOP_SPEED = 0.3
+"""m/s: at a stop sign's line (kind ``"stop"``) the ego must stand, slower than this, with its front bumper within
+:data:`STOP_ZONE` metres before the line; crossing the line without it is a ``stop_infraction``."""
+STOP_ZONE = 6.0
+
+
 @dataclass(frozen=True)
 class StopLine:
-    """A line across the route at base arc length ``s``: a traffic light's stop line or a yield line."""
+    """A line across the route at base arc length ``s``: a traffic light's stop line, a yield line, or a stop
+    sign's line (a full stop first -- see :data:`STOP_SPEED` -- then give way as at a yield line)."""
 
     s: float
-    kind: str  # "light" | "yield"
+    kind: str  # "light" | "yield" | "stop"
     light: object | None = None  # moedrive.sim.world.TrafficLight for kind == "light"
-    conflict_end_s: float | None = None  # for "yield": where the conflict area ends along the route
+    conflict_end_s: float | None = None  # for "yield" / "stop": where the conflict area ends along the route
+    others_min_speed: float = 0.0
+    """For "yield" / "stop": the give-way check predicts other vehicles at least this fast (m/s): a car with the
+    right of way that stands at the junction may go at any moment (0: constant speed, as measured)."""
 
 
 @dataclass

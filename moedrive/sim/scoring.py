@@ -48,6 +48,8 @@ def leaderboard_message(kind: str, **values) -> str:
         )
     if kind == "red_light":
         return f"Agent ran a red light {values.get('id', 0)} {where}"
+    if kind == "stop":
+        return f"Agent ran a stop with id={values.get('id', 0)} {where}"
     if kind == "outside_route_lanes":
         return f"Agent went outside its route lanes for about {values['meters']:.3f} meters ({values['pct']:.2f}% of the completed route)"
     if kind == "route_dev":

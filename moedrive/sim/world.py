@@ -132,6 +132,23 @@ class TrafficLight(Landmark):
         draw_world_polygon(surface, corners, LIGHT_COLORS[self.state])
 
 
+class PriorityHold:
+    """An NPC's give-way line at the end of an approach lane that holds it (state red) until :attr:`released`.
+
+    Put in an NPC's ``lights`` (by approach lane), it makes the NPC stop at the line like a red light and wait
+    there until a hook releases it (the ego has the right of way and has cleared the junction). Not drawn. The
+    privileged expert knows that a held NPC stops at its line (:func:`moedrive.sim.expert.predict_positions`).
+    """
+
+    def __init__(self, lane_index) -> None:
+        self.approach_lane = lane_index
+        self.released = False
+
+    @property
+    def state(self) -> str:
+        return GREEN if self.released else RED
+
+
 class LightClockUpdate:
     """Per-sub-step hook: tell every light the simulation time."""
 

@@ -118,18 +118,30 @@ class _IntersectionScenario(SimEnv):
         IntersectionEnv._make_road(self)  # highway-env's four-way crossing (needs only config and np_random)
         self.make_road_from(self.road.network)
 
-    def ego_route(self, turn: str, stop_kind: str, light=None) -> None:
+    def ego_route(self, turn: str, stop_kind: str | None, light=None, others_min_speed: float = 0.0) -> None:
+        """The ego's route from the south approach through ``turn``; a stop line of ``stop_kind`` at the end of the
+        approach (``None``: no line, the ego has the right of way)."""
         connector_end, exit_node, command = INTERSECTION_TURNS[turn]
         lanes = [("o0", "ir0", 0), ("ir0", connector_end, 0), (connector_end, exit_node, 0)]
         starts = lane_chain_length(self.road.network, lanes)
-        stop = StopLine(starts[1], stop_kind, light=light, conflict_end_s=starts[2])
+        stops = []
+        if stop_kind is not None:
+            stops.append(
+                StopLine(
+                    starts[1],
+                    stop_kind,
+                    light=light,
+                    conflict_end_s=starts[2],
+                    others_min_speed=others_min_speed,
+                )
+            )
         self.route = build_route(
             self.road.network,
             lanes,
             start_s=self.ego_start,
             goal_s=starts[2] + 30.0,
             turn_commands=[LANEFOLLOW, command, LANEFOLLOW],
-            stop_lines=[stop],
+            stop_lines=stops,
         )
 
     def add_intersection_ego(self) -> None:
