@@ -125,7 +125,8 @@ def scenario_type_of_clip(clip_name: str) -> str:
 
 
 EMBEDDED_SCENARIO_TYPE_SUBSETS: dict[str, tuple[int, ...]] = {
-    # moedrive's embedded simulator (moedrive.sim): scenario type -> subset ids. Two types per ability.
+    # moedrive's embedded simulator (moedrive.sim): scenario type -> subset ids. Two types per ability, and a
+    # third Traffic-sign type appended last (appending keeps every earlier route id and seed).
     "SimOnRampMerge": (MERGING,),
     "SimCutIn": (MERGING,),
     "SimStaticObstacle": (OVERTAKING,),
@@ -136,6 +137,7 @@ EMBEDDED_SCENARIO_TYPE_SUBSETS: dict[str, tuple[int, ...]] = {
     "SimRoundabout": (GIVE_WAY,),
     "SimTrafficLight": (TRAFFIC_SIGN,),
     "SimSpeedLimit": (TRAFFIC_SIGN,),
+    "SimSignedJunction": (TRAFFIC_SIGN,),
 }
 """The embedded simulator's scenario types and the GEMINUS subset each trains (and is scored) under."""
 

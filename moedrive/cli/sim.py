@@ -62,7 +62,7 @@ def record_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--val-routes-per-type", type=int, default=1)
     parser.add_argument("--workers", type=int, default=1, help="parallel recording processes")
-    parser.add_argument("--types", default=None, help="comma-separated scenario types (default: all ten)")
+    parser.add_argument("--types", default=None, help="comma-separated scenario types (default: all eleven)")
     parser.add_argument("--no-progress", action="store_true")
     _camera_args(parser)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
@@ -195,7 +195,7 @@ def drive_main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--first-index", type=int, default=EVAL_FIRST_INDEX, help="first route index per type"
     )
-    parser.add_argument("--types", default=None, help="comma-separated scenario types (default: all ten)")
+    parser.add_argument("--types", default=None, help="comma-separated scenario types (default: all eleven)")
     parser.add_argument("--out", default=assignments.get("out", "results.json"))
     parser.add_argument("--gif-dir", default=None, help="also write one GIF per scenario type here")
     parser.add_argument("--device", default="cpu")

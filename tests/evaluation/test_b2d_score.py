@@ -461,7 +461,7 @@ def embedded_100(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[f
     """A 100-route results file written by ``moedrive drive``'s own writer (``evaluate_suite``), with the routes
     themselves made up (driving 100 routes would take minutes): (path, composed scores, successes)."""
     import moedrive.sim.closed_loop as closed_loop
-    from moedrive.sim.scenarios import suite
+    from moedrive.sim.scenarios import SCENARIO_TYPES, suite
 
     def fake_route(spec, policy, config=None, index=0, **_):
         k = spec.route_id % 10000
@@ -471,7 +471,7 @@ def embedded_100(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[f
         rec.update(index=index, meta={"driven_m": 100.0, "route_length": 120.0})
         return rec
 
-    routes = suite(10, first_index=500)
+    routes = suite(10, first_index=500, types=SCENARIO_TYPES[:10])  # ten types x 10 routes
     assert len(routes) == 100
     out = tmp_path_factory.mktemp("drive") / "r.json"
     mp = pytest.MonkeyPatch()

@@ -102,13 +102,13 @@ def test_the_demo_runs_the_same_commands_as_before(canned):
     ]  # fmt: skip
     threads = max(1, (os.cpu_count() or 1) // 2)
     assert canned.commands == [(index, None), (fit, threads), *tests]
-    # the closed loop: every model over all 20 held-out routes (index 1000..), lock-step batches of 10
+    # the closed loop: every model over all 22 held-out routes (2 per type, index 1000..), lock-step batches of 10
     assert [t["label"] for t in canned.tasks] == [
         *LABELS, "geminus_tau0.0", "geminus_tau0.25", "geminus_tau0.75", "geminus_tau1.01"
     ]  # fmt: skip
     assert canned.workers == 2 and canned.reuse is False
     for task in canned.tasks:
-        assert len(task["routes"]) == 20 and task["batch"] == 10
+        assert len(task["routes"]) == 22 and task["batch"] == 10
         assert task["routes"][:2] == [
             {"sim_type": "SimOnRampMerge", "seed": 1000, "route_id": 1000},
             {"sim_type": "SimOnRampMerge", "seed": 1001, "route_id": 1001},
@@ -152,7 +152,7 @@ def test_the_report_holds_the_drive_and_test_figures(canned):
     assert report["closed_loop_utilization"]["merging"] == {"global": 0.75, "merging": 0.25}
     meta = report["meta"]
     assert (meta["train_clips"], meta["val_clips"], meta["expert_failures_while_recording"]) == (60, 10, 1)
-    assert (meta["eval_routes"], meta["epochs"]) == (20, 5)
+    assert (meta["eval_routes"], meta["epochs"]) == (22, 5)  # 2 held-out routes per type
     assert list(meta["timings"]) == [
         "record + index",
         "train 4 variants",

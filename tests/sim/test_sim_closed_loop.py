@@ -53,14 +53,14 @@ def test_expert_drives_the_suite(expert_results):
     assert summary["success_rate"] >= 85.0, failed
     assert sum(not scoring.is_success(r) for r in records) <= 2, failed
     assert all(v["success_rate"] >= 50.0 for v in per_type.values()), per_type
-    assert sum(v["routes"] for v in per_type.values()) == len(records) == 20
+    assert sum(v["routes"] for v in per_type.values()) == len(records) == 2 * len(SCENARIO_TYPES) == 22
     assert sum(v["successes"] for v in per_type.values()) == sum(scoring.is_success(r) for r in records)
 
 
 def test_records_follow_the_leaderboard_format(expert_results):
     data, out = expert_results
     on_disk = json.loads(out.read_text())
-    assert on_disk["_checkpoint"]["progress"] == [20, 20]
+    assert on_disk["_checkpoint"]["progress"] == [22, 22]
     for record in on_disk["_checkpoint"]["records"]:
         assert set(record["infractions"]) == LEADERBOARD_INFRACTIONS
         assert set(record["scores"]) == {"score_route", "score_penalty", "score_composed"}
@@ -85,7 +85,7 @@ def test_records_follow_the_leaderboard_format(expert_results):
     # the summary and the Bench2Drive scorer's figures are one aggregation (rounded for the summary)
     scores = on_disk["b2d_scores"]
     records = on_disk["_checkpoint"]["records"]
-    assert scores["driving_score"] == sum(r["scores"]["score_composed"] for r in records) / 20
+    assert scores["driving_score"] == sum(r["scores"]["score_composed"] for r in records) / 22
     assert glob["driving_score"] == glob["scores_mean"]["score_composed"] == round(scores["driving_score"], 4)
     assert glob["success_rate"] == round(scores["success_rate"], 4)
     assert glob["ability_success"] == {a: round(v, 2) for a, v in scores["abilities"].items()}

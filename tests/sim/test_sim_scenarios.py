@@ -13,22 +13,25 @@ from moedrive.sim.scenarios import SCENARIO_TYPES, RouteSpec, make_env, suite
 from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 
 
-def test_two_types_per_ability_and_ten_in_all():
-    assert len(SCENARIO_TYPES) == 10 and set(SCENARIO_TYPES) == set(EMBEDDED_SCENARIO_TYPE_SUBSETS)
+def test_two_types_per_ability_three_for_traffic_sign_and_eleven_in_all():
+    assert len(SCENARIO_TYPES) == 11 and set(SCENARIO_TYPES) == set(EMBEDDED_SCENARIO_TYPE_SUBSETS)
     per_ability = Counter(SUBSETS[subsets[0]] for subsets in EMBEDDED_SCENARIO_TYPE_SUBSETS.values())
-    assert per_ability == dict.fromkeys(SUBSETS, 2)
+    assert per_ability == {**dict.fromkeys(SUBSETS, 2), "traffic_sign": 3}
+    assert SCENARIO_TYPES[-1] == "SimSignedJunction"  # appended: the earlier types keep their ids and seeds
 
 
 def test_suite_ids_are_stable_unique_and_disjoint_by_first_index():
     a, b = suite(3), suite(3)
-    assert a == b and len(a) == 30
-    assert len({r.route_id for r in a}) == 30 and len({r.clip_name for r in a}) == 30
+    assert a == b and len(a) == 33
+    assert len({r.route_id for r in a}) == 33 and len({r.clip_name for r in a}) == 33
     assert a[0].clip_name == "SimOnRampMerge_Town01_Route0_Weather0"
     assert a[4].clip_name == "SimCutIn_Town01_Route10001_Weather0"
+    assert a[29].clip_name == "SimSpeedLimit_Town01_Route90002_Weather0" and a[29].seed == 9002
+    assert a[30].clip_name == "SimSignedJunction_Town01_Route100000_Weather0" and a[30].seed == 10000
     evaluation = suite(3, first_index=500)
     assert not {r.route_id for r in a} & {r.route_id for r in evaluation}
     assert {r.seed for r in suite(1, base_seed=7)} == {r.seed + 7 for r in suite(1)}
-    assert len({r.route_id for r in suite(3, first_index=1000) + a}) == 60
+    assert len({r.route_id for r in suite(3, first_index=1000) + a}) == 66
     with pytest.raises(ValueError):
         suite(2, first_index=9999)
 

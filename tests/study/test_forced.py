@@ -8,13 +8,13 @@ from pathlib import Path
 import pytest
 
 from moedrive.evaluation.score import make_route_record
-from moedrive.sim.scenarios import suite
+from moedrive.sim.scenarios import SCENARIO_TYPES, suite
 from moedrive.study.forced import forced_kinds, forced_label, forced_lines, forced_models, forced_rows
 from moedrive.study.report import scenario_type_rows
 from moedrive.study.stats import model_label
 from moedrive.subsets import SUBSETS
 
-ROUTES = suite(2, first_index=2000)  # 20 routes, 2 per type
+ROUTES = suite(2, first_index=2000, types=SCENARIO_TYPES[:10])  # 20 routes, 2 per type of the first ten
 TYPES = [r.sim_type for r in ROUTES]
 
 
@@ -104,9 +104,11 @@ def test_which_models_get_forced_rows_and_their_closed_loop_tasks(tmp_path: Path
 
     args = parse_args(["--routes-per-type", "1", "--forced-seeds", "1", "--taus", "", "--no-references"])
     tasks, _, labels = closed_loop_tasks(args, runs, tmp_path / "loop", {}, open_loop)
-    assert labels[-3:] == [m["label"] for m in models] and len(tasks) == 10 * len(labels)
+    assert labels[-3:] == [m["label"] for m in models] and len(tasks) == len(SCENARIO_TYPES) * len(labels)
     scene = [t for t in tasks if t.get("force_expert") == "scene" and t["label"].startswith("geminus")]
-    assert len(scene) == 10 and all(len(t["routes"]) == 1 and t["batch"] == 10 for t in scene)
+    assert len(scene) == len(SCENARIO_TYPES) == 11 and all(
+        len(t["routes"]) == 1 and t["batch"] == 10 for t in scene
+    )
     assert scene[0]["out_json"] == str(tmp_path / "loop" / "geminus,seed=1,forced=scene" / f"{TYPES[0]}.json")
     with pytest.raises(SystemExit):
         parse_args(["--seeds", "0,1", "--forced-seeds", "2"])

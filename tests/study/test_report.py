@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from moedrive.evaluation.score import make_route_record
-from moedrive.sim.scenarios import suite
+from moedrive.sim.scenarios import SCENARIO_TYPES, suite
 from moedrive.study import report as study_report
 from moedrive.study.stats import model_label
 from moedrive.subsets import SUBSETS
 
-ROUTES = suite(2, first_index=2000)  # 20 routes, 2 per type
+ROUTES = suite(2, first_index=2000, types=SCENARIO_TYPES[:10])  # 20 routes, 2 per type of the first ten
 SEEDS = [0, 1, 2]
 VARIANTS = ["single_expert", "geminus"]
 

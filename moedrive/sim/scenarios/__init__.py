@@ -1,4 +1,5 @@
-"""The embedded scenario suite: ten scenario types (two per GEMINUS ability) and their seeded routes.
+"""The embedded scenario suite: eleven scenario types (two per GEMINUS ability, three for Traffic sign) and their
+seeded routes.
 
 A route is ``(scenario type, seed)``; :func:`suite` lists ``n`` routes per type with stable ids, and
 :func:`make_env` builds and resets the environment of a route. The type -> ability table lives in
@@ -20,6 +21,7 @@ from moedrive.sim.scenarios.highway import (
     SimStaticObstacle,
 )
 from moedrive.sim.scenarios.junctions import SimRoundabout, SimTrafficLight, SimUnsignalizedIntersection
+from moedrive.sim.scenarios.signs import SimSignedJunction
 from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, embedded_subset
 
 SCENARIO_CLASSES: dict[str, type[SimEnv]] = {
@@ -35,6 +37,7 @@ SCENARIO_CLASSES: dict[str, type[SimEnv]] = {
         SimRoundabout,
         SimTrafficLight,
         SimSpeedLimit,
+        SimSignedJunction,
     )
 }
 """Scenario type name -> environment class, in the order of :data:`EMBEDDED_SCENARIO_TYPE_SUBSETS`."""
