@@ -21,7 +21,9 @@ ARGS = [
     "--seeds", "0,1", "--variants", "single_expert,geminus", "--epochs", "1", "--max-samples", "200",
     "--train-routes-per-type", "2", "--val-routes-per-type", "1", "--routes-per-type", "1", "--taus", "0.0", "--tau-seeds", "0",
     "--workers", "2", "--resamples", "199", "--no-references", "--bins", "5", "--forced-seeds", "1",
+    "--allow-collapse",  # a 1-epoch GEMINUS's router is near-uniform: the Global Expert drives nearly every frame
 ]  # fmt: skip
+N_TYPES = len(EMBEDDED_SCENARIO_TYPE_SUBSETS)  # one held-out route per type
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def test_report_structure_and_numbers_from_the_runs(study):
     assert set(report) >= {"variants", "pairs", "tau_curve", "settings"}
     assert set(report["variants"]) == {"single_expert", "geminus"}
     for variant, row in report["variants"].items():
-        assert row["seeds"] == 2 and row["routes"] == 10
+        assert row["seeds"] == 2 and row["routes"] == N_TYPES
         for key in ("driving_score", "success_rate"):
             assert set(row[key]) >= {"mean", "lo", "hi", "df", "method", "components"}
             assert row[key]["lo"] <= row[key]["mean"] <= row[key]["hi"] and row[key]["lo"] < row[key]["hi"]
@@ -52,16 +54,18 @@ def test_report_structure_and_numbers_from_the_runs(study):
                 for f in sorted(folder.glob("*.json"))
                 for r in json.loads(f.read_text())["_checkpoint"]["records"]
             ]
-            assert len(records) == 10
-            per_seed.append(score_results({"_checkpoint": {"records": records}}, 10, abilities="embedded"))
+            assert len(records) == N_TYPES
+            per_seed.append(
+                score_results({"_checkpoint": {"records": records}}, N_TYPES, abilities="embedded")
+            )
         ds = sum(s["driving_score"] for s in per_seed) / 2
         assert math.isclose(row["driving_score"]["mean"], ds, abs_tol=1e-6)
         assert math.isclose(
             row["success_rate"]["mean"], sum(s["success_rate"] for s in per_seed) / 2, abs_tol=1e-6
         )
-        # per scenario type: each of the 10 types' one route per seed, its success the records' own
+        # per scenario type: each type's one route per seed, its success the records' own
         types = report["scenario_types"][variant]
-        assert len(types) == 10 and all(t["routes"] == 1 for t in types.values())
+        assert len(types) == N_TYPES and all(t["routes"] == 1 for t in types.values())
         for seed in (0, 1):
             folder = study / "closed_loop" / f"{variant},seed={seed}"
             for f in sorted(folder.glob("*.json")):
@@ -81,7 +85,7 @@ def test_report_structure_and_numbers_from_the_runs(study):
     assert pair["p_holm"] == pytest.approx(pair["p"]) and pair["significant"] == (pair["p_holm"] < 0.05)
     assert report["contrasts"]["geminus-single_expert"]["mean"] == pytest.approx(pair["mean"])
     assert set(report["components"]["driving_score"]) == {"model", "route", "route_x_variant", "residual"}
-    assert report["power"]["seeds"] == 2 and report["power"]["routes"] == 10
+    assert report["power"]["seeds"] == 2 and report["power"]["routes"] == N_TYPES
     assert not report["design"]["stratified"]  # one route per type: the route term holds the type effects
     diff = (
         report["variants"]["geminus"]["driving_score"]["mean"]
@@ -113,7 +117,7 @@ def test_report_structure_and_numbers_from_the_runs(study):
     )  # --max-samples
     vs_trained = report["tau_curve"][0]["driving_score_vs_trained"]  # tau 0 against the trained 0.5, paired
     assert vs_trained["lo"] < vs_trained["hi"] and 0.0 <= vs_trained["p_holm"] <= 1.0
-    assert report["settings"]["seeds"] == [0, 1] and report["settings"]["routes"] == 10
+    assert report["settings"]["seeds"] == [0, 1] and report["settings"]["routes"] == N_TYPES
     # the forced rows: GEMINUS seed 1 again with each route's scene expert, then with the Global Expert
     for forced, expected in (("scene", None), ("global", {"global": 1.0})):
         folder = study / "closed_loop" / f"geminus,seed=1,forced={forced}"
@@ -122,7 +126,7 @@ def test_report_structure_and_numbers_from_the_runs(study):
             for f in sorted(folder.glob("*.json"))
             for r in json.loads(f.read_text())["_checkpoint"]["records"]
         ]
-        assert len(records) == 10
+        assert len(records) == N_TYPES
         for record in records:
             subset = SUBSETS[EMBEDDED_SCENARIO_TYPE_SUBSETS[record["scenario_name"]][0]]
             assert record["meta"]["expert_usage"] == (expected or {subset: 1.0})
