@@ -64,7 +64,7 @@ class TopKRouterSchema:
     gate_scaling: str = "value"
     name_prefix: str = "expert_"
     balance_weight: float = 0.01
-    input_norm: str = "none"
+    input_norm: str = "batch"
 
 
 @dataclass

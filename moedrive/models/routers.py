@@ -156,11 +156,12 @@ class TopKRouterConfig:
     name_prefix: str = "expert_"
     balance_weight: float = 0.01
     """Weight of the Switch load-balancing term ``balance`` (paper: 0.01)."""
-    input_norm: str = "none"
-    """``none``: the gate reads the shared feature as it is; ``batch``: standardised per feature (a BatchNorm
-    without affine terms). The shared features of driving frames are nearly parallel (mean pairwise cosine about
-    0.96 at initialisation), so a linear gate on them sends 85-100% of the frames to one expert from the first
-    step (docs/study.md, "Why VanillaMoE's gate collapses")."""
+    input_norm: str = "batch"
+    """``batch`` (default): the gate reads the shared feature standardised per feature (a BatchNorm without affine
+    terms); ``none``: as it is (the plain Switch gate). The shared features of driving frames are nearly parallel
+    (mean pairwise cosine about 0.96 at initialisation), so a linear gate on them sends 85-100% of the frames to
+    one expert from the first step, and the study's VanillaMoE collapsed onto one expert on every seed with
+    ``none`` (docs/study.md, "Why VanillaMoE's gate collapses")."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.num_experts, int) or self.num_experts < 1:
@@ -174,6 +175,19 @@ class TopKRouterConfig:
         _check_weight("balance_weight", self.balance_weight)
 
 
+class _FeatureStandardiser(nn.BatchNorm1d):
+    """Per-feature standardisation of the gate's input (a BatchNorm without affine terms) that also takes a
+    training batch of one sample (a last partial batch): it is standardised with the running statistics."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__(dim, affine=False)
+
+    def forward(self, feature: Tensor) -> Tensor:
+        if self.training and feature.shape[0] < 2:
+            return F.batch_norm(feature, self.running_mean, self.running_var, training=False, eps=self.eps)
+        return super().forward(feature)
+
+
 @register_router("topk", config=TopKRouterConfig)
 class TopKRouter(Router):
     """Vanilla learned gate with top-k selection and the Switch load-balancing loss E * sum_e f_e P_e."""
@@ -183,9 +197,7 @@ class TopKRouter(Router):
         self.config = config
         self.expert_names = [f"{config.name_prefix}{i}" for i in range(config.num_experts)]
         self.gate = mlp(input_dim, list(config.hidden), config.num_experts)
-        self.input_norm = (
-            nn.BatchNorm1d(input_dim, affine=False) if config.input_norm == "batch" else nn.Identity()
-        )
+        self.input_norm = _FeatureStandardiser(input_dim) if config.input_norm == "batch" else nn.Identity()
 
     def forward(self, feature: Tensor, scenario: Tensor | None = None) -> RoutingDecision:
         logits = self.gate(self.input_norm(feature))

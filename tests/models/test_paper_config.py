@@ -4,11 +4,14 @@ in the paper layout every GEMINUS expert is a whole TCP planner (join + GRU + he
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
 
 from moedrive.models.policy import DrivingPolicy
+
+CONF = Path(__file__).resolve().parents[2] / "conf"
 
 
 def linear(i: int, o: int) -> int:
@@ -141,5 +144,7 @@ def test_the_documented_ablations_are_geminus_with_one_key_changed():
         assert {k: v for k, v in ablation.items() if k != "router"} == {
             k: v for k, v in geminus.items() if k != "router"
         }
-    # VanillaMoE's gate reads the standardised feature (docs/study.md, "Why VanillaMoE's gate collapses")
+    # VanillaMoE's gate reads the standardised feature (the topk default; docs/study.md, "Why VanillaMoE's gate
+    # collapses"), and the experiment sets no router key, so another router can replace topk under it
     assert model("vanilla_moe")["router"]["input_norm"] == "batch"
+    assert OmegaConf.load(CONF / "experiment" / "vanilla_moe.yaml").get("model") is None

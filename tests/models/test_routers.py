@@ -75,7 +75,8 @@ def test_a_detached_classifier_input_keeps_the_scenario_loss_out_of_the_shared_f
 
 
 def test_topk_gate_scaling_and_switch_balance_loss():
-    router = ROUTERS.build({"name": "topk", "num_experts": 2, "hidden": []}, input_dim=2)
+    # the plain Switch gate (the raw feature): logits = feature
+    router = ROUTERS.build({"name": "topk", "num_experts": 2, "hidden": [], "input_norm": "none"}, input_dim=2)
     with torch.no_grad():
         router.gate[0].weight.copy_(torch.eye(2))
         router.gate[0].bias.zero_()
@@ -165,3 +166,13 @@ def test_routers_own_the_weights_of_their_auxiliary_losses():
     heavy = ROUTERS.build({"name": "topk", "balance_weight": 0.5}, input_dim=8)
     assert heavy.loss_weight("balance") == 0.5
     assert aux_loss_weight(heavy, "a_term_without_a_weight_field") == 1.0
+
+
+def test_the_standardised_gate_takes_a_training_batch_of_one():
+    router = ROUTERS.build({"name": "topk", "num_experts": 3}, input_dim=4).train()
+    assert router.config.input_norm == "batch"  # the default
+    router(torch.randn(8, 4))  # running statistics move off (0, 1)
+    one = torch.randn(1, 4)
+    decision = router(one)  # a BatchNorm in training refuses a batch of one; this uses the running statistics
+    expected = (one - router.input_norm.running_mean) / torch.sqrt(router.input_norm.running_var + 1e-5)
+    assert torch.allclose(decision.logits, router.gate(expected), atol=1e-6)
