@@ -2,9 +2,11 @@
 
 Scale ``s`` records ``s`` times the default training clips per scenario type (the validation clips stay
 ``--val-routes-per-type``) and lets ``s`` times ``--max-samples`` of them into the fit; epochs, recipe, held-out
-routes and the statistics are the study's own. Each scale is a whole study in ``<out>/scale-<s>x`` (it resumes
-like one: finished fits and complete results files are reused), without the extra taus and forced rows (one-scale
-diagnoses), the reference policies driven only at the first scale (they do not depend on the training data).
+routes and the statistics are the study's own. Scale 1 is the study itself, in ``<out>`` with every stage (so a
+finished ``make study`` is reused whole: ``moedrive study --scales 1,3`` after it trains only the 3x models);
+scale ``s`` > 1 is a whole study in ``<out>/scale-<s>x`` (it resumes like one: finished fits and complete results
+files are reused), without the extra taus and forced rows (one-scale diagnoses), the reference policies driven
+only at the first scale (they do not depend on the training data).
 ``--scale-seeds 9:0,1`` runs a large scale with fewer seeds; the table says which seeds each scale had.
 
 The summary, ``<out>/scales.json`` / ``scales.md`` / ``gap_vs_scale.png``, gives per scale the DS of every
@@ -57,17 +59,28 @@ def parse_scale_seeds(specs: Sequence[str], scales: Sequence[int]) -> dict[int, 
     return out
 
 
+def scale_dir(out: str | Path, scale: int) -> Path:
+    """Where a scale's study lives: scale 1 is the study itself (``out``), scale ``s`` is ``out/scale-<s>x``."""
+    return Path(out) if scale == 1 else Path(out) / f"scale-{scale}x"
+
+
 def scale_args(args: argparse.Namespace, scale: int, first: bool) -> argparse.Namespace:
     """The study settings of one scale (see the module docstring)."""
     sub = argparse.Namespace(**vars(args))
+    sub.scales = None
+    sub.seed_list = list(args.scale_seed_map.get(scale, args.seed_list))
+    if (
+        scale == 1
+    ):  # the study itself, every stage as without --scales: a finished `make study` is reused whole
+        sub.tau_seed_list = [s for s in args.tau_seed_list if s in sub.seed_list] or list(sub.seed_list)
+        sub.forced_seed_list = [s for s in args.forced_seed_list if s in sub.seed_list]
+        return sub
     val = args.val_routes_per_type
     sub.train_routes_per_type = val + scale * (args.train_routes_per_type - val)
     sub.max_samples = scale * args.max_samples
-    sub.seed_list = list(args.scale_seed_map.get(scale, args.seed_list))
     sub.tau_list, sub.tau_seed_list, sub.forced_seed_list = [], list(sub.seed_list), []
     sub.no_references = args.no_references or not first
-    sub.out = str(Path(args.out) / f"scale-{scale}x")
-    sub.scales = None
+    sub.out = str(scale_dir(args.out, scale))
     if sub.first_index < 2 * (sub.train_routes_per_type + val):
         raise fail(
             f"--scales: scale {scale} records {sub.train_routes_per_type} clips per type, which overlaps the "
@@ -142,7 +155,7 @@ def scale_summary(out: Path, rows: Sequence[Mapping[str, Any]], minutes: float) 
     ``report.json``: the study's mixed model, intervals and Holm-adjusted p)."""
     scales = []
     for row in rows:
-        path = out / f"scale-{row['scale']}x" / "report.json"
+        path = scale_dir(out, row["scale"]) / "report.json"
         try:
             report = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
@@ -175,7 +188,8 @@ def scales_markdown(summary: Mapping[str, Any]) -> str:
     lines = [
         "# DS against the training-set size (`moedrive study --scales`)",
         "",
-        "Each scale is a whole study (its own report in `scale-<s>x/`); DS mean [95% CI] over seeds and the "
+        "Each scale is a whole study (scale 1: the study's own report, scale s: `scale-<s>x/`); DS mean [95% CI] "
+        "over seeds and the "
         "held-out routes; each contrast with its Holm-adjusted p (the study's mixed model, docs/study.md).",
         "",
         "| " + " | ".join(head) + " |",

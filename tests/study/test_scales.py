@@ -45,9 +45,12 @@ def test_each_scale_multiplies_the_clips_and_the_sample_cap_and_keeps_the_rest()
     assert all(s.val_routes_per_type == 1 for s in subs)
     assert [s.max_samples for s in subs] == [3000, 9000, 27000]
     assert [s.seed_list for s in subs] == [[0, 1, 2, 3, 4], [0, 1, 2, 3, 4], [0, 1]]
-    assert [s.out for s in subs] == ["/o/scale-1x", "/o/scale-3x", "/o/scale-9x"]
+    # scale 1 is the study itself (its folder and every stage); the others drop the taus and forced rows
+    assert [s.out for s in subs] == ["/o", "/o/scale-3x", "/o/scale-9x"]
     assert [s.no_references for s in subs] == [False, True, True]
-    assert all(s.tau_list == [] and s.forced_seed_list == [] and s.epochs == 5 for s in subs)
+    assert subs[0].tau_list == [0.0, 1.01] and subs[0].forced_seed_list == [0, 1]
+    assert vars(subs[0]) == {**vars(args), "scales": None}
+    assert all(s.tau_list == [] and s.forced_seed_list == [] and s.epochs == 5 for s in subs[1:])
     assert all(s.first_index == args.first_index and s.routes_per_type == 10 for s in subs)
     # the cost: a 3x scale trains three times the samples of the 1x one with the same fits
     rows = scales.scale_plan(args)
@@ -93,13 +96,16 @@ def test_the_summary_follows_both_contrasts_per_scale(tmp_path, capsys):
 
     def fake_study(sub):
         seen.append((sub.out, sub.train_routes_per_type, sub.max_samples, sub.seed_list))
-        scale = int(Path(sub.out).name.split("-")[1][:-1])
+        scale = 1 if sub.out == str(tmp_path) else int(Path(sub.out).name.split("-")[1][:-1])
         _fake_report(Path(sub.out), scale, sub.seed_list)
         return 0
 
     args = cli.parse_args(["--scales", "1,3", "--scale-seeds", "3:0,1", "--out", str(tmp_path)])
     assert scales.run_scales(args, fake_study) == 0
-    assert [s[1:] for s in seen] == [(6, 3000, [0, 1, 2, 3, 4]), (16, 9000, [0, 1])]
+    assert seen == [
+        (str(tmp_path), 6, 3000, [0, 1, 2, 3, 4]),
+        (str(tmp_path / "scale-3x"), 16, 9000, [0, 1]),
+    ]
     summary = json.loads((tmp_path / "scales.json").read_text())
     rows = summary["scales"]
     assert [r["scale"] for r in rows] == [1, 3] and [r["seeds"] for r in rows] == [[0, 1, 2, 3, 4], [0, 1]]
