@@ -64,7 +64,8 @@ def test_plan_prints_the_power_and_the_estimate_and_trains_nothing(tmp_path, cap
 
     assert cli.main(["--plan", "--out", str(tmp_path / "never")]) == 0
     out = capsys.readouterr().out
-    expected = power.power_analysis(stats.DEFAULT_COMPONENTS, 5, 100, 10)
+    routes = 10 * plan.N_TYPES  # the default 10 held-out routes of every scenario type
+    expected = power.power_analysis(stats.DEFAULT_COMPONENTS, 5, routes, plan.N_TYPES)
     assert f"is {expected['detectable_difference']:.1f} DS" in out and "defaults" in out
     assert "estimate on an idle machine" in out and not (tmp_path / "never").exists()
     # a previous study's components: a larger seed variance needs more seeds
@@ -73,7 +74,7 @@ def test_plan_prints_the_power_and_the_estimate_and_trains_nothing(tmp_path, cap
     planned = plan.plan(cli.parse_args(["--plan", "--plan-from", str(tmp_path)]))
     assert planned["components"] == comps and planned["source"].endswith("report.json")
     assert planned["power"]["detectable_difference"] > expected["detectable_difference"]
-    assert planned["power"] == power.power_analysis(comps, 5, 100, 10)
+    assert planned["power"] == power.power_analysis(comps, 5, routes, plan.N_TYPES)
 
 
 def test_plan_from_a_folder_without_components_ends_in_one_line(tmp_path, capsys):
