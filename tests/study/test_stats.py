@@ -257,6 +257,19 @@ def test_a_row_varying_only_by_type_is_no_zero_width_interval():
     assert row["lo"] == pytest.approx(mixed_model.wilson(100.0, 20)[0]) and row["hi"] == pytest.approx(100.0)
 
 
+def test_type_weighted_shares_with_rounding_are_no_zero_width_interval():
+    """The eleven-type suite: abilities of 2 and 3 types, so the MultiAbility shares (110 / 5 / routes of the
+    ability, as a percentage) are not exact in floating point; their mean is 100 + 1e-14 and the fitted variance a
+    rounding residue. That is still a row without variance: Wilson, never a zero-width t interval."""
+    codes = np.repeat(np.arange(11), 10)
+    ability_routes = np.array([20, 20, 20, 20, 20, 20, 20, 20, 30, 30, 30])[codes]
+    shares = (100.0 * 110 / (5 * ability_routes))[None, None, :]
+    assert shares.mean() != 100.0  # the rounding this test is about
+    row = stats.analyse(shares, ["expert"], codes)["variants"]["expert"]
+    assert "Wilson" in row["method"] and row["hi"] - row["lo"] > 1.0
+    assert row["lo"] == pytest.approx(mixed_model.wilson(100.0, 110)[0]) and row["hi"] == pytest.approx(100.0)
+
+
 def test_the_clip_bootstrap_rho_is_spearman_of_the_resampled_frames():
     from scipy.stats import spearmanr
 
