@@ -76,7 +76,9 @@ def test_a_detached_classifier_input_keeps_the_scenario_loss_out_of_the_shared_f
 
 def test_topk_gate_scaling_and_switch_balance_loss():
     # the plain Switch gate (the raw feature): logits = feature
-    router = ROUTERS.build({"name": "topk", "num_experts": 2, "hidden": [], "input_norm": "none"}, input_dim=2)
+    router = ROUTERS.build(
+        {"name": "topk", "num_experts": 2, "hidden": [], "input_norm": "none"}, input_dim=2
+    )
     with torch.no_grad():
         router.gate[0].weight.copy_(torch.eye(2))
         router.gate[0].bias.zero_()
