@@ -23,6 +23,7 @@ ARGS = [
     "--seeds", "0,1", "--variants", "single_expert,geminus", "--epochs", "1", "--max-samples", "100",
     "--train-routes-per-type", "2", "--val-routes-per-type", "1", "--routes-per-type", "1", "--taus", "",
     "--workers", "2", "--resamples", "99", "--bins", "3", "--no-references",
+    "--allow-collapse",  # a 1-epoch GEMINUS's router is near-uniform: the Global Expert drives nearly every frame
 ]  # fmt: skip
 #: the one-node test cluster (tests/slurm/conftest.py): partition debug, no GPU, one CPU and 2 GB per job
 ON_CLUSTER = [
