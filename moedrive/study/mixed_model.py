@@ -47,6 +47,19 @@ def strata_codes(strata: Sequence[Any] | None, n_routes: int) -> tuple[np.ndarra
 
 
 # -- the balanced two-way fit, vectorised over leading axes -----------------------------------------------
+ROUNDING = 1e-20
+"""A sum of squares below ``ROUNDING * cells * max|score|^2`` is floating-point residue, not variation: it is 0.
+(Scores that differ by scenario type only -- the MultiAbility shares of abilities with 2 and 3 types -- leave
+deviations of ~1e-14 from their type means, a ~1e-30 "variance" that would give a zero-width t interval.)"""
+
+
+def _without_rounding(ss: np.ndarray, data: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
+    """``ss`` with the values at the rounding level of ``data`` (over ``axes``, its cells) set to 0."""
+    cells = int(np.prod([data.shape[a] for a in axes]))
+    floor = ROUNDING * cells * np.max(np.abs(data), axis=axes) ** 2
+    return np.where(ss > floor, ss, 0.0)
+
+
 def mean_squares(d: np.ndarray, codes: np.ndarray) -> dict[str, np.ndarray]:
     """``MS_seed``, ``MS_route`` (within type), ``MS_res`` and their df of ``d[..., S, R]``."""
     n_seeds, n_routes = d.shape[-2:]
@@ -63,6 +76,7 @@ def mean_squares(d: np.ndarray, codes: np.ndarray) -> dict[str, np.ndarray]:
     ss_seed = n_routes * ((seed_means - grand) ** 2).sum(axis=(-2, -1))
     ss_route = n_seeds * ((route_means - type_means[..., codes]) ** 2).sum(axis=(-2, -1))
     ss_res = ((d - seed_means - route_means + grand) ** 2).sum(axis=(-2, -1))
+    ss_seed, ss_route, ss_res = (_without_rounding(ss, d, (-2, -1)) for ss in (ss_seed, ss_route, ss_res))
     with np.errstate(invalid="ignore", divide="ignore"):
         out["ms_seed"] = ss_seed / out["df_seed"] if n_seeds > 1 else np.full(ss_seed.shape, np.nan)
         out["ms_route"] = (
@@ -189,23 +203,27 @@ def design_mean_squares(y: np.ndarray, codes: np.ndarray) -> dict[str, tuple[np.
     route = cell.mean(axis=-2)  # [..., R]
     route_type = (route @ onehot) / per_type  # [..., T]
     out: dict[str, tuple[np.ndarray, int]] = {}
+
+    def clean(ss: np.ndarray) -> np.ndarray:
+        return _without_rounding(ss, y, (-3, -2, -1))
+
     if n_routes > n_types:
         ss = n_var * n_seeds * ((route - route_type[..., codes]) ** 2).sum(axis=-1)
-        out["route"] = (ss / (n_routes - n_types), n_routes - n_types)
+        out["route"] = (clean(ss) / (n_routes - n_types), n_routes - n_types)
         if n_var > 1:
             cell_type = (cell @ onehot) / per_type  # [..., V, T]
             inter = cell - cell_type[..., codes] - route[..., None, :] + route_type[..., None, codes]
             df = (n_var - 1) * (n_routes - n_types)
-            out["rv"] = (n_seeds * (inter**2).sum(axis=(-2, -1)) / df, df)
+            out["rv"] = (clean(n_seeds * (inter**2).sum(axis=(-2, -1))) / df, df)
     if n_seeds > 1:
         vs = y.mean(axis=-1)  # [..., V, S]
         v = vs.mean(axis=-1)  # [..., V]
         df = n_var * (n_seeds - 1)
-        out["model"] = (n_routes * ((vs - v[..., None]) ** 2).sum(axis=(-2, -1)) / df, df)
+        out["model"] = (clean(n_routes * ((vs - v[..., None]) ** 2).sum(axis=(-2, -1))) / df, df)
         if n_routes > 1:
             res = y - vs[..., None] - cell[..., None, :] + v[..., None, None]
             df = n_var * (n_seeds - 1) * (n_routes - 1)
-            out["res"] = ((res**2).sum(axis=(-3, -2, -1)) / df, df)
+            out["res"] = (clean((res**2).sum(axis=(-3, -2, -1))) / df, df)
     return out
 
 

@@ -84,10 +84,6 @@ def _basis(n_seeds: int, design: _Design) -> str:
     return "mixed model (models x routes" + (" within scenario types" if design.stratified else "") + ")"
 
 
-NO_VARIANCE = 1e-20
-"""A combination's fitted variance below this times its largest absolute score squared is rounding: no variance."""
-
-
 def _estimate(
     y: np.ndarray, weights: np.ndarray, design: _Design, rows: Mapping[int, dict], confidence: float
 ) -> dict[str, Any]:
@@ -101,10 +97,7 @@ def _estimate(
     constant = bool(np.ptp(d) == 0.0)
     used = {int(v): float(w) for v, w in enumerate(weights) if w != 0}
     single = len(used) == 1 and abs(next(iter(used.values()))) == 1.0
-    # a variance at the rounding level of the scores is none (shares that differ by type only, as the
-    # MultiAbility shares of abilities with 2 and 3 types, leave a residue of about 1e-30)
-    has_variance = f["var"] > NO_VARIANCE * max(1.0, float(np.max(np.abs(d)))) ** 2
-    if has_variance and np.isfinite(f["df"]) and not (single and constant):
+    if f["var"] > 0 and np.isfinite(f["df"]) and not (single and constant):
         lo, hi, p = (float(x) for x in t_interval(mean, f["se"], f["df"], confidence))
         method = f"t, Satterthwaite df; {_basis(y.shape[1], design)}"
         se, df = f["se"], f["df"]
