@@ -12,10 +12,12 @@ from moedrive.study.forced import forced_lines
 from moedrive.subsets import SUBSET_TITLES, SUBSETS
 
 
-def ci(entry: Mapping[str, float] | None, digits: int = 1) -> str:
+def ci(entry: Mapping[str, float] | None, digits: int = 1, signed: bool = False) -> str:
+    """``mean [lo, hi]`` of an interval entry (``signed``: the mean with its sign, for a difference)."""
     if entry is None:
         return "-"
-    return f"{entry['mean']:.{digits}f} [{entry['lo']:.{digits}f}, {entry['hi']:.{digits}f}]"
+    mean = f"{entry['mean']:{'+' if signed else ''}.{digits}f}"
+    return f"{mean} [{entry['lo']:.{digits}f}, {entry['hi']:.{digits}f}]"
 
 
 def _num(value: float | None, digits: int = 3, scale: float = 1.0) -> str:

@@ -1,4 +1,5 @@
-"""The study's plots: DS / SR per variant and against tau with their 95% intervals, and U(x) reliability."""
+"""The study's plots: DS / SR per variant and against tau with their 95% intervals, U(x) reliability, and the
+contrasts against the training-set size (``--scales``)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from moedrive.evaluation.figures import pyplot
+from moedrive.evaluation.figures import pyplot, save_figure
 from moedrive.evaluation.tables import VARIANT_TITLES
 
 
@@ -38,7 +39,7 @@ def plot_variants(report: Mapping[str, Any], path: Path) -> None:
     ax.legend(fontsize=7)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -61,7 +62,7 @@ def plot_tau(curve: Sequence[Mapping[str, Any]], path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -87,5 +88,32 @@ def plot_uncertainty(analysis: Mapping[str, Any], path: Path) -> None:
     ax2.set_ylabel("frames")
     ax2.set_xlim(0, 1)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def plot_scales(summary: Mapping[str, Any], contrasts: Sequence[str], path: Path) -> None:
+    """The ``contrasts`` of each scale of ``scales.json`` against the scale, with their 95% intervals."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    xs = [r["scale"] for r in summary["scales"]]
+    for offset, name in zip((-0.04, 0.04), contrasts):
+        pts = [(x, r["contrasts"][name]) for x, r in zip(xs, summary["scales"]) if name in r["contrasts"]]
+        if not pts:
+            continue
+        errs = np.array([_err(entry) for _, entry in pts]).T
+        ax.errorbar(
+            [x * (1 + offset) for x, _ in pts], [e["mean"] for _, e in pts], yerr=errs, marker="o", capsize=3,
+            label=name,
+        )  # fmt: skip
+    ax.axhline(0.0, color="grey", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xticks(xs, [f"{x}x" for x in xs])
+    ax.set_xlabel("training clips per scenario type (x the default)")
+    ax.set_ylabel("DS difference (95% CI)")
+    ax.set_title("The gap against the training-set size")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path)
     plt.close(fig)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -141,7 +142,8 @@ def run_scales(args: argparse.Namespace, run_study: Callable[[argparse.Namespace
         rows[i]["minutes"] = (time.perf_counter() - t) / 60
         if rc != 0:
             print(
-                f"moedrive study: error: scale {scale}x ended with exit {rc}; the scales after it did not run"
+                f"moedrive study: error: scale {scale}x ended with exit {rc}; the scales after it did not run",
+                file=sys.stderr,
             )
             return rc
     summary = scale_summary(out, rows, minutes=(time.perf_counter() - start) / 60)
@@ -182,6 +184,8 @@ def scale_summary(out: Path, rows: Sequence[Mapping[str, Any]], minutes: float) 
 
 def scales_markdown(summary: Mapping[str, Any]) -> str:
     """The per-scale table: settings, each variant's DS and the two contrasts with 95% intervals."""
+    from moedrive.study.markdown import ci
+
     rows = summary["scales"]
     variants = list(rows[0]["variants"]) if rows else []
     head = ["scale", "clips / type", "samples", "seeds", *variants, *SCALE_CONTRASTS, "minutes"]
@@ -198,55 +202,23 @@ def scales_markdown(summary: Mapping[str, Any]) -> str:
     for r in rows:
         cells = [f"{r['scale']}x", str(r["train_clips_per_type"]), str(r["max_samples"])]
         cells.append(",".join(map(str, r["seeds"])))
-        cells += [_interval(r["variants"][v]) for v in variants]
+        cells += [ci(r["variants"][v]) for v in variants]
         for name in SCALE_CONTRASTS:
             c = r["contrasts"].get(name)
-            cells.append("-" if c is None else f"{_interval(c, signed=True)}, p_holm {c['p_holm']:.2g}")
+            cells.append("-" if c is None else f"{ci(c, signed=True)}, p_holm {c['p_holm']:.2g}")
         cells.append(f"{r.get('minutes', float('nan')):.1f}")
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"All scales: {summary['minutes']:.1f} min of wall time in this run.", ""]
     return "\n".join(lines)
 
 
-def _interval(entry: Mapping[str, float], signed: bool = False) -> str:
-    fmt = "{:+.1f}" if signed else "{:.1f}"
-    return f"{fmt.format(entry['mean'])} [{entry['lo']:.1f}, {entry['hi']:.1f}]"
-
-
-def plot_scales(summary: Mapping[str, Any], path: Path) -> None:
-    """The followed contrasts against the scale, with their 95% intervals."""
-    from moedrive.evaluation.figures import pyplot
-
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
-    xs = [r["scale"] for r in summary["scales"]]
-    for offset, name in zip((-0.04, 0.04), SCALE_CONTRASTS):
-        pts = [(x, r["contrasts"][name]) for x, r in zip(xs, summary["scales"]) if name in r["contrasts"]]
-        if not pts:
-            continue
-        x = [p[0] * (1 + offset) for p in pts]
-        mean = [p[1]["mean"] for p in pts]
-        err = [[p[1]["mean"] - p[1]["lo"] for p in pts], [p[1]["hi"] - p[1]["mean"] for p in pts]]
-        ax.errorbar(x, mean, yerr=err, marker="o", capsize=3, label=name)
-    ax.axhline(0.0, color="grey", lw=0.8)
-    ax.set_xscale("log")
-    ax.set_xticks(xs, [f"{x}x" for x in xs])
-    ax.set_xlabel("training clips per scenario type (x the default)")
-    ax.set_ylabel("DS difference (95% CI)")
-    ax.set_title("The gap against the training-set size")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
 def write_scales(out: Path, summary: Mapping[str, Any]) -> Path:
     """``scales.json``, ``scales.md`` and ``gap_vs_scale.png`` in ``out``; returns the Markdown path."""
     from moedrive.runs import write_json
+    from moedrive.study.plots import plot_scales
 
     write_json(out / "scales.json", summary)
-    plot_scales(summary, out / "gap_vs_scale.png")
+    plot_scales(summary, SCALE_CONTRASTS, out / "gap_vs_scale.png")
     path = out / "scales.md"
     path.write_text(scales_markdown(summary))
     return path
