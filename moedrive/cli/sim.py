@@ -20,6 +20,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS
+
 EVAL_FIRST_INDEX = 500
 """Evaluation routes use suite indices from here on, so they never coincide with recorded training routes
 (which start at 0)."""
@@ -35,6 +37,9 @@ def _types(value: str | None) -> tuple[str, ...] | None:
     if unknown:
         raise SystemExit(f"unknown scenario type(s) {', '.join(unknown)}; known: {', '.join(SCENARIO_TYPES)}")
     return names
+
+
+TYPES_HELP = f"comma-separated scenario types (default: all {len(EMBEDDED_SCENARIO_TYPE_SUBSETS)})"
 
 
 def _camera_args(parser: argparse.ArgumentParser) -> None:
@@ -62,7 +67,7 @@ def record_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--val-routes-per-type", type=int, default=1)
     parser.add_argument("--workers", type=int, default=1, help="parallel recording processes")
-    parser.add_argument("--types", default=None, help="comma-separated scenario types (default: all eleven)")
+    parser.add_argument("--types", default=None, help=TYPES_HELP)
     parser.add_argument("--no-progress", action="store_true")
     _camera_args(parser)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
@@ -195,7 +200,7 @@ def drive_main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--first-index", type=int, default=EVAL_FIRST_INDEX, help="first route index per type"
     )
-    parser.add_argument("--types", default=None, help="comma-separated scenario types (default: all eleven)")
+    parser.add_argument("--types", default=None, help=TYPES_HELP)
     parser.add_argument("--out", default=assignments.get("out", "results.json"))
     parser.add_argument("--gif-dir", default=None, help="also write one GIF per scenario type here")
     parser.add_argument("--device", default="cpu")

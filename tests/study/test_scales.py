@@ -123,7 +123,7 @@ def test_the_summary_follows_both_contrasts_per_scale(tmp_path, capsys):
     assert "scales report" in capsys.readouterr().out
 
 
-def test_a_failing_scale_stops_the_scales_with_its_status(tmp_path):
+def test_a_failing_scale_stops_the_scales_with_its_status(tmp_path, capsys):
     calls = []
 
     def fake_study(sub):
@@ -133,6 +133,8 @@ def test_a_failing_scale_stops_the_scales_with_its_status(tmp_path):
     args = cli.parse_args(["--scales", "1,3", "--out", str(tmp_path)])
     assert scales.run_scales(args, fake_study) == 3
     assert len(calls) == 1 and not (tmp_path / "scales.json").exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["moedrive study: error: scale 1x ended with exit 3; the scales after it did not run"]
 
 
 def test_the_estimate_counts_every_scenario_type():
