@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from moedrive.pipeline import stages
+from moedrive.study.budget import select_budget, train_at_budget
 from moedrive.study.plan import N_TYPES, estimate_minutes, plan, print_plan
 from moedrive.study.stats import model_label
 from moedrive.study.training import PROG, fit_overrides, fit_threads, train
@@ -38,7 +39,9 @@ PAPER_VARIANTS = ("single_expert", "vanilla_moe", "scenario_moe", "geminus")
 OPTIONAL_VARIANTS = ("geminus_lora",)
 LAUNCHERS = ("basic", "joblib", "slurm")
 HELD_OUT_FIRST_INDEX = 2000
-"""Study routes start at index 2000 of each type: recording uses 0.., ``moedrive drive`` 500.., the demo 1000.."""
+"""Study routes start at index 2000 of each type: recording uses 0.., ``moedrive drive`` 500.., the demo 1000..,
+the budget's calibration routes 3000.. (:data:`moedrive.study.budget.CALIBRATION_FIRST_INDEX`)."""
+DEFAULT_BUDGET_EPOCHS = "5,10"
 
 
 def _csv(text: str, cast, what: str) -> list:
@@ -64,7 +67,29 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--routes-per-type", type=int, default=10, help="held-out routes per scenario type")
     parser.add_argument("--first-index", type=int, default=HELD_OUT_FIRST_INDEX, help="held-out route index")
-    parser.add_argument("--epochs", type=int, default=5)
+    parser.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="a fixed budget: every variant trained this many epochs, no calibration (default: --budget-epochs)",
+    )
+    parser.add_argument(
+        "--budget-epochs",
+        default=None,
+        metavar="E1,E2,...",
+        help="candidate epochs; each variant's is chosen on calibration routes (default 5,10; docs/study.md)",
+    )
+    parser.add_argument(
+        "--budget-seeds",
+        default=None,
+        help="seeds whose fits choose the budget, at every candidate (default: the first of --seeds)",
+    )
+    parser.add_argument(
+        "--budget-routes-per-type",
+        type=int,
+        default=3,
+        help="calibration routes per scenario type that choose the budget (index 3000..; default 3)",
+    )
     parser.add_argument(
         "--train-routes-per-type",
         type=int,
@@ -170,6 +195,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     for v in args.variant_list:
         if v not in known:
             parser.error(f"--variants: unknown experiment {v!r}; known: {', '.join(sorted(known))}")
+    if args.epochs is not None and args.budget_epochs is not None:
+        parser.error("--epochs (a fixed budget) and --budget-epochs (candidates) exclude each other")
+    try:
+        if args.epochs is not None:
+            args.budget_epoch_list = [args.epochs]
+        else:
+            args.budget_epoch_list = sorted(
+                _csv(args.budget_epochs or DEFAULT_BUDGET_EPOCHS, int, "budget-epochs")
+            )
+        args.budget_seed_list = (
+            _csv(args.budget_seeds, int, "budget-seeds") if args.budget_seeds else args.seed_list[:1]
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    if not args.budget_epoch_list or min(args.budget_epoch_list) < 1:
+        parser.error(f"--budget-epochs {args.budget_epochs!r}: positive integers, e.g. 5,10")
+    if any(s not in args.seed_list for s in args.budget_seed_list) or not args.budget_seed_list:
+        parser.error(f"--budget-seeds {args.budget_seeds!r}: one or more of --seeds {args.seeds!r}")
+    args.epochs = max(args.budget_epoch_list)  # the estimate's worst case
     stray = [s for s in args.forced_seed_list if s not in args.seed_list]
     if stray:
         parser.error(f"--forced-seeds {args.forced_seeds!r}: {stray} not among --seeds {args.seeds!r}")
@@ -191,7 +235,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     for tau in args.tau_list:
         if not tau >= 0.0:
             parser.error(f"--taus: {tau} must be >= 0")
-    for key in ("routes_per_type", "epochs", "train_routes_per_type", "max_samples", "workers", "bins"):
+    for key in ("routes_per_type", "budget_routes_per_type", "train_routes_per_type", "max_samples", "workers",
+                "bins"):  # fmt: skip
         if getattr(args, key) < 1:
             parser.error(f"--{key.replace('_', '-')} must be >= 1, got {getattr(args, key)}")
     if args.val_routes_per_type < 1 or args.val_routes_per_type >= args.train_routes_per_type:
@@ -202,6 +247,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.first_index < args.train_routes_per_type * 2 + args.val_routes_per_type * 2:
         parser.error(
             "--first-index overlaps the recorded routes (recording may use indices up to 2 x per type)"
+        )
+    from moedrive.study.budget import CALIBRATION_FIRST_INDEX as cal
+
+    held_out = range(args.first_index, args.first_index + args.routes_per_type)
+    if len(args.budget_epoch_list) > 1 and set(held_out) & set(range(cal, cal + args.budget_routes_per_type)):
+        parser.error(
+            f"the held-out routes {held_out.start}..{held_out.stop - 1} overlap the budget's calibration routes "
+            f"{cal}..{cal + args.budget_routes_per_type - 1} (--first-index / --routes-per-type)"
         )
     return args
 
@@ -281,7 +334,7 @@ def run_study(args: argparse.Namespace) -> int:
     from moedrive.study.uncertainty import reliability
 
     out = Path(args.out).resolve()
-    data_dir, runs_dir, loop_dir = out / "data", out / "runs", out / "closed_loop"
+    data_dir, loop_dir = out / "data", out / "closed_loop"
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     start = time.perf_counter()
@@ -311,9 +364,12 @@ def run_study(args: argparse.Namespace) -> int:
     )  # fmt: skip
     timings["record + index"] = time.perf_counter() - t
 
-    # 2. train ------------------------------------------------------------------------------------------------
+    # 2. the budget (candidates on calibration routes), then every seed at its variant's budget -------------------
     t = time.perf_counter()
-    runs = train(args, data_dir, runs_dir)
+    budget_epochs, budget_runs, budget = select_budget(args, data_dir, out, train)
+    timings["budget"] = time.perf_counter() - t
+    t = time.perf_counter()
+    runs = train_at_budget(args, data_dir, out, budget_epochs, budget_runs, train)
     timings["train"] = time.perf_counter() - t
     open_loop = {key: json.loads((folder / "metrics.json").read_text()) for key, folder in runs.items()}
     taus_default = {
@@ -349,7 +405,7 @@ def run_study(args: argparse.Namespace) -> int:
         "routes_per_type": args.routes_per_type,
         "routes": len(routes),
         "first_index": args.first_index,
-        "epochs": args.epochs,
+        "epochs": budget_epochs,
         "max_samples": args.max_samples,
         "train_routes_per_type": args.train_routes_per_type,
         "val_routes_per_type": args.val_routes_per_type,
@@ -362,7 +418,7 @@ def run_study(args: argparse.Namespace) -> int:
         "launcher": args.launcher,
         "workers": args.workers,
         "fit_threads": fit_threads(args),
-        "fit_overrides": fit_overrides(args, data_dir),
+        "fit_overrides": fit_overrides(args, data_dir),  # and each budget's recipe (fit_recipe)
         "resamples": args.resamples,
         "out": str(out),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -380,6 +436,7 @@ def run_study(args: argparse.Namespace) -> int:
         taus_default=taus_default,
         uncertainty=uncertainty,
         settings=settings,
+        budget=budget,
     )
     timings["statistics"] = time.perf_counter() - t
     report["settings"]["timings_s"] = {**timings, "total": time.perf_counter() - start}

@@ -24,19 +24,32 @@ VAL_FRAMES_PER_CLIP = 170
 
 
 def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
-    """Rough wall minutes per stage on an idle machine with ``os.cpu_count()`` cores (the unit costs above)."""
+    """Rough wall minutes per stage on an idle machine with ``os.cpu_count()`` cores (the unit costs above); with
+    several candidate budgets (:mod:`moedrive.study.budget`) the worst case: every variant chooses the most epochs."""
     cores = max(1, min(os.cpu_count() or 1, args.workers))
-    n_runs = len(args.variant_list) * len(args.seed_list)
+    candidates = list(getattr(args, "budget_epoch_list", [args.epochs]))
+    budget_seeds = list(getattr(args, "budget_seed_list", [])) if len(candidates) > 1 else []
+    n_var = len(args.variant_list)
     val = min(args.max_samples, N_TYPES * args.val_routes_per_type * VAL_FRAMES_PER_CLIP)
-    fit = FIT_STARTUP_CPU_S + (args.epochs * args.max_samples + val) * FIT_CPU_S_PER_SAMPLE_EPOCH  # val: once
+
+    def fit(epochs: int) -> float:
+        return FIT_STARTUP_CPU_S + (epochs * args.max_samples + val) * FIT_CPU_S_PER_SAMPLE_EPOCH  # val: once
+
+    n_rest = len([s for s in args.seed_list if s not in budget_seeds])
+    train_cpu = n_var * (n_rest * fit(max(candidates)) + len(budget_seeds) * sum(fit(e) for e in candidates))
     routes = N_TYPES * args.routes_per_type
+    n_runs = n_var * len(args.seed_list)
     n_tau = len(args.tau_list) * len(args.tau_seed_list) if "geminus" in args.variant_list else 0
     forced = getattr(args, "forced_seed_list", [])
     n_forced = len(forced) * (("scenario_moe" in args.variant_list) + 2 * ("geminus" in args.variant_list))
     drive_cpu = routes * ((n_runs + n_tau + n_forced) * ROUTE_CPU_S["planner"])
+    calibration = (
+        N_TYPES * getattr(args, "budget_routes_per_type", 0) * n_var * len(budget_seeds) * len(candidates)
+    )
+    drive_cpu += calibration * ROUTE_CPU_S["planner"]
     if not args.no_references:
         drive_cpu += routes * (ROUTE_CPU_S["expert"] + ROUTE_CPU_S["zero"])
-    return {"train": n_runs * fit / cores / 60, "closed loop": drive_cpu / cores / 60}
+    return {"train": train_cpu / cores / 60, "closed loop": drive_cpu / cores / 60}
 
 
 def plan_components(plan_from: str | None) -> tuple[dict[str, float], str]:

@@ -351,8 +351,10 @@ def build_report(
     taus_default: Mapping[int, float],
     uncertainty: Mapping[str, Any] | None,
     settings: Mapping[str, Any],
+    budget: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Everything ``report.json`` holds (see docs/study.md for the keys)."""
+    """Everything ``report.json`` holds (see docs/study.md for the keys); ``budget``: the budget stage's record
+    (:func:`moedrive.study.budget.select_budget`)."""
     from moedrive.study.stats import model_label
 
     matrices, scorer, route_records = {}, {}, None
@@ -457,6 +459,7 @@ def build_report(
             "primary": "scenario_routed = (GEMINUS + ScenarioMoE) / 2 - (SingleExpert + VanillaMoE) / 2, fixed "
             "before the data (issue 17), then the headline GEMINUS - SingleExpert",
         },
+        "budget": dict(budget) if budget is not None else None,
         "runs": dict(runs),
         "route_ids": [r.route_id for r in routes],
         "settings": dict(settings),

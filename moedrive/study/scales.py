@@ -70,6 +70,9 @@ def scale_args(args: argparse.Namespace, scale: int, first: bool) -> argparse.Na
     sub = argparse.Namespace(**vars(args))
     sub.scales = None
     sub.seed_list = list(args.scale_seed_map.get(scale, args.seed_list))
+    budget_seeds = getattr(args, "budget_seed_list", None)
+    if budget_seeds is not None:  # each scale chooses its own budget, with the budget seeds it trains
+        sub.budget_seed_list = [s for s in budget_seeds if s in sub.seed_list] or sub.seed_list[:1]
     if (
         scale == 1
     ):  # the study itself, every stage as without --scales: a finished `make study` is reused whole

@@ -1,4 +1,5 @@
-"""The study's training stage: one Hydra multirun over variants x seeds, and which finished runs it reuses.
+"""The study's training stage: one Hydra multirun over variants x seeds at one epochs budget (the budgets come
+from :mod:`moedrive.study.budget`), and which finished runs it reuses.
 
 A run folder that already holds the finished fit of the same settings (:func:`run_is_complete`) is reused; the
 rest train in one ``moedrive fit -m`` (:func:`moedrive.pipeline.stages.step_watched`), the run-folder rules
@@ -25,17 +26,23 @@ def fail(message: str) -> SystemExit:
     return SystemExit(2)
 
 
-def fit_overrides(args: argparse.Namespace, data_dir: Path) -> list[str]:
-    """The overrides every fit job shares (the sweep adds ``experiment=`` and ``seed=``)."""
+def fit_overrides(args: argparse.Namespace, data_dir: Path, epochs: int | None = None) -> list[str]:
+    """The overrides every fit job of ``epochs`` epochs shares (the sweep adds ``experiment=`` and ``seed=``);
+    ``epochs=None``: the ones every fit of the study shares, whatever its budget."""
     from moedrive.pipeline.recipe import fit_recipe
 
+    budget = []
+    if epochs is not None:
+        budget = [
+            *fit_recipe(epochs),  # the last epoch at a tenth of the learning rate
+            # the study reads the final validation only: validating after every epoch cost ~15% of a fit
+            f"++trainer.check_val_every_n_epoch={epochs}",
+        ]
     return [
         "data=embedded",
         f"data.dataset.root={data_dir}",
         f"data.dataset.max_samples={args.max_samples}",
-        *fit_recipe(args.epochs),  # the last epoch at a tenth of the learning rate
-        # the study reads the final validation only: validating after every epoch cost ~15% of a fit
-        f"++trainer.check_val_every_n_epoch={args.epochs}",
+        *budget,
         "++trainer.num_sanity_val_steps=0",
         "trainer.deterministic=true",
         "trainer.enable_progress_bar=false",
@@ -80,8 +87,8 @@ def _same_overrides(recorded: dict[str, Any], wanted: list[str]) -> bool:
     return norm(recorded) == norm(dict(o.split("=", 1) for o in wanted))
 
 
-def run_is_complete(folder: Path, args: argparse.Namespace, data_dir: Path) -> bool:
-    """A finished fit of this study's settings: every epoch done, same data and sample cap."""
+def run_is_complete(folder: Path, args: argparse.Namespace, data_dir: Path, epochs: int) -> bool:
+    """A finished fit of this study's settings at ``epochs`` epochs: every epoch done, same data and sample cap."""
     import yaml
 
     try:
@@ -90,19 +97,19 @@ def run_is_complete(folder: Path, args: argparse.Namespace, data_dir: Path) -> b
     except (OSError, ValueError, yaml.YAMLError):
         return False
     dataset = (config.get("data") or {}).get("dataset") or {}
-    if not _same_overrides(metrics.get("overrides") or {}, fit_overrides(args, data_dir)):
+    if not _same_overrides(metrics.get("overrides") or {}, fit_overrides(args, data_dir, epochs)):
         return False
     return (
-        int(metrics.get("epoch", -1)) + 1 >= args.epochs
-        and int((config.get("trainer") or {}).get("max_epochs", -1)) == args.epochs
+        int(metrics.get("epoch", -1)) + 1 >= epochs
+        and int((config.get("trainer") or {}).get("max_epochs", -1)) == epochs
         and Path(str(dataset.get("root"))).resolve() == data_dir.resolve()
         and dataset.get("max_samples") == args.max_samples
     )
 
 
-def _finished_since(runs_dir: Path, wanted, missing, args, data_dir: Path) -> int:
+def _finished_since(runs_dir: Path, missing, args, data_dir: Path, epochs: int) -> int:
     found = find_runs(runs_dir) if runs_dir.exists() else {}
-    return sum(1 for key in missing if key in found and run_is_complete(found[key], args, data_dir))
+    return sum(1 for key in missing if key in found and run_is_complete(found[key], args, data_dir, epochs))
 
 
 def fit_threads(args: argparse.Namespace) -> int:
@@ -116,17 +123,35 @@ def fit_threads(args: argparse.Namespace) -> int:
     return max(1, (os.cpu_count() or 1) // args.workers)
 
 
-def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tuple[str, int], Path]:
-    """One Hydra multirun over variants x seeds (skipped when every run is already complete)."""
-    wanted = [(v, s) for v in args.variant_list for s in args.seed_list]
+def train(
+    args: argparse.Namespace,
+    data_dir: Path,
+    runs_dir: Path,
+    variants: list[str],
+    seeds: list[int],
+    epochs: int,
+) -> dict[tuple[str, int], Path]:
+    """One Hydra multirun over ``variants`` x ``seeds`` at ``epochs`` epochs into ``runs_dir`` (skipped when every
+    run is already complete there)."""
+    wanted = [(v, s) for v in variants for s in seeds]
     found = find_runs(runs_dir) if runs_dir.exists() else {}
-    missing = [key for key in wanted if key not in found or not run_is_complete(found[key], args, data_dir)]
+
+    def complete(key: tuple[str, int], found: dict[tuple[str, int], Path]) -> bool:
+        return key in found and run_is_complete(found[key], args, data_dir, epochs)
+
+    missing = [key for key in wanted if not complete(key, found)]
     if not missing:
-        print(f"[study] all {len(wanted)} trained runs are complete in {runs_dir}: reused", flush=True)
+        print(
+            f"[study] all {len(wanted)} runs of {epochs} epochs are complete in {runs_dir}: reused",
+            flush=True,
+        )
         return {key: found[key] for key in wanted}
     print(
-        f"[study] training {len(missing)} of {len(wanted)} runs (the rest resume or are reused)", flush=True
+        f"[study] training {len(missing)} of {len(wanted)} runs at {epochs} epochs (the rest resume or are reused)",
+        flush=True,
     )
+    # seed=choice(...) is swept even for one seed, so every job's folder is named by its seed: the budget stage and
+    # the study train one seed, then others, into the same folder of a budget (moedrive.study.budget)
     launcher: list[str] = []
     if args.launcher == "joblib":
         launcher = ["+launcher=joblib", f"hydra.launcher.n_jobs={args.workers}"]
@@ -140,11 +165,11 @@ def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tupl
         stages.step_watched(
             PROG,
             [
-                "fit", "-m", f"experiment={','.join(args.variant_list)}", f"seed={','.join(map(str, args.seed_list))}",
-                *fit_overrides(args, data_dir), f"hydra.sweep.dir={runs_dir}", *launcher,
+                "fit", "-m", f"experiment={','.join(variants)}", f"seed=choice({','.join(map(str, seeds))})",
+                *fit_overrides(args, data_dir, epochs), f"hydra.sweep.dir={runs_dir}", *launcher,
             ],
             log=runs_dir / "fit.log",
-            count_done=lambda: _finished_since(runs_dir, wanted, missing, args, data_dir),
+            count_done=lambda: _finished_since(runs_dir, missing, args, data_dir, epochs),
             total=len(missing),
         )  # fmt: skip
     finally:
@@ -153,7 +178,7 @@ def train(args: argparse.Namespace, data_dir: Path, runs_dir: Path) -> dict[tupl
         else:
             os.environ["OMP_NUM_THREADS"] = previous_threads
     found = find_runs(runs_dir)
-    bad = [key for key in wanted if key not in found or not run_is_complete(found[key], args, data_dir)]
+    bad = [key for key in wanted if not complete(key, found)]
     if bad:
         names = ", ".join(f"{v} seed {s}" for v, s in bad)
         raise SystemExit(

@@ -66,11 +66,11 @@ def test_study_through_sbatch_equals_the_joblib_one(slurm_cluster, tmp_path, cap
     assert "+launcher=slurm" in out and "hydra.launcher.partition=debug" in out
 
     # the four fits went through sbatch: submitit's folder holds one result per SLURM job id, one per run
-    results = sorted((slurm / "runs" / ".submitit").glob("*/*_result.pkl"))
+    results = sorted((slurm / "runs" / "e1" / ".submitit").glob("*/*_result.pkl"))
     assert len(results) == 4, [str(p) for p in results]
     job_ids = {p.parent.name for p in results}  # one array job: ARRAYID_TASK
     assert len(job_ids) == 4 and all(re.fullmatch(r"\d+_\d", j) for j in job_ids), job_ids
-    assert not (local / "runs" / ".submitit").exists()
+    assert not (local / "runs" / "e1" / ".submitit").exists() and (local / "runs" / "e1").is_dir()
     ctld_log = (slurm_cluster.root / "log" / "slurmctld.log").read_text(errors="replace")
     for job_id in job_ids:  # slurmctld ran each of them to exit status 0
         assert re.search(rf"_job_complete: JobId={job_id}\(\d+\) WEXITSTATUS 0", ctld_log), job_id

@@ -35,8 +35,10 @@ def test_defaults_and_their_estimate():
     assert cli.parse_args(["--tau-seeds", "0"]).tau_seed_list == [0, 1, 2, 3, 4]
     assert args.drive_batch == 10
     estimate = plan.estimate_minutes(args)
-    assert sum(estimate.values()) < 45  # the budget the defaults were chosen for (docs/study.md)
-    overrides = training.fit_overrides(args, args_dir := __import__("pathlib").Path("/d"))
+    assert sum(estimate.values()) < 60  # the worst case: every variant chooses 10 epochs (docs/study.md)
+    fixed = plan.estimate_minutes(cli.parse_args(["--epochs", "5"]))
+    assert 1.4 < sum(estimate.values()) / sum(fixed.values()) < 1.7  # the budget stage's cost at most
+    overrides = training.fit_overrides(args, args_dir := __import__("pathlib").Path("/d"), 5)
     assert "data.num_workers=0" in overrides and f"data.dataset.root={args_dir}" in overrides
     # the recipe: the last of 5 epochs at a tenth of the rate, validated once at the end
     assert {"trainer.max_epochs=5", "optimizer.lr_milestones=[4]", "optimizer.lr_gamma=0.1"} <= set(overrides)

@@ -130,8 +130,8 @@ def test_the_estimate_counts_the_forced_routes():
     from moedrive.study.cli import parse_args
     from moedrive.study.plan import estimate_minutes
 
-    without = estimate_minutes(parse_args(["--forced-seeds", ""]))["closed loop"]
-    with_two = estimate_minutes(parse_args([]))["closed loop"]
+    without = estimate_minutes(parse_args(["--forced-seeds", "", "--epochs", "5"]))["closed loop"]
+    with_two = estimate_minutes(parse_args(["--epochs", "5"]))["closed loop"]
     n_runs, n_tau, refs = 20, 2, 0.6 + 0.2  # the default study: 4 x 5 fits, 2 taus on 1 seed, the references
     per_planner = without / (n_runs + n_tau + refs / 0.7)
     assert with_two == pytest.approx(without + 6 * per_planner)  # 2 seeds x (ScenarioMoE scene + GEMINUS x 2)

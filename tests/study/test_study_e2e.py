@@ -1,5 +1,5 @@
-"""One tiny ``moedrive study``: 2 variants x 2 seeds, 1 epoch, 1 route per type, 1 extra tau, the forced rows of
-one seed.
+"""One tiny ``moedrive study``: 2 variants x 2 seeds, a budget of 1 or 2 epochs chosen on seed 0's calibration
+drives, 1 route per type, 1 extra tau, the forced rows of one seed.
 
 Asserts the report's structure and that its numbers are the runs' numbers (the closed-loop results files, the run
 folders' metrics.json), then re-runs it to check that every piece is reused.
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -18,7 +19,8 @@ from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, SUBSETS
 pytestmark = pytest.mark.slow(rank=0)  # the longest module: the first a worker of `make test` starts
 
 ARGS = [
-    "--seeds", "0,1", "--variants", "single_expert,geminus", "--epochs", "1", "--max-samples", "200",
+    "--seeds", "0,1", "--variants", "single_expert,geminus", "--budget-epochs", "1,2", "--budget-routes-per-type", "1",
+    "--max-samples", "200",
     "--train-routes-per-type", "2", "--val-routes-per-type", "1", "--routes-per-type", "1", "--taus", "0.0", "--tau-seeds", "0",
     "--workers", "2", "--resamples", "199", "--no-references", "--bins", "5", "--forced-seeds", "1",
     "--allow-collapse",  # a 1-epoch GEMINUS's router is near-uniform: the Global Expert drives nearly every frame
@@ -97,10 +99,7 @@ def test_report_structure_and_numbers_from_the_runs(study):
         report["variants"]["geminus"]["driving_score"]["mean"]
     )
     # open loop: the run folders' metrics.json, averaged over seeds
-    runs = {
-        k: json.loads((study / "runs" / v.split("/")[-1] / "metrics.json").read_text())
-        for k, v in report["runs"].items()
-    }
+    runs = {k: json.loads((Path(v) / "metrics.json").read_text()) for k, v in report["runs"].items()}
     l2 = [runs[f"geminus,seed={s}"]["l2_avg"] for s in (0, 1)]
     assert report["open_loop"]["geminus"]["l2_avg"]["mean"] == pytest.approx(sum(l2) / 2)
     u = report["uncertainty"]
@@ -153,6 +152,42 @@ def test_report_structure_and_numbers_from_the_runs(study):
         "uncertainty_reliability.png",
     ):
         assert (study / png).stat().st_size > 1000
+
+
+def test_the_budget_is_chosen_on_the_calibration_drives(study):
+    from moedrive.study.budget import CALIBRATION_FIRST_INDEX
+
+    report = json.loads((study / "report.json").read_text())
+    budget = report["budget"]
+    assert budget["candidates"] == [1, 2] and budget["seeds"] == [0] and budget["routes"] == N_TYPES
+    assert budget["first_index"] == CALIBRATION_FIRST_INDEX
+    for variant in ("single_expert", "geminus"):
+        entry, ds = budget["variants"][variant], {}
+        for epochs in (1, 2):  # each candidate's DS is its calibration results files' DS
+            folder = study / "budget" / "closed_loop" / f"{variant},seed=0,epochs={epochs}"
+            records = [
+                r for f in sorted(folder.glob("*.json")) for r in json.loads(f.read_text())["_checkpoint"]["records"]
+            ]  # fmt: skip
+            assert len(records) == N_TYPES
+            ds[epochs] = score_results({"_checkpoint": {"records": records}}, N_TYPES, abilities="embedded")[
+                "driving_score"
+            ]
+            assert entry["calibration"][str(epochs)]["driving_score"] == pytest.approx(ds[epochs])
+        chosen = 2 if ds[2] > ds[1] else 1  # the rule: the best, the fewer epochs on a tie
+        assert entry["chosen_epochs"] == chosen == report["settings"]["epochs"][variant]
+        assert ("gain_over_fewest" in entry) == (chosen == 2)
+        for seed in (0, 1):  # every seed of the variant trained at its budget, in that budget's folder
+            folder = Path(report["runs"][f"{variant},seed={seed}"])
+            assert folder.parent == study / "runs" / f"e{chosen}"
+            assert json.loads((folder / "metrics.json").read_text())["epoch"] + 1 == chosen
+    # the calibration routes are not the held-out routes
+    calib_ids = {
+        r["route_id"]
+        for f in (study / "budget" / "closed_loop").rglob("*.json")
+        for r in json.loads(f.read_text())["_checkpoint"]["records"]
+    }
+    assert calib_ids and not calib_ids & {f"RouteScenario_{i}_rep0" for i in report["route_ids"]}
+    assert "## Training budget" in (study / "report.md").read_text()
 
 
 def test_rerun_reuses_every_piece(study, capsys):
