@@ -31,6 +31,7 @@ from typing import Any
 
 from moedrive.pipeline import stages
 from moedrive.study.budget import select_budget, train_at_budget
+from moedrive.study.controls import control_models, parse_controls, train_controls
 from moedrive.study.plan import N_TYPES, estimate_minutes, plan, print_plan
 from moedrive.study.stats import model_label
 from moedrive.study.training import PROG, fit_overrides, fit_threads, train
@@ -126,6 +127,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "'' for none)",
     )
     parser.add_argument(
+        "--subset-controls",
+        default="",
+        metavar="SUBSETS",
+        help="also train SingleExpert on each named subset's clips only (the --forced-seeds) and drive it over that "
+        "subset's scenario types: the one-subset control (e.g. merging; default '' for none)",
+    )
+    parser.add_argument(
         "--launcher", choices=LAUNCHERS, default="joblib", help="Hydra launcher of the fits (default joblib)"
     )
     parser.add_argument(
@@ -189,6 +197,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.variant_list = _csv(args.variants, str, "variants")
         args.tau_list = _csv(args.taus, float, "taus")
         args.forced_seed_list = _csv(args.forced_seeds, int, "forced-seeds")
+        args.subset_control_list = parse_controls(args.subset_controls)
     except ValueError as exc:
         parser.error(str(exc))
     known = _known_experiments()
@@ -217,6 +226,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     stray = [s for s in args.forced_seed_list if s not in args.seed_list]
     if stray:
         parser.error(f"--forced-seeds {args.forced_seeds!r}: {stray} not among --seeds {args.seeds!r}")
+    if args.subset_control_list and ("single_expert" not in args.variant_list or not args.forced_seed_list):
+        parser.error("--subset-controls needs single_expert among --variants and one or more --forced-seeds")
     if args.tau_seeds < 0:
         parser.error(f"--tau-seeds must be >= 0, got {args.tau_seeds}")
     args.tau_seed_list = list(args.seed_list[: args.tau_seeds] if args.tau_seeds else args.seed_list)
@@ -273,9 +284,11 @@ def closed_loop_tasks(
     loop_dir: Path,
     taus_default: dict[int, float],
     open_loop: dict[tuple[str, int], dict[str, Any]] | None = None,
-) -> tuple[list[dict[str, Any]], list, list[str]]:
-    """(chunk tasks, routes, model labels): one chunk per (model, scenario type); the forced rows
-    (:mod:`moedrive.study.forced`) for the models of ``--forced-seeds`` whose experts (``open_loop``) allow them."""
+    controls: dict[tuple[str, int], Path] | None = None,
+) -> tuple[list[dict[str, Any]], list, dict[str, list]]:
+    """(chunk tasks, routes, {model label: its routes}): one chunk per (model, scenario type); the forced rows
+    (:mod:`moedrive.study.forced`) for the models of ``--forced-seeds`` whose experts (``open_loop``) allow them;
+    the one-subset controls (:mod:`moedrive.study.controls`) over their subset's types only."""
     from moedrive.sim.scenarios import suite
     from moedrive.study.forced import forced_models
 
@@ -298,9 +311,12 @@ def closed_loop_tasks(
                 )
     if open_loop is not None:
         models += forced_models(runs, open_loop, args.forced_seed_list)
+    models += control_models(controls or {}, list(by_type))
     tasks = []
     for model in models:
         for sim_type, chunk in by_type.items():
+            if sim_type not in model.get("types", by_type):
+                continue
             tasks.append(
                 {
                     **model,
@@ -311,7 +327,8 @@ def closed_loop_tasks(
                     "batch": args.drive_batch if model["kind"] == "planner" else 1,
                 }
             )
-    return tasks, routes, [m["label"] for m in models]
+    model_routes = {m["label"]: [r for r in routes if r.sim_type in m.get("types", by_type)] for m in models}
+    return tasks, routes, model_routes
 
 
 # -- main -----------------------------------------------------------------------------------------------------
@@ -370,6 +387,9 @@ def run_study(args: argparse.Namespace) -> int:
     timings["budget"] = time.perf_counter() - t
     t = time.perf_counter()
     runs = train_at_budget(args, data_dir, out, budget_epochs, budget_runs, train)
+    controls = {}
+    if args.subset_control_list:
+        controls = train_controls(args, data_dir, out, budget_epochs["single_expert"], train)
     timings["train"] = time.perf_counter() - t
     open_loop = {key: json.loads((folder / "metrics.json").read_text()) for key, folder in runs.items()}
     taus_default = {
@@ -380,9 +400,9 @@ def run_study(args: argparse.Namespace) -> int:
 
     # 3. closed loop ------------------------------------------------------------------------------------------
     t = time.perf_counter()
-    tasks, routes, labels = closed_loop_tasks(args, runs, loop_dir, taus_default, open_loop)
+    tasks, routes, model_routes = closed_loop_tasks(args, runs, loop_dir, taus_default, open_loop, controls)
     results = stages.drive(tasks, args.workers)
-    records = {label: stages.merged_records(results, label, routes) for label in labels}
+    records = {label: stages.merged_records(results, label, own) for label, own in model_routes.items()}
     timings["closed loop"] = time.perf_counter() - t
 
     # 4. U(x) against each expert's L2 ------------------------------------------------------------------------
@@ -414,6 +434,7 @@ def run_study(args: argparse.Namespace) -> int:
         "taus": args.tau_list,
         "tau_seeds": args.tau_seed_list,
         "forced_seeds": args.forced_seed_list,
+        "subset_controls": args.subset_control_list,
         "default_tau": sorted(set(taus_default.values())),
         "launcher": args.launcher,
         "workers": args.workers,
@@ -437,6 +458,7 @@ def run_study(args: argparse.Namespace) -> int:
         uncertainty=uncertainty,
         settings=settings,
         budget=budget,
+        subset_controls=args.subset_control_list,
     )
     timings["statistics"] = time.perf_counter() - t
     report["settings"]["timings_s"] = {**timings, "total": time.perf_counter() - start}

@@ -69,7 +69,7 @@ def forced_models(
     return models
 
 
-def _success_by_type(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+def success_by_type(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     success = np.array(closed_loop_score(records, None, "embedded")["route_shares"]["success"], dtype=float)
     types = np.array([r["scenario_name"] for r in records])
     return {name: float(success[types == name].mean()) for name in sorted(set(types))}
@@ -112,7 +112,7 @@ def forced_rows(
         columns: dict[str, list[dict[str, float]]] = {
             "routed": studied(variant),
             **{
-                f: [_success_by_type(records[forced_label(variant, s, f)]) for s in forced_seeds]
+                f: [success_by_type(records[forced_label(variant, s, f)]) for s in forced_seeds]
                 for f in kinds
             },
             **{c: studied(c) for c in compare},

@@ -433,6 +433,9 @@ def markdown(report: Mapping[str, Any]) -> str:
     if report.get("routing_balance"):
         lines += ["## Closed-loop routing balance", "", *routing_balance_lines(report), ""]
     lines += forced_lines(report)
+    from moedrive.study.controls import control_lines
+
+    lines += control_lines(report.get("subset_controls"))
     lines += ["## Open loop (validation clips, mean ± std over seeds)", "", open_loop_tables(report), ""]
     if report.get("closed_loop_utilization"):
         lines += ["## GEMINUS expert utilisation per ability (closed loop, all seeds)", "",

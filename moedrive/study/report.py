@@ -352,9 +352,12 @@ def build_report(
     uncertainty: Mapping[str, Any] | None,
     settings: Mapping[str, Any],
     budget: Mapping[str, Any] | None = None,
+    subset_controls: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Everything ``report.json`` holds (see docs/study.md for the keys); ``budget``: the budget stage's record
-    (:func:`moedrive.study.budget.select_budget`)."""
+    (:func:`moedrive.study.budget.select_budget`); ``subset_controls``: the subsets of the one-subset controls
+    (:mod:`moedrive.study.controls`), driven with the forced seeds."""
+    from moedrive.study.controls import control_rows
     from moedrive.study.stats import model_label
 
     matrices, scorer, route_records = {}, {}, None
@@ -419,6 +422,14 @@ def build_report(
     forced, expert_matrix = forced_rows(
         records, scenario_types, seeds, (uncertainty or {}).get("l2_per_subset")
     )
+    controls = control_rows(
+        records, scenario_types, seeds, (settings.get("forced_seeds") or []), list(subset_controls)
+    )
+    if controls and expert_matrix is not None:
+        expert_matrix["one_subset_single_expert"] = {
+            subset: float(np.mean([cell["one_subset"]["mean"] for cell in types.values()]))
+            for subset, types in controls["rows"].items()
+        }
     utilization = None
     if "geminus" in variants:
         pooled = [r for s in seeds for r in records[model_label("geminus", s)]]
@@ -439,6 +450,7 @@ def build_report(
         "routing_balance": routing_balance(records, variants, seeds),
         "forced": forced,
         "expert_matrix": expert_matrix,
+        "subset_controls": controls,
         "uncertainty": uncertainty,
         "paper": {
             "table_iii": {v: PAPER_TABLE_III[v] for v in variants if v in PAPER_TABLE_III},

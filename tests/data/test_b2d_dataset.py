@@ -176,6 +176,22 @@ def test_max_samples_spreads_over_the_split(make_clip):
     assert sorted(set(capped._clip.tolist())) == [0, 1, 2]
 
 
+def test_subsets_keep_only_their_clips_in_every_split(make_clip):
+    make_clip("Accident_Town01_Route1_Weather1", n_frames=40)  # overtaking
+    make_clip("HighwayCutIn_Town01_Route2_Weather1", n_frames=40)  # merging
+    make_clip("SignalizedJunctionLeftTurn_Town01_Route3_Weather1", n_frames=40)  # merging and traffic_sign
+    one = {"label_rule": "last"}  # one sample per frame (``duplicate`` repeats the two-subset clip's frames)
+    assert len(_dataset(make_clip.root, **one)) == 42
+    merging = _dataset(make_clip.root, subsets=["merging"], **one)
+    assert len(merging) == 28 and sorted(set(merging._clip.tolist())) == [1, 2]
+    assert len(_dataset(make_clip.root, subsets=["overtaking", "traffic_sign"], **one)) == 28
+    with pytest.raises(EmptySplitError, match=r"subsets \['give_way'\]"):
+        _dataset(make_clip.root, subsets=["give_way"])
+    for bad in (["merge"], [], "merging"):
+        with pytest.raises(ConfigError, match=r"data\.dataset\.subsets="):
+            _dataset(make_clip.root, subsets=bad)
+
+
 def test_dataset_pickles_without_its_memory_maps(make_clip):
     make_clip("Accident_Town01_Route1_Weather1")
     dataset = _dataset(make_clip.root)

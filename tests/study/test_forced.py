@@ -103,7 +103,8 @@ def test_which_models_get_forced_rows_and_their_closed_loop_tasks(tmp_path: Path
     assert models[0]["ckpt"] == str(tmp_path / "scenario_moe-1" / "checkpoints" / "last.ckpt")
 
     args = parse_args(["--routes-per-type", "1", "--forced-seeds", "1", "--taus", "", "--no-references"])
-    tasks, _, labels = closed_loop_tasks(args, runs, tmp_path / "loop", {}, open_loop)
+    tasks, _, model_routes = closed_loop_tasks(args, runs, tmp_path / "loop", {}, open_loop)
+    labels = list(model_routes)
     assert labels[-3:] == [m["label"] for m in models] and len(tasks) == len(SCENARIO_TYPES) * len(labels)
     scene = [t for t in tasks if t.get("force_expert") == "scene" and t["label"].startswith("geminus")]
     assert len(scene) == len(SCENARIO_TYPES) == 11 and all(

@@ -23,6 +23,7 @@ ARGS = [
     "--max-samples", "200",
     "--train-routes-per-type", "2", "--val-routes-per-type", "1", "--routes-per-type", "1", "--taus", "0.0", "--tau-seeds", "0",
     "--workers", "2", "--resamples", "199", "--no-references", "--bins", "5", "--forced-seeds", "1",
+    "--subset-controls", "merging",
     "--allow-collapse",  # a 1-epoch GEMINUS's router is near-uniform: the Global Expert drives nearly every frame
 ]  # fmt: skip
 N_TYPES = len(EMBEDDED_SCENARIO_TYPE_SUBSETS)  # one held-out route per type
@@ -190,13 +191,41 @@ def test_the_budget_is_chosen_on_the_calibration_drives(study):
     assert "## Training budget" in (study / "report.md").read_text()
 
 
+def test_the_one_subset_control_trains_on_its_clips_and_drives_its_types(study):
+    from moedrive.subsets import embedded_subset
+
+    report = json.loads((study / "report.json").read_text())
+    merging = sorted(t for t in EMBEDDED_SCENARIO_TYPE_SUBSETS if embedded_subset(t) == "merging")
+    epochs = report["settings"]["epochs"]["single_expert"]
+    (fit,) = (study / "controls" / "merging" / f"e{epochs}").glob(
+        "experiment=single_expert,seed=1/metrics.json"
+    )
+    assert json.loads(fit.read_text())["overrides"]["data.dataset.subsets"] in ("[merging]", ["merging"])
+    folder = study / "closed_loop" / "single_expert,seed=1,subset=merging"
+    assert sorted(p.stem for p in folder.glob("*.json")) == merging  # its subset's types only
+    rows = report["subset_controls"]["rows"]["merging"]
+    assert report["subset_controls"]["seeds"] == [1] and sorted(rows) == merging
+    for name in merging:
+        (record,) = json.loads((folder / f"{name}.json").read_text())["_checkpoint"]["records"]
+        won = record["status"] in ("Completed", "Perfect") and not any(
+            v for k, v in record["infractions"].items() if k != "min_speed_infractions"
+        )
+        assert rows[name]["one_subset"]["per_seed"] == [100.0 if won else 0.0]
+        full = report["scenario_types"]["single_expert"][name]["success_rate_per_seed"][1]
+        assert rows[name]["single_expert"]["per_seed"] == [full]
+    assert "## SingleExpert trained on one subset" in (study / "report.md").read_text()
+
+
 def test_rerun_reuses_every_piece(study, capsys):
     from moedrive.study.cli import main
 
-    before = {p: p.stat().st_mtime_ns for p in (study / "closed_loop").rglob("*.json")}
+    before = {p: p.stat().st_mtime_ns for d in ("closed_loop", "budget") for p in (study / d).rglob("*.json")}
     ckpts = {p: p.stat().st_mtime_ns for p in (study / "runs").rglob("last.ckpt")}
     assert main(["--out", str(study), *ARGS]) == 0
     out = capsys.readouterr().out
     assert "complete" in out and "reused" in out
-    assert {p: p.stat().st_mtime_ns for p in (study / "closed_loop").rglob("*.json")} == before
+    assert {
+        p: p.stat().st_mtime_ns for d in ("closed_loop", "budget") for p in (study / d).rglob("*.json")
+    } == before
+    assert any("budget" in str(p) for p in before)  # the calibration drives are reused too
     assert {p: p.stat().st_mtime_ns for p in (study / "runs").rglob("last.ckpt")} == ckpts

@@ -83,6 +83,9 @@ class Bench2DriveConfig:
     """Base folder of the frame cache (``--cache-dir``; default ``$XDG_CACHE_HOME/moedrive``, see ``cache.py``)."""
     max_samples: int | None = None
     """Keep at most this many samples, evenly spread over the split (quick runs)."""
+    subsets: Sequence[str] | None = None
+    """Only the clips of these GEMINUS subsets (names, e.g. ``[merging]``), in every split (a SingleExpert trained
+    on one subset, the study's ``--subset-controls``); ``None``: every clip."""
     val_clips: str | Sequence[str] | None = None
     """Validation clips: a list file, a list of names, or ``None`` for the 50 official clips."""
     index_workers: int | None = None
@@ -160,6 +163,12 @@ class Bench2DriveConfig:
             or self.max_samples < 1
         ):
             raise ConfigError(f"data.dataset.max_samples={self.max_samples!r}: must be > 0 (or null: no cap)")
+        if self.subsets is not None:
+            bad = [x for x in self.subsets if x not in SUBSETS]
+            if bad or not self.subsets or isinstance(self.subsets, str):
+                raise ConfigError(
+                    f"data.dataset.subsets={self.subsets!r}: a list of subset names ({', '.join(SUBSETS)}) or null"
+                )
 
     @property
     def scan_options(self) -> ScanOptions:
@@ -194,12 +203,16 @@ class Bench2DriveDataset(Dataset):
         val_names, val_source = resolve_val_clips(config.val_clips)
         wanted = "train" if split == "train" else "val"
         in_split = np.array([split_of(c.name, val_names) == wanted for c in index.clips], dtype=bool)
+        if config.subsets is not None:  # only the clips of these subsets
+            ids = {SUBSETS.index(x) for x in config.subsets}
+            in_split &= np.array([bool(ids & set(c.subsets)) for c in index.clips], dtype=bool)
         clip_of = index.arrays["clip"]
         rows = np.flatnonzero(in_split[clip_of]) if len(index.clips) else np.zeros(0, np.int64)
         if rows.size == 0:
             raise EmptySplitError(
                 f"split {split!r} of {self.root} has no samples ({int(in_split.sum())} of "
-                f"{len(index.clips)} indexed clips are in it; validation list: {val_source}); "
+                f"{len(index.clips)} indexed clips are in it; validation list: {val_source}"
+                f"{'' if config.subsets is None else f'; subsets {list(config.subsets)}'}); "
                 f"see {index.index_dir / 'index_summary.json'}"
             )
         subsets = [c.subsets for c in index.clips]
