@@ -1,13 +1,14 @@
 """``moedrive study --scales 1,3,9``: the study at several training-set sizes, and its gap per scale.
 
-Scale ``s`` records ``s`` times the default training clips per scenario type (the validation clips stay
-``--val-routes-per-type``) and lets ``s`` times ``--max-samples`` of them into the fit; the budget rule
+Scale ``s`` records ``s`` times the default training clips per scenario type (the validation clips stay ``--val-
+routes-per-type``) and lets ``s`` times ``--max-samples`` of them into the fit; the budget rule
 (:mod:`moedrive.study.budget`: each scale chooses its variants' epochs on the calibration routes, with the
 ``--budget-seeds`` among its seeds, else its first seed), recipe, held-out routes and the statistics are the
 study's own. Scale 1 is the study itself, in ``<out>`` with every stage (so a finished ``make study`` is reused
-whole: ``moedrive study --scales 1,3`` after it trains only the 3x models); scale ``s`` > 1 is a whole study in ``<out>/scale-<s>x`` (it resumes like one: finished fits and complete results
-files are reused), without the extra taus and forced rows (one-scale diagnoses), the reference policies driven
-only at the first scale (they do not depend on the training data).
+whole: ``moedrive study --scales 1,3`` after it trains only the 3x models); scale ``s`` > 1 is a whole study in
+``<out>/scale-<s>x`` (it resumes like one: finished fits and complete results files are reused), without the
+extra taus and forced rows (one-scale diagnoses), the reference policies driven only at the first scale (they do
+not depend on the training data).
 ``--scale-seeds 9:0,1`` runs a large scale with fewer seeds; the table says which seeds each scale had.
 
 The summary, ``<out>/scales.json`` / ``scales.md`` / ``gap_vs_scale.png``, gives per scale the DS of every
