@@ -1,7 +1,7 @@
 """``moedrive study --scales 1,3,9``: the study at several training-set sizes, and its gap per scale.
 
-Scale ``s`` records ``s`` times the default training clips per scenario type (the validation clips stay ``--val-
-routes-per-type``) and lets ``s`` times ``--max-samples`` of them into the fit; the budget rule
+Scale ``s`` records ``s`` times the default training clips per scenario type (the validation clips stay
+``--val-routes-per-type``) and lets ``s`` times ``--max-samples`` of them into the fit; the budget rule
 (:mod:`moedrive.study.budget`: each scale chooses its variants' epochs on the calibration routes, with the
 ``--budget-seeds`` among its seeds, else its first seed), recipe, held-out routes and the statistics are the
 study's own. Scale 1 is the study itself, in ``<out>`` with every stage (so a finished ``make study`` is reused
