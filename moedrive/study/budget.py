@@ -220,6 +220,8 @@ def budget_text(budget: Mapping[str, Any]) -> list[str]:
         )
     lines += [
         "",
+        "![calibration DS per budget](budget_calibration.png)",
+        "",
         "Gain: the chosen candidate minus the fewest epochs on the calibration routes, paired by route"
         + ("; one seed, so conditional on those fits." if len(budget["seeds"]) == 1 else "."),
     ]

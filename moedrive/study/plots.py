@@ -117,3 +117,27 @@ def plot_scales(summary: Mapping[str, Any], contrasts: Sequence[str], path: Path
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
+
+
+def plot_budget(budget: Mapping[str, Any], path: Path) -> None:
+    """Each variant's calibration DS against the candidate epochs, its chosen budget ringed (the budget stage)."""
+    plt = pyplot()
+    candidates = list(budget["candidates"])
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    for variant, entry in budget["variants"].items():
+        ds = [entry["calibration"][str(e)]["driving_score"] for e in candidates]
+        (line,) = ax.plot(candidates, ds, "o-", label=VARIANT_TITLES.get(variant, variant).split(" (")[0])
+        chosen = entry["chosen_epochs"]
+        ax.plot([chosen], [ds[candidates.index(chosen)]], "o", ms=12, mfc="none", color=line.get_color())
+    ax.set_xticks(candidates)
+    ax.set_xlabel("epochs (candidate budget)")
+    ax.set_ylabel("calibration DS")
+    seeds = ", ".join(map(str, budget["seeds"]))
+    ax.set_title(
+        f"Budget: {budget['routes']} calibration routes, seed(s) {seeds}; ringed = chosen", fontsize=9
+    )
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)

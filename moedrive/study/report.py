@@ -482,13 +482,15 @@ def build_report(
 def write(out_dir: Path, report: Mapping[str, Any]) -> Path:
     """``report.json``, ``report.md`` and the plots in ``out_dir``; returns the Markdown path."""
     from moedrive.study.markdown import markdown
-    from moedrive.study.plots import plot_tau, plot_uncertainty, plot_variants
+    from moedrive.study.plots import plot_budget, plot_tau, plot_uncertainty, plot_variants
 
     out_dir = Path(out_dir)
     write_json(out_dir / "report.json", report)
     plot_variants(report, out_dir / "ds_per_variant.png")
     if report["tau_curve"]:
         plot_tau(report["tau_curve"], out_dir / "ds_vs_tau.png")
+    if (report.get("budget") or {}).get("variants"):
+        plot_budget(report["budget"], out_dir / "budget_calibration.png")
     util = report.get("closed_loop_utilization")
     if util:
         names = {

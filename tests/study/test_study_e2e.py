@@ -189,6 +189,7 @@ def test_the_budget_is_chosen_on_the_calibration_drives(study):
     }
     assert calib_ids and not calib_ids & {f"RouteScenario_{i}_rep0" for i in report["route_ids"]}
     assert "## Training budget" in (study / "report.md").read_text()
+    assert (study / "budget_calibration.png").stat().st_size > 1000
 
 
 def test_the_one_subset_control_trains_on_its_clips_and_drives_its_types(study):
