@@ -116,7 +116,16 @@ def summarize(
         fewest = min(candidates)
         if chosen != fewest:
             diff = paired_difference(ds[chosen], ds[fewest], strata)
-            entry["gain_over_fewest"] = {k: diff[k] for k in ("mean", "lo", "hi", "p", "method")}
+            entry["gain_over_fewest"] = {k: diff[k] for k in ("mean", "lo", "hi", "p")}
+            entry["gain_over_fewest"]["method"] = (
+                "t over the calibration routes, paired by route, Satterthwaite df; two fits per budget seed (one "
+                "per candidate), so "
+                + (
+                    "route-only: conditional on these fits"
+                    if len(seeds) == 1
+                    else "the seed component of the difference estimated from the budget seeds"
+                )
+            )
         out[variant] = entry
     return out
 

@@ -55,6 +55,7 @@ def test_summary_of_the_calibration_drives():
     assert g["calibration"]["10"]["success_rate"] == pytest.approx(100 * 4 / n)
     gain = g["gain_over_fewest"]  # paired by route: +50 on four routes of eight
     assert gain["mean"] == pytest.approx(200 / n) and gain["lo"] < gain["mean"] < gain["hi"]
+    assert "paired by route" in gain["method"] and "conditional on these fits" in gain["method"]
     assert "gain_over_fewest" not in s  # the fewest epochs chosen: nothing to compare
 
 
