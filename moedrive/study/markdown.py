@@ -326,6 +326,45 @@ def expert_subset_lines(analysis: Mapping[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def budget_text(budget: Mapping[str, Any]) -> list[str]:
+    """report.md's budget section (:mod:`moedrive.study.budget`)."""
+    candidates = budget["candidates"]
+    lines = [f"**Rule.** {budget['method']}: {budget['rule']}. Sample cap: {budget['max_samples']} per split, "
+             f"{budget['sample_cap']}."]  # fmt: skip
+    if budget["method"] == "fixed":
+        return [*lines, "", "Not selected: one candidate (`--epochs`), so the budget favours no variant only if the "
+                "recipe does (it was tuned on SingleExpert, docs/study.md)."]  # fmt: skip
+    lines += [
+        "",
+        f"Candidates {', '.join(map(str, candidates))} epochs, each variant trained with seeds "
+        f"{', '.join(map(str, budget['seeds']))} and driven over {budget['routes']} calibration routes "
+        f"({budget['routes_per_type']} per type from index {budget['first_index']}; not the held-out routes).",
+        "",
+        "| variant | "
+        + " | ".join(f"calib. DS / SR at {e} ep" for e in candidates)
+        + " | chosen | gain (95% CI) |",
+        "|---|" + "---:|" * len(candidates) + "---:|---:|",
+    ]
+    for variant, entry in budget["variants"].items():
+        cells = [
+            f"{entry['calibration'][str(e)]['driving_score']:.1f} / {entry['calibration'][str(e)]['success_rate']:.0f}"
+            for e in candidates
+        ]
+        gain = entry.get("gain_over_fewest")
+        lines.append(
+            f"| {variant} | {' | '.join(cells)} | {entry['chosen_epochs']} | "
+            f"{ci(gain, signed=True) if gain else '-'} |"
+        )
+    lines += [
+        "",
+        "![calibration DS per budget](budget_calibration.png)",
+        "",
+        "Gain: the chosen candidate minus the fewest epochs on the calibration routes, paired by route"
+        + ("; one seed, so conditional on those fits." if len(budget["seeds"]) == 1 else "."),
+    ]
+    return lines
+
+
 def epochs_text(epochs: int | Mapping[str, int]) -> str:
     """``5 epochs`` (one budget), else ``epochs single_expert 5, geminus 10`` (the budget stage's choice)."""
     if not isinstance(epochs, Mapping):
@@ -364,8 +403,6 @@ def markdown(report: Mapping[str, Any]) -> str:
             "",
         ]
     if report.get("budget"):
-        from moedrive.study.budget import budget_text
-
         lines += [
             "## Training budget (the same rule for every variant)",
             "",

@@ -91,7 +91,7 @@ def test_one_candidate_is_a_fixed_budget_that_trains_and_drives_nothing(tmp_path
     chosen, runs, record = budget.select_budget(_args(budget_epoch_list=[7]), tmp_path, tmp_path, no_train)
     assert chosen == {"single_expert": 7, "geminus": 7} and runs == {}
     assert record["method"] == "fixed" and record["candidates"] == [7]
-    text = "\n".join(budget.budget_text(record))
+    text = "\n".join(markdown.budget_text(record))
     assert "7 epochs for every variant" in text and "tuned on SingleExpert" in text
 
 
@@ -107,7 +107,7 @@ def test_the_report_section_and_header():
                         "gain_over_fewest": {"mean": 8.0, "lo": 2.5, "hi": 13.5}},
         },
     }  # fmt: skip
-    text = "\n".join(budget.budget_text(record))
+    text = "\n".join(markdown.budget_text(record))
     assert "| single_expert | 81.2 / 60 | 79.0 / 55 | 5 | - |" in text
     assert "| geminus | 70.0 / 40 | 78.0 / 52 | 10 | +8.0 [2.5, 13.5] |" in text
     assert "one seed, so conditional on those fits" in text and "33 calibration routes" in text
