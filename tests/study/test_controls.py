@@ -31,6 +31,19 @@ def test_options(capsys):
         assert exc.value.code == 2 and message in capsys.readouterr().err
 
 
+def test_the_estimate_counts_the_controls():
+    from moedrive.study import plan
+
+    base = cli.parse_args(["--epochs", "5"])
+    with_control = cli.parse_args(["--epochs", "5", "--subset-controls", "merging"])
+    one_fit = plan.estimate_minutes(cli.parse_args(["--epochs", "5", "--seeds", "0", "--variants", "single_expert",
+                                                     "--taus", "", "--forced-seeds", ""]))["train"]  # fmt: skip
+    a, b = plan.estimate_minutes(base), plan.estimate_minutes(with_control)
+    assert b["train"] - a["train"] == pytest.approx(2 * one_fit)  # a fit per forced seed (0, 1)
+    routes = 2 * len(MERGING_TYPES) * 10  # 2 forced seeds x the merging types x 10 routes per type
+    assert b["closed loop"] - a["closed loop"] == pytest.approx(routes * plan.ROUTE_CPU_S["planner"] / 2 / 60)
+
+
 def test_the_control_fits_train_on_their_subset_only(tmp_path):
     calls = []
 
