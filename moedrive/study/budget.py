@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from moedrive.pipeline import stages
+from moedrive.study.driving import chunk_tasks
 from moedrive.study.stats import model_label
 
 CALIBRATION_FIRST_INDEX = 3000
@@ -64,24 +65,15 @@ def calibration_tasks(
     from moedrive.sim.scenarios import suite
 
     routes = suite(args.budget_routes_per_type, base_seed=args.data_seed, first_index=CALIBRATION_FIRST_INDEX)
-    by_type: dict[str, list[dict[str, Any]]] = {}
-    for r, as_dict in zip(routes, stages.route_dicts(routes)):
-        by_type.setdefault(r.sim_type, []).append(as_dict)
-    tasks = []
-    for (variant, seed, epochs), folder in candidates.items():
-        label = candidate_label(variant, seed, epochs)
-        for sim_type, chunk in by_type.items():
-            tasks.append(
-                {
-                    "label": label,
-                    "kind": "planner",
-                    "ckpt": str(folder / "checkpoints" / "last.ckpt"),
-                    "key": (label, sim_type),
-                    "routes": chunk,
-                    "out_json": str(loop_dir / label / f"{sim_type}.json"),
-                    "batch": args.drive_batch,
-                }
-            )
+    models = [
+        {
+            "label": candidate_label(variant, seed, epochs),
+            "kind": "planner",
+            "ckpt": str(folder / "checkpoints" / "last.ckpt"),
+        }
+        for (variant, seed, epochs), folder in candidates.items()
+    ]
+    tasks, _ = chunk_tasks(models, routes, loop_dir, args.drive_batch)
     return tasks, routes
 
 

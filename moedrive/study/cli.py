@@ -32,6 +32,7 @@ from typing import Any
 from moedrive.pipeline import stages
 from moedrive.study.budget import select_budget, train_at_budget
 from moedrive.study.controls import control_models, parse_controls, train_controls
+from moedrive.study.driving import chunk_tasks
 from moedrive.study.plan import N_TYPES, estimate_minutes, plan, print_plan
 from moedrive.study.stats import model_label
 from moedrive.study.training import PROG, fit_overrides, fit_threads, train
@@ -222,7 +223,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--budget-epochs {args.budget_epochs!r}: positive integers, e.g. 5,10")
     if any(s not in args.seed_list for s in args.budget_seed_list) or not args.budget_seed_list:
         parser.error(f"--budget-seeds {args.budget_seeds!r}: one or more of --seeds {args.seeds!r}")
-    args.epochs = max(args.budget_epoch_list)  # the estimate's worst case
     stray = [s for s in args.forced_seed_list if s not in args.seed_list]
     if stray:
         parser.error(f"--forced-seeds {args.forced_seeds!r}: {stray} not among --seeds {args.seeds!r}")
@@ -293,9 +293,6 @@ def closed_loop_tasks(
     from moedrive.study.forced import forced_models
 
     routes = suite(args.routes_per_type, base_seed=args.data_seed, first_index=args.first_index)
-    by_type: dict[str, list[dict[str, Any]]] = {}
-    for r, as_dict in zip(routes, stages.route_dicts(routes)):
-        by_type.setdefault(r.sim_type, []).append(as_dict)
     models: list[dict[str, Any]] = []
     if not args.no_references:
         models += [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
@@ -311,23 +308,8 @@ def closed_loop_tasks(
                 )
     if open_loop is not None:
         models += forced_models(runs, open_loop, args.forced_seed_list)
-    models += control_models(controls or {}, list(by_type))
-    tasks = []
-    for model in models:
-        for sim_type, chunk in by_type.items():
-            if sim_type not in model.get("types", by_type):
-                continue
-            tasks.append(
-                {
-                    **model,
-                    "key": (model["label"], sim_type),
-                    "routes": chunk,
-                    "out_json": str(loop_dir / model["label"] / f"{sim_type}.json"),
-                    # lock-step batches for the planners (the reference policies drive route by route)
-                    "batch": args.drive_batch if model["kind"] == "planner" else 1,
-                }
-            )
-    model_routes = {m["label"]: [r for r in routes if r.sim_type in m.get("types", by_type)] for m in models}
+    models += control_models(controls or {}, list(dict.fromkeys(r.sim_type for r in routes)))
+    tasks, model_routes = chunk_tasks(models, routes, loop_dir, args.drive_batch)
     return tasks, routes, model_routes
 
 

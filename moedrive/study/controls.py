@@ -86,14 +86,15 @@ def control_rows(
     records: Mapping[str, Sequence[Mapping[str, Any]]],
     scenario_types: Mapping[str, Mapping[str, Mapping[str, Any]]],
     seeds: Sequence[int],
-    control_seeds: Sequence[int],
     subsets: Sequence[str],
 ) -> dict[str, Any] | None:
     """report.json's ``subset_controls``: per subset and scenario type, the control's and SingleExpert's success
-    (%) per seed of ``control_seeds`` with their means (SingleExpert's from the report's ``scenario_types``)."""
+    (%) per control seed (the ``seeds`` whose controls were driven) with their means (SingleExpert's from the
+    report's ``scenario_types``)."""
     from moedrive.study.forced import success_by_type
 
-    if not subsets or CONTROL not in scenario_types:
+    control_seeds = [s for s in seeds if all(control_label(s, x) in records for x in subsets)]
+    if not subsets or CONTROL not in scenario_types or not control_seeds:
         return None
     at = [list(seeds).index(s) for s in control_seeds]
     rows: dict[str, dict[str, Any]] = {}
@@ -107,7 +108,15 @@ def control_rows(
                 "one_subset": {"mean": float(np.mean(alone)), "per_seed": alone},
                 "single_expert": {"mean": float(np.mean(full)), "per_seed": full},
             }
-    return {"seeds": list(control_seeds), "rows": rows}
+    return {"seeds": control_seeds, "rows": rows}
+
+
+def control_means(controls: Mapping[str, Any]) -> dict[str, float]:
+    """``expert_matrix.one_subset_single_expert``: each control's mean success over its subset's types."""
+    return {
+        subset: float(np.mean([cell["one_subset"]["mean"] for cell in types.values()]))
+        for subset, types in controls["rows"].items()
+    }
 
 
 def control_lines(controls: Mapping[str, Any] | None) -> list[str]:

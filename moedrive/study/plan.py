@@ -27,7 +27,7 @@ def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
     """Rough wall minutes per stage on an idle machine with ``os.cpu_count()`` cores (the unit costs above); with
     several candidate budgets (:mod:`moedrive.study.budget`) the worst case: every variant chooses the most epochs."""
     cores = max(1, min(os.cpu_count() or 1, args.workers))
-    candidates = list(getattr(args, "budget_epoch_list", [args.epochs]))
+    candidates = list(args.budget_epoch_list)
     budget_seeds = list(getattr(args, "budget_seed_list", [])) if len(candidates) > 1 else []
     n_var = len(args.variant_list)
     val = min(args.max_samples, N_TYPES * args.val_routes_per_type * VAL_FRAMES_PER_CLIP)

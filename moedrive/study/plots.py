@@ -18,6 +18,13 @@ def _err(entry: Mapping[str, float]) -> tuple[float, float]:
     return max(0.0, entry["mean"] - entry["lo"]), max(0.0, entry["hi"] - entry["mean"])
 
 
+def _save(plt: Any, fig: Any, path: Path) -> None:
+    """Lay the figure out, write it atomically (:func:`save_figure`) and free it."""
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
 def plot_variants(report: Mapping[str, Any], path: Path) -> None:
     """DS and SR per variant with their 95% intervals (and the two reference policies)."""
     plt = pyplot()
@@ -38,9 +45,7 @@ def plot_variants(report: Mapping[str, Any], path: Path) -> None:
     ax.set_title("Closed loop per variant: mean over seeds and routes")
     ax.legend(fontsize=7)
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def plot_tau(curve: Sequence[Mapping[str, Any]], path: Path) -> None:
@@ -61,9 +66,7 @@ def plot_tau(curve: Sequence[Mapping[str, Any]], path: Path) -> None:
     ax.set_title("GEMINUS closed loop vs tau")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def plot_uncertainty(analysis: Mapping[str, Any], path: Path) -> None:
@@ -87,9 +90,7 @@ def plot_uncertainty(analysis: Mapping[str, Any], path: Path) -> None:
     ax2.set_xlabel("router uncertainty U(x)")
     ax2.set_ylabel("frames")
     ax2.set_xlim(0, 1)
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def plot_scales(summary: Mapping[str, Any], contrasts: Sequence[str], path: Path) -> None:
@@ -114,9 +115,7 @@ def plot_scales(summary: Mapping[str, Any], contrasts: Sequence[str], path: Path
     ax.set_title("The gap against the training-set size")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def plot_budget(budget: Mapping[str, Any], path: Path) -> None:
@@ -138,6 +137,4 @@ def plot_budget(budget: Mapping[str, Any], path: Path) -> None:
     )
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    _save(plt, fig, path)

@@ -357,7 +357,7 @@ def build_report(
     """Everything ``report.json`` holds (see docs/study.md for the keys); ``budget``: the budget stage's record
     (:func:`moedrive.study.budget.select_budget`); ``subset_controls``: the subsets of the one-subset controls
     (:mod:`moedrive.study.controls`), driven with the forced seeds."""
-    from moedrive.study.controls import control_rows
+    from moedrive.study.controls import control_means, control_rows
     from moedrive.study.stats import model_label
 
     matrices, scorer, route_records = {}, {}, None
@@ -422,14 +422,9 @@ def build_report(
     forced, expert_matrix = forced_rows(
         records, scenario_types, seeds, (uncertainty or {}).get("l2_per_subset")
     )
-    controls = control_rows(
-        records, scenario_types, seeds, (settings.get("forced_seeds") or []), list(subset_controls)
-    )
+    controls = control_rows(records, scenario_types, seeds, list(subset_controls))
     if controls and expert_matrix is not None:
-        expert_matrix["one_subset_single_expert"] = {
-            subset: float(np.mean([cell["one_subset"]["mean"] for cell in types.values()]))
-            for subset, types in controls["rows"].items()
-        }
+        expert_matrix["one_subset_single_expert"] = control_means(controls)
     utilization = None
     if "geminus" in variants:
         pooled = [r for s in seeds for r in records[model_label("geminus", s)]]

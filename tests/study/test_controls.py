@@ -96,7 +96,7 @@ def test_control_rows_and_their_table():
     scenario_types = {
         "single_expert": {t: {"success_rate_per_seed": [90.0, 80.0, 70.0]} for t in MERGING_TYPES}
     }
-    out = controls.control_rows(recs, scenario_types, [0, 1, 2], [0, 1], ["merging"])
+    out = controls.control_rows(recs, scenario_types, [0, 1, 2], ["merging"])  # seed 2: no control
     cell = out["rows"]["merging"][first]
     assert out["seeds"] == [0, 1] and set(out["rows"]["merging"]) == set(MERGING_TYPES)
     assert cell["one_subset"] == {
@@ -106,5 +106,5 @@ def test_control_rows_and_their_table():
     assert cell["single_expert"] == {"mean": 85.0, "per_seed": [90.0, 80.0]}  # seeds 0 and 1 of three
     text = "\n".join(controls.control_lines(out))
     assert f"| merging | {first} | 85 (90/80) | 50 (0/100) |" in text
-    assert controls.control_rows(recs, scenario_types, [0, 1, 2], [0, 1], []) is None
+    assert controls.control_rows(recs, scenario_types, [0, 1, 2], []) is None
     assert controls.control_lines(None) == []
