@@ -366,6 +366,19 @@ def test_a_forced_expert_drives_every_frame_unscaled_and_the_router_still_report
         Planner.from_checkpoint(tiny_ckpt, force_expert="nope")
 
 
+def test_the_global_expert_forced_is_tau_zero_to_the_bit(tiny_ckpt: Path) -> None:
+    # the study drives GEMINUS's forced-global row as its tau = 0 drive when it has one (study.cli same_as)
+    images, speeds, targets, commands = _arrays(6)
+    at_zero = Planner.from_checkpoint(tiny_ckpt, overrides={"tau": 0.0}).plan_batch(
+        images, speeds, targets, commands
+    )
+    forced = Planner.from_checkpoint(tiny_ckpt, force_expert="global").plan_batch(
+        images, speeds, targets, commands
+    )
+    assert at_zero.experts == forced.experts == ["global"] * 6
+    assert np.array_equal(at_zero.waypoints, forced.waypoints)
+
+
 def test_drive_force_expert_goes_through_that_expert_only(
     tmp_path: Path, tiny_ckpt: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

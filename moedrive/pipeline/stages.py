@@ -111,6 +111,8 @@ def fingerprint(task: Mapping[str, Any]) -> dict[str, Any]:
     }
     if task.get("force_expert"):
         fp["force_expert"] = task["force_expert"]
+    if task.get("runtime"):
+        fp["runtime"] = dict(task["runtime"])  # another memory layout, other float rounding
     if task.get("ckpt"):
         stat = Path(task["ckpt"]).stat()
         fp.update(ckpt=str(task["ckpt"]), ckpt_size=stat.st_size, ckpt_mtime_ns=stat.st_mtime_ns)
@@ -151,7 +153,11 @@ def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
     first = parts[0]
     routes = [RouteSpec(**r) for part in parts for r in part["routes"]]
     factory = policy_factory(
-        first["kind"], first.get("ckpt"), first.get("tau"), force_expert=first.get("force_expert")
+        first["kind"],
+        first.get("ckpt"),
+        first.get("tau"),
+        force_expert=first.get("force_expert"),
+        runtime=first.get("runtime"),
     )
     start = time.perf_counter()
     driven = evaluate_suite(factory, routes, progress=False, batch=first.get("batch", 1))
@@ -173,7 +179,15 @@ def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
 
 
 def _same_model(task: Mapping[str, Any]) -> tuple:
-    return (task["kind"], task.get("ckpt"), task.get("tau"), task.get("force_expert"), task.get("batch", 1))
+    runtime = tuple(sorted((task.get("runtime") or {}).items()))
+    return (
+        task["kind"],
+        task.get("ckpt"),
+        task.get("tau"),
+        task.get("force_expert"),
+        task.get("batch", 1),
+        runtime,
+    )
 
 
 def pack(tasks: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -107,12 +107,19 @@ class PlannerPolicy:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str, device: str = "cpu", overrides: dict | None = None, force_expert: str | None = None
+        cls,
+        path: str,
+        device: str = "cpu",
+        overrides: dict | None = None,
+        force_expert: str | None = None,
+        runtime: dict | None = None,
     ) -> PlannerPolicy:
         from moedrive.inference import Planner
 
         return cls(
-            Planner.from_checkpoint(path, device=device, overrides=overrides, force_expert=force_expert)
+            Planner.from_checkpoint(
+                path, device=device, overrides=overrides, force_expert=force_expert, runtime=runtime
+            )
         )
 
     def reset(self) -> None:
@@ -214,10 +221,10 @@ class SceneForcedPolicy:
         return out
 
 
-def _scene_forced(ckpt: str, device: str) -> SceneForcedPolicy:
+def _scene_forced(ckpt: str, device: str, runtime: dict | None = None) -> SceneForcedPolicy:
     from moedrive.inference import CheckpointError
 
-    inner = PlannerPolicy.from_checkpoint(ckpt, device=device)
+    inner = PlannerPolicy.from_checkpoint(ckpt, device=device, runtime=runtime)
     try:
         return SceneForcedPolicy(inner)
     except ValueError as exc:
@@ -233,11 +240,13 @@ def policy_factory(
     tau: float | None = None,
     device: str = "cpu",
     force_expert: str | None = None,
+    runtime: dict | None = None,
 ) -> Callable[[], Policy]:
     """A zero-argument factory of the policy ``kind`` names (what ``evaluate_suite`` takes): ``planner`` loads
     ``ckpt`` (optionally at threshold ``tau``, or with every frame through expert ``force_expert``; ``"scene"``:
-    each route's scene expert, :class:`SceneForcedPolicy`), ``expert``
-    and ``zero`` are the two reference policies."""
+    each route's scene expert, :class:`SceneForcedPolicy`; ``runtime``: the image encoder's
+    :class:`~moedrive.models.acceleration.RuntimeOptions`), ``expert`` and ``zero`` are the two reference
+    policies."""
     if kind == "expert":
         return ExpertPolicy
     if kind == "zero":
@@ -250,9 +259,9 @@ def policy_factory(
         raise ValueError("a forced expert takes every frame: a tau would change nothing")
     overrides = {"tau": tau} if tau is not None else None
     if force_expert == SCENE:
-        return lambda: _scene_forced(ckpt, device)
+        return lambda: _scene_forced(ckpt, device, runtime)
     return lambda: PlannerPolicy.from_checkpoint(
-        ckpt, device=device, overrides=overrides, force_expert=force_expert
+        ckpt, device=device, overrides=overrides, force_expert=force_expert, runtime=runtime
     )
 
 

@@ -67,7 +67,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=",".join(PAPER_VARIANTS),
         help=f"experiments to train (default: the paper's four; also: {', '.join(OPTIONAL_VARIANTS)})",
     )
-    parser.add_argument("--routes-per-type", type=int, default=10, help="held-out routes per scenario type")
+    parser.add_argument(
+        "--routes-per-type",
+        type=int,
+        default=7,
+        help="held-out routes per scenario type (default 7: 77 routes)",
+    )
     parser.add_argument("--first-index", type=int, default=HELD_OUT_FIRST_INDEX, help="held-out route index")
     parser.add_argument(
         "--epochs",
@@ -286,9 +291,14 @@ def closed_loop_tasks(
     open_loop: dict[tuple[str, int], dict[str, Any]] | None = None,
     controls: dict[tuple[str, int], Path] | None = None,
 ) -> tuple[list[dict[str, Any]], list, dict[str, list]]:
-    """(chunk tasks, routes, {model label: its routes}): one chunk per (model, scenario type); the forced rows
-    (:mod:`moedrive.study.forced`) for the models of ``--forced-seeds`` whose experts (``open_loop``) allow them;
-    the one-subset controls (:mod:`moedrive.study.controls`) over their subset's types only."""
+    """(chunk tasks, routes, {model label: its routes}, {label: label driven for it}): one chunk per (model,
+    scenario type); the forced rows (:mod:`moedrive.study.forced`) for the models of ``--forced-seeds`` whose
+    experts (``open_loop``) allow them; the one-subset controls (:mod:`moedrive.study.controls`) over their
+    subset's types only.
+
+    GEMINUS with its Global Expert forced is GEMINUS at tau = 0 (``U(x) >= 0`` sends every frame there): where
+    the same checkpoint drives at tau 0 anyway, its forced-global row is that drive (``same_as``), not a second
+    one (the same frames, the same results to the bit)."""
     from moedrive.sim.scenarios import suite
     from moedrive.study.forced import forced_models
 
@@ -296,9 +306,12 @@ def closed_loop_tasks(
     models: list[dict[str, Any]] = []
     if not args.no_references:
         models += [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
+    seed_of: dict[str, int] = {}  # a GEMINUS run's label -> its seed (its default tau: taus_default)
     for (variant, seed), folder in runs.items():
         ckpt = str(folder / "checkpoints" / "last.ckpt")
         models.append({"label": model_label(variant, seed), "kind": "planner", "ckpt": ckpt})
+        if variant == "geminus":
+            seed_of[model_label(variant, seed)] = seed
         if variant == "geminus" and seed in args.tau_seed_list:
             for tau in args.tau_list:
                 if math.isclose(tau, taus_default.get(seed, float("nan"))):
@@ -306,11 +319,22 @@ def closed_loop_tasks(
                 models.append(
                     {"label": model_label(variant, seed, tau), "kind": "planner", "ckpt": ckpt, "tau": tau}
                 )
-    if open_loop is not None:
-        models += forced_models(runs, open_loop, args.forced_seed_list)
+    at_tau_zero = {
+        m["ckpt"]: m["label"]
+        for m in models
+        if m["kind"] == "planner" and m.get("tau", taus_default.get(seed_of.get(m["label"], -1))) == 0.0
+    }
+    same_as: dict[str, str] = {}
+    for model in forced_models(runs, open_loop, args.forced_seed_list) if open_loop is not None else []:
+        twin = at_tau_zero.get(model["ckpt"]) if model["force_expert"] == "global" else None
+        if twin is None:
+            models.append(model)
+        else:
+            same_as[model["label"]] = twin
     models += control_models(controls or {}, list(dict.fromkeys(r.sim_type for r in routes)))
     tasks, model_routes = chunk_tasks(models, routes, loop_dir, args.drive_batch)
-    return tasks, routes, model_routes
+    model_routes.update({label: model_routes[twin] for label, twin in same_as.items()})
+    return tasks, routes, model_routes, same_as
 
 
 # -- main -----------------------------------------------------------------------------------------------------
@@ -382,9 +406,14 @@ def run_study(args: argparse.Namespace) -> int:
 
     # 3. closed loop ------------------------------------------------------------------------------------------
     t = time.perf_counter()
-    tasks, routes, model_routes = closed_loop_tasks(args, runs, loop_dir, taus_default, open_loop, controls)
+    tasks, routes, model_routes, same_as = closed_loop_tasks(
+        args, runs, loop_dir, taus_default, open_loop, controls
+    )
     results = stages.drive(tasks, args.workers)
-    records = {label: stages.merged_records(results, label, own) for label, own in model_routes.items()}
+    records = {
+        label: stages.merged_records(results, same_as.get(label, label), own)
+        for label, own in model_routes.items()
+    }
     timings["closed loop"] = time.perf_counter() - t
 
     # 4. U(x) against each expert's L2 ------------------------------------------------------------------------

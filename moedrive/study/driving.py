@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from moedrive.pipeline import stages
+from moedrive.study.training import RUNTIME
 
 
 def chunk_tasks(
@@ -15,7 +16,9 @@ def chunk_tasks(
 ) -> tuple[list[dict[str, Any]], dict[str, list]]:
     """(tasks, {model label: its routes}): a task per model and scenario type of ``routes`` (a model with
     ``types`` drives only those), its results file ``<loop_dir>/<label>/<SimType>.json``; planners in lock-step
-    batches of ``drive_batch``, the reference policies route by route."""
+    batches of ``drive_batch`` with the study's runtime options (:data:`moedrive.study.training.RUNTIME`), the
+    reference policies route by route."""
+
     by_type: dict[str, list[dict[str, Any]]] = {}
     for r, as_dict in zip(routes, stages.route_dicts(routes)):
         by_type.setdefault(r.sim_type, []).append(as_dict)
@@ -31,6 +34,7 @@ def chunk_tasks(
                     "routes": chunk,
                     "out_json": str(loop_dir / model["label"] / f"{sim_type}.json"),
                     "batch": drive_batch if model["kind"] == "planner" else 1,
+                    **({"runtime": dict(RUNTIME)} if model["kind"] == "planner" else {}),
                 }
             )
     model_routes = {m["label"]: [r for r in routes if r.sim_type in m.get("types", by_type)] for m in models}

@@ -42,6 +42,8 @@ def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
     n_tau = len(args.tau_list) * len(args.tau_seed_list) if "geminus" in args.variant_list else 0
     forced = getattr(args, "forced_seed_list", [])
     n_forced = len(forced) * (("scenario_moe" in args.variant_list) + 2 * ("geminus" in args.variant_list))
+    if "geminus" in args.variant_list and any(tau == 0.0 for tau in args.tau_list):
+        n_forced -= len(set(forced) & set(args.tau_seed_list))  # forced global = the tau-0 drive (study.cli)
     drive_cpu = routes * ((n_runs + n_tau + n_forced) * ROUTE_CPU_S["planner"])
     calibration = (
         N_TYPES * getattr(args, "budget_routes_per_type", 0) * n_var * len(budget_seeds) * len(candidates)

@@ -26,6 +26,12 @@ def fail(message: str) -> SystemExit:
     return SystemExit(2)
 
 
+RUNTIME = {"channels_last": True}
+"""The study's image-encoder runtime options, in its fits and its closed-loop drives: the channels-last layout
+makes a training step ~16% and a lock-step batch's encoder ~19% faster on these CPUs (the same network, float
+rounding of its own, tested to match eager fp32: docs/performance.md); moedrive's default keeps it for CUDA."""
+
+
 def fit_overrides(args: argparse.Namespace, data_dir: Path, epochs: int | None = None) -> list[str]:
     """The overrides every fit job of ``epochs`` epochs shares (the sweep adds ``experiment=`` and ``seed=``);
     ``epochs=None``: the ones every fit of the study shares, whatever its budget."""
@@ -46,6 +52,7 @@ def fit_overrides(args: argparse.Namespace, data_dir: Path, epochs: int | None =
         "++trainer.num_sanity_val_steps=0",
         "trainer.deterministic=true",
         "trainer.enable_progress_bar=false",
+        *(f"runtime.{key}={str(value).lower()}" for key, value in RUNTIME.items()),
         # no loader worker processes: the launcher's jobs already share the cores, and joblib's loky workers
         # cannot start a DataLoader worker (one value for every launcher, so a run resumes under any of them)
         "data.num_workers=0",

@@ -73,7 +73,9 @@ def test_a_packed_job_writes_each_task_the_file_it_would_have_alone(tmp_path, mo
     import moedrive.sim.policies as policies
 
     monkeypatch.setattr(
-        policies, "policy_factory", lambda kind, ckpt=None, tau=None, force_expert=None: FollowTarget
+        policies,
+        "policy_factory",
+        lambda kind, ckpt=None, tau=None, force_expert=None, runtime=None: FollowTarget,
     )
     types = ["SimSpeedLimit", "SimStaticObstacle", "SimCutIn"]
 
@@ -127,7 +129,9 @@ def test_a_packed_job_is_reused_whole_or_driven_whole(tmp_path, monkeypatch):
             yield fn(job)
 
     monkeypatch.setattr(
-        policies, "policy_factory", lambda kind, ckpt=None, tau=None, force_expert=None: FollowTarget
+        policies,
+        "policy_factory",
+        lambda kind, ckpt=None, tau=None, force_expert=None, runtime=None: FollowTarget,
     )
     monkeypatch.setattr(pool, "imap_spawned", in_process)
     ckpt = tmp_path / "last.ckpt"

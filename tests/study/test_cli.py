@@ -31,7 +31,7 @@ def test_bad_options_end_in_one_line(capsys):
 def test_defaults_and_their_estimate():
     args = cli.parse_args([])
     assert args.seed_list == [0, 1, 2, 3, 4] and args.variant_list == list(cli.PAPER_VARIANTS)
-    assert args.routes_per_type == 10 and args.tau_list == [0.0, 1.01] and args.tau_seed_list == [0]
+    assert args.routes_per_type == 7 and args.tau_list == [0.0, 1.01] and args.tau_seed_list == [0]
     assert cli.parse_args(["--tau-seeds", "0"]).tau_seed_list == [0, 1, 2, 3, 4]
     assert args.drive_batch == 10
     estimate = plan.estimate_minutes(args)
@@ -43,6 +43,7 @@ def test_defaults_and_their_estimate():
     # the recipe: the last of 5 epochs at a tenth of the rate, validated once at the end
     assert {"trainer.max_epochs=5", "optimizer.lr_milestones=[4]", "optimizer.lr_gamma=0.1"} <= set(overrides)
     assert "++trainer.check_val_every_n_epoch=5" in overrides
+    assert "runtime.channels_last=true" in overrides  # training.RUNTIME, the closed loop's layout too
 
 
 def test_a_run_is_reused_only_with_the_same_fit_overrides():
@@ -66,7 +67,7 @@ def test_plan_prints_the_power_and_the_estimate_and_trains_nothing(tmp_path, cap
 
     assert cli.main(["--plan", "--out", str(tmp_path / "never")]) == 0
     out = capsys.readouterr().out
-    routes = 10 * plan.N_TYPES  # the default 10 held-out routes of every scenario type
+    routes = 7 * plan.N_TYPES  # the default 7 held-out routes of every scenario type
     expected = power.power_analysis(stats.DEFAULT_COMPONENTS, 5, routes, plan.N_TYPES)
     assert f"is {expected['detectable_difference']:.1f} DS" in out and "defaults" in out
     assert "estimate on an idle machine" in out and not (tmp_path / "never").exists()

@@ -40,7 +40,9 @@ def test_the_estimate_counts_the_controls():
                                                      "--taus", "", "--forced-seeds", ""]))["train"]  # fmt: skip
     a, b = plan.estimate_minutes(base), plan.estimate_minutes(with_control)
     assert b["train"] - a["train"] == pytest.approx(2 * one_fit)  # a fit per forced seed (0, 1)
-    routes = 2 * len(MERGING_TYPES) * 10  # 2 forced seeds x the merging types x 10 routes per type
+    routes = (
+        2 * len(MERGING_TYPES) * base.routes_per_type
+    )  # 2 forced seeds x the merging types x their routes
     assert b["closed loop"] - a["closed loop"] == pytest.approx(routes * plan.ROUTE_CPU_S["planner"] / 2 / 60)
 
 
@@ -68,7 +70,7 @@ def test_a_control_drives_its_subsets_types_only(tmp_path):
                            "--subset-controls", "merging"])  # fmt: skip
     runs = {("single_expert", s): tmp_path / f"se-{s}" for s in (0, 1)}
     fits = {("merging", 1): tmp_path / "control"}
-    tasks, routes, model_routes = cli.closed_loop_tasks(args, runs, tmp_path / "loop", {}, None, fits)
+    tasks, routes, model_routes, _ = cli.closed_loop_tasks(args, runs, tmp_path / "loop", {}, None, fits)
     label = controls.control_label(1, "merging")
     mine = [t for t in tasks if t["label"] == label]
     assert sorted(t["key"][1] for t in mine) == sorted(MERGING_TYPES) and len(MERGING_TYPES) >= 2

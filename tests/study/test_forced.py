@@ -103,7 +103,8 @@ def test_which_models_get_forced_rows_and_their_closed_loop_tasks(tmp_path: Path
     assert models[0]["ckpt"] == str(tmp_path / "scenario_moe-1" / "checkpoints" / "last.ckpt")
 
     args = parse_args(["--routes-per-type", "1", "--forced-seeds", "1", "--taus", "", "--no-references"])
-    tasks, _, model_routes = closed_loop_tasks(args, runs, tmp_path / "loop", {}, open_loop)
+    tasks, _, model_routes, same_as = closed_loop_tasks(args, runs, tmp_path / "loop", {}, open_loop)
+    assert same_as == {}  # no tau-0 drive to share
     labels = list(model_routes)
     assert labels[-3:] == [m["label"] for m in models] and len(tasks) == len(SCENARIO_TYPES) * len(labels)
     scene = [t for t in tasks if t.get("force_expert") == "scene" and t["label"].startswith("geminus")]
@@ -125,6 +126,10 @@ def test_a_forced_task_has_its_own_fingerprint_and_job():
     assert stages.fingerprint(forced)["force_expert"] == "scene"
     jobs = stages.pack([routed, {**routed}, forced, {**forced}])
     assert [len(job["parts"]) for job in jobs] == [2, 2]  # never one lock-step batch across the two
+    fast = {**routed, "runtime": {"channels_last": True}}  # another layout: other rounding, its own job
+    assert stages.fingerprint(fast)["runtime"] == {"channels_last": True}
+    assert "runtime" not in stages.fingerprint(routed)
+    assert [len(job["parts"]) for job in stages.pack([routed, fast])] == [1, 1]
 
 
 def test_the_estimate_counts_the_forced_routes():
@@ -135,4 +140,31 @@ def test_the_estimate_counts_the_forced_routes():
     with_two = estimate_minutes(parse_args(["--epochs", "5"]))["closed loop"]
     n_runs, n_tau, refs = 20, 2, 0.6 + 0.2  # the default study: 4 x 5 fits, 2 taus on 1 seed, the references
     per_planner = without / (n_runs + n_tau + refs / 0.7)
-    assert with_two == pytest.approx(without + 6 * per_planner)  # 2 seeds x (ScenarioMoE scene + GEMINUS x 2)
+    # 2 seeds x (ScenarioMoE scene + GEMINUS x 2), less seed 0's forced global: its tau-0 drive (same_as)
+    assert with_two == pytest.approx(without + 5 * per_planner)
+    no_zero = estimate_minutes(parse_args(["--epochs", "5", "--taus", "1.01"]))["closed loop"]
+    assert no_zero == pytest.approx(without + 6 * per_planner - per_planner)  # one tau fewer, nothing shared
+
+
+def test_the_forced_global_row_of_a_seed_driven_at_tau_zero_is_that_drive(tmp_path: Path):
+    from moedrive.study.cli import closed_loop_tasks, parse_args
+
+    runs = {("geminus", s): tmp_path / f"geminus-{s}" for s in (0, 1)}
+    open_loop = {key: {"expert_utilization": dict.fromkeys(["global", *SUBSETS], 0.1)} for key in runs}
+    args = parse_args(["--routes-per-type", "1", "--seeds", "0,1", "--forced-seeds", "0,1", "--taus", "0.0,1.01",
+                       "--tau-seeds", "1", "--no-references", "--variants", "geminus"])  # fmt: skip
+    tasks, routes, model_routes, same_as = closed_loop_tasks(
+        args, runs, tmp_path / "loop", {0: 0.5, 1: 0.5}, open_loop
+    )
+    assert same_as == {"geminus,seed=0,forced=global": "geminus,seed=0,tau=0"}  # seed 1 has no tau-0 drive
+    driven = {t["label"] for t in tasks}
+    assert "geminus,seed=0,forced=global" not in driven and "geminus,seed=1,forced=global" in driven
+    assert "geminus,seed=0,tau=0" in driven and "geminus,seed=0,forced=scene" in driven
+    assert all(t["runtime"] == {"channels_last": True} for t in tasks)  # the study's fits' layout (RUNTIME)
+    assert model_routes["geminus,seed=0,forced=global"] == model_routes["geminus,seed=0,tau=0"] == routes
+    # a model trained at tau 0: its own run is the drive
+    _, _, _, same_as = closed_loop_tasks(args, runs, tmp_path / "loop", {0: 0.0, 1: 0.0}, open_loop)
+    assert same_as == {
+        "geminus,seed=0,forced=global": "geminus,seed=0",
+        "geminus,seed=1,forced=global": "geminus,seed=1",
+    }

@@ -118,9 +118,13 @@ def test_report_structure_and_numbers_from_the_runs(study):
     vs_trained = report["tau_curve"][0]["driving_score_vs_trained"]  # tau 0 against the trained 0.5, paired
     assert vs_trained["lo"] < vs_trained["hi"] and 0.0 <= vs_trained["p_holm"] <= 1.0
     assert report["settings"]["seeds"] == [0, 1] and report["settings"]["routes"] == N_TYPES
-    # the forced rows: GEMINUS seed 1 again with each route's scene expert, then with the Global Expert
+    # the forced rows: GEMINUS seed 1 again with each route's scene expert, then with the Global Expert: that
+    # one is seed 1's tau-0 drive (--tau-seeds 0: every seed; U(x) >= 0 sends every frame there), not a second
+    assert not (study / "closed_loop" / "geminus,seed=1,forced=global").exists()
     for forced, expected in (("scene", None), ("global", {"global": 1.0})):
-        folder = study / "closed_loop" / f"geminus,seed=1,forced={forced}"
+        folder = (
+            study / "closed_loop" / ("geminus,seed=1," + ("forced=scene" if forced == "scene" else "tau=0"))
+        )
         records = [
             r
             for f in sorted(folder.glob("*.json"))
