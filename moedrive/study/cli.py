@@ -70,8 +70,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--routes-per-type",
         type=int,
-        default=7,
-        help="held-out routes per scenario type (default 7: 77 routes)",
+        default=10,
+        help="held-out routes per scenario type (default 10: 110 routes, issue 13's minimum of 100)",
     )
     parser.add_argument("--first-index", type=int, default=HELD_OUT_FIRST_INDEX, help="held-out route index")
     parser.add_argument(

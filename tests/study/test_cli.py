@@ -31,7 +31,7 @@ def test_bad_options_end_in_one_line(capsys):
 def test_defaults_and_their_estimate():
     args = cli.parse_args([])
     assert args.seed_list == [0, 1, 2, 3, 4] and args.variant_list == list(cli.PAPER_VARIANTS)
-    assert args.routes_per_type == 7 and args.tau_list == [0.0, 1.01] and args.tau_seed_list == [0]
+    assert args.routes_per_type == 10 and args.tau_list == [0.0, 1.01] and args.tau_seed_list == [0]
     assert cli.parse_args(["--tau-seeds", "0"]).tau_seed_list == [0, 1, 2, 3, 4]
     assert args.drive_batch == 10
     estimate = plan.estimate_minutes(args)
@@ -67,7 +67,7 @@ def test_plan_prints_the_power_and_the_estimate_and_trains_nothing(tmp_path, cap
 
     assert cli.main(["--plan", "--out", str(tmp_path / "never")]) == 0
     out = capsys.readouterr().out
-    routes = 7 * plan.N_TYPES  # the default 7 held-out routes of every scenario type
+    routes = 10 * plan.N_TYPES  # the default 10 held-out routes of every scenario type
     expected = power.power_analysis(stats.DEFAULT_COMPONENTS, 5, routes, plan.N_TYPES)
     assert f"is {expected['detectable_difference']:.1f} DS" in out and "defaults" in out
     assert "estimate on an idle machine" in out and not (tmp_path / "never").exists()

@@ -53,7 +53,7 @@ def test_each_scale_multiplies_the_clips_and_the_sample_cap_and_keeps_the_rest()
     assert all(
         s.tau_list == [] and s.forced_seed_list == [] and s.budget_epoch_list == [5, 10] for s in subs[1:]
     )
-    assert all(s.first_index == args.first_index and s.routes_per_type == 7 for s in subs)
+    assert all(s.first_index == args.first_index and s.routes_per_type == 10 for s in subs)
     # the cost: a 3x scale trains three times the samples of the 1x one with the same fits
     rows = scales.scale_plan(args)
     t1, t3 = rows[0]["estimate_min"]["train"], rows[1]["estimate_min"]["train"]
