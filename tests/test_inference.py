@@ -433,3 +433,33 @@ def test_drive_force_expert_scene_takes_each_routes_scene_expert_in_lock_step(
     assert main(["drive", "--ckpt", str(single), "--force-expert", "scene", *args]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "needs an expert per subset" in err and "experts are global" in err
+
+
+def test_a_worker_keeps_its_planner_between_jobs_of_one_model_and_drives_the_same(
+    tiny_ckpt: Path, tmp_path
+) -> None:
+    from moedrive.pipeline import stages
+
+    def job(route_id: int, name: str = "a", tau: float | None = None) -> dict:
+        route = {"sim_type": "SimSpeedLimit", "seed": 50 + route_id, "route_id": route_id}
+        part = {"kind": "planner", "ckpt": str(tiny_ckpt), "tau": tau, "batch": 2, "key": (name, "SimSpeedLimit"),
+                "routes": [route], "out_json": str(tmp_path / name / f"{route_id}.json")}  # fmt: skip
+        return {"parts": [part]}
+
+    def records(outs: list) -> list:
+        drop = ("duration_system", "timings_s")
+        return [
+            {**r, "meta": {k: v for k, v in r["meta"].items() if k not in drop}}
+            for r in outs[0]["data"]["_checkpoint"]["records"]
+        ]
+
+    stages._KEPT.clear()
+    stages.drive_task(job(1))
+    kept = stages._KEPT["policy"]
+    second = records(stages.drive_task(job(2)))
+    assert stages._KEPT["policy"] is kept  # the model's next job drove with the planner already loaded
+    stages._KEPT.clear()
+    assert records(stages.drive_task(job(2, name="fresh"))) == second  # as a freshly loaded one drives it
+    stages.drive_task(job(3, tau=0.0))  # another model (a tau): loaded anew, the previous one let go
+    assert stages._KEPT["policy"] is not kept and stages._KEPT["key"][2] == 0.0
+    stages._KEPT.clear()

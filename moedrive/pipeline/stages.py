@@ -160,7 +160,9 @@ def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
         runtime=first.get("runtime"),
     )
     start = time.perf_counter()
-    driven = evaluate_suite(factory, routes, progress=False, batch=first.get("batch", 1))
+    driven = evaluate_suite(
+        _kept(first, factory, policy_factory), routes, progress=False, batch=first.get("batch", 1)
+    )
     records = driven["_checkpoint"]["records"]
     wall = time.perf_counter() - start
     out, at = [], 0
@@ -176,6 +178,30 @@ def drive_task(job: Mapping[str, Any]) -> list[dict[str, Any]]:
         write_json(part["out_json"], data)
         out.append({"key": part["key"], "data": data})
     return out
+
+
+_KEPT: dict[str, Any] = {}
+"""The last planner this worker process loaded (``key``, ``policy``): :func:`pack` orders a study's jobs by
+model, so consecutive jobs of a worker are mostly one model's, and loading its checkpoint again (~0.6 s, a
+closed loop of 300+ jobs) is saved."""
+
+
+def _kept(task: Mapping[str, Any], factory: Any, maker: Any) -> Any:
+    """``factory`` for ``task``'s model, or one returning the planner the previous job of this worker loaded for
+    the same model (the same checkpoint file, size and mtime; tau; forced expert; runtime). A planner policy
+    is stateless between routes (``reset()`` per route, as within a job), so its routes drive as with a fresh
+    one; the reference policies are built each time (they cost nothing to build). ``maker`` (the factory's
+    maker, :func:`moedrive.sim.policies.policy_factory`) is part of the key: a substituted one builds anew."""
+    if task["kind"] != "planner" or not task.get("ckpt"):
+        return factory
+    stat = Path(task["ckpt"]).stat()
+    same = _same_model(task)
+    key = (*same[:4], same[5], stat.st_size, stat.st_mtime_ns, id(maker))
+    if _KEPT.get("key") != key:
+        _KEPT.clear()  # one model at a time: a worker's memory holds one network
+        _KEPT.update(key=key, policy=factory())
+    policy = _KEPT["policy"]
+    return lambda: policy
 
 
 def _same_model(task: Mapping[str, Any]) -> tuple:

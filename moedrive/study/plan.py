@@ -16,9 +16,10 @@ N_TYPES = len(EMBEDDED_SCENARIO_TYPE_SUBSETS)
 
 # CPU-seconds measured on this project's 2-core x86_64 machines (docs/study.md, "Cost and defaults")
 FIT_STARTUP_CPU_S = 9.0
-# per sample and epoch: the default study's 20 fits took 1072 s wall, two one-thread jobs at a time (~107 CPU-s
-# a fit: 5 x 3000 training samples + one validation pass over ~1700 frames)
-FIT_CPU_S_PER_SAMPLE_EPOCH = 0.0059
+# per sample and epoch, refitted from the study of a2b3bde (channels-last fits, docs/study.md): its 24 fits (12 of
+# 5 and 12 of 10 epochs, 3000 samples, one validation pass over ~1870 frames each) took 23.3 min of wall time,
+# two one-thread jobs at a time (the fixed-budget study before it: 0.0059, contiguous layout, another day)
+FIT_CPU_S_PER_SAMPLE_EPOCH = 0.0044
 ROUTE_CPU_S = {"planner": 0.7, "expert": 0.6, "zero": 0.2}  # planner: lock-step batches of 10 (docs/study.md)
 VAL_FRAMES_PER_CLIP = 170
 
