@@ -195,8 +195,7 @@ def _kept(task: Mapping[str, Any], factory: Any, maker: Any) -> Any:
     if task["kind"] != "planner" or not task.get("ckpt"):
         return factory
     stat = Path(task["ckpt"]).stat()
-    same = _same_model(task)
-    key = (*same[:4], same[5], stat.st_size, stat.st_mtime_ns, id(maker))
+    key = (*_model(task), stat.st_size, stat.st_mtime_ns, id(maker))
     if _KEPT.get("key") != key:
         _KEPT.clear()  # one model at a time: a worker's memory holds one network
         _KEPT.update(key=key, policy=factory())
@@ -204,16 +203,15 @@ def _kept(task: Mapping[str, Any], factory: Any, maker: Any) -> Any:
     return lambda: policy
 
 
-def _same_model(task: Mapping[str, Any]) -> tuple:
+def _model(task: Mapping[str, Any]) -> tuple:
+    """What builds a task's policy: kind, checkpoint, tau, forced expert, runtime options."""
     runtime = tuple(sorted((task.get("runtime") or {}).items()))
-    return (
-        task["kind"],
-        task.get("ckpt"),
-        task.get("tau"),
-        task.get("force_expert"),
-        task.get("batch", 1),
-        runtime,
-    )
+    return (task["kind"], task.get("ckpt"), task.get("tau"), task.get("force_expert"), runtime)
+
+
+def _same_model(task: Mapping[str, Any]) -> tuple:
+    """Tasks that may share a lock-step job: the same policy (:func:`_model`) and batch."""
+    return (*_model(task), task.get("batch", 1))
 
 
 def pack(tasks: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -306,24 +306,22 @@ def closed_loop_tasks(
     models: list[dict[str, Any]] = []
     if not args.no_references:
         models += [{"label": "expert", "kind": "expert"}, {"label": "zero_policy", "kind": "zero"}]
-    seed_of: dict[str, int] = {}  # a GEMINUS run's label -> its seed (its default tau: taus_default)
+    at_tau_zero: dict[str, str] = {}  # checkpoint -> the label of its drive at tau 0, where it has one
     for (variant, seed), folder in runs.items():
         ckpt = str(folder / "checkpoints" / "last.ckpt")
         models.append({"label": model_label(variant, seed), "kind": "planner", "ckpt": ckpt})
-        if variant == "geminus":
-            seed_of[model_label(variant, seed)] = seed
-        if variant == "geminus" and seed in args.tau_seed_list:
-            for tau in args.tau_list:
-                if math.isclose(tau, taus_default.get(seed, float("nan"))):
-                    continue  # the default-tau run above is that point
-                models.append(
-                    {"label": model_label(variant, seed, tau), "kind": "planner", "ckpt": ckpt, "tau": tau}
-                )
-    at_tau_zero = {
-        m["ckpt"]: m["label"]
-        for m in models
-        if m["kind"] == "planner" and m.get("tau", taus_default.get(seed_of.get(m["label"], -1))) == 0.0
-    }
+        if variant != "geminus":
+            continue
+        if taus_default.get(seed) == 0.0:
+            at_tau_zero[ckpt] = model_label(variant, seed)
+        for tau in args.tau_list if seed in args.tau_seed_list else []:
+            if math.isclose(tau, taus_default.get(seed, float("nan"))):
+                continue  # the default-tau run above is that point
+            models.append(
+                {"label": model_label(variant, seed, tau), "kind": "planner", "ckpt": ckpt, "tau": tau}
+            )
+            if tau == 0.0:
+                at_tau_zero[ckpt] = model_label(variant, seed, tau)
     same_as: dict[str, str] = {}
     for model in forced_models(runs, open_loop, args.forced_seed_list) if open_loop is not None else []:
         twin = at_tau_zero.get(model["ckpt"]) if model["force_expert"] == "global" else None

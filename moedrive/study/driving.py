@@ -18,7 +18,6 @@ def chunk_tasks(
     ``types`` drives only those), its results file ``<loop_dir>/<label>/<SimType>.json``; planners in lock-step
     batches of ``drive_batch`` with the study's runtime options (:data:`moedrive.study.training.RUNTIME`), the
     reference policies route by route."""
-
     by_type: dict[str, list[dict[str, Any]]] = {}
     for r, as_dict in zip(routes, stages.route_dicts(routes)):
         by_type.setdefault(r.sim_type, []).append(as_dict)
@@ -33,8 +32,11 @@ def chunk_tasks(
                     "key": (model["label"], sim_type),
                     "routes": chunk,
                     "out_json": str(loop_dir / model["label"] / f"{sim_type}.json"),
-                    "batch": drive_batch if model["kind"] == "planner" else 1,
-                    **({"runtime": dict(RUNTIME)} if model["kind"] == "planner" else {}),
+                    **(
+                        {"batch": drive_batch, "runtime": dict(RUNTIME)}
+                        if model["kind"] == "planner"
+                        else {"batch": 1}
+                    ),
                 }
             )
     model_routes = {m["label"]: [r for r in routes if r.sim_type in m.get("types", by_type)] for m in models}

@@ -8,8 +8,9 @@ import os
 from pathlib import Path
 from typing import Any
 
+from moedrive.study.controls import subset_types
 from moedrive.study.training import fail
-from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS, embedded_subset
+from moedrive.subsets import EMBEDDED_SCENARIO_TYPE_SUBSETS
 
 N_TYPES = len(EMBEDDED_SCENARIO_TYPE_SUBSETS)
 """Scenario types of the embedded suite: a study drives ``--routes-per-type`` routes of each."""
@@ -55,7 +56,7 @@ def estimate_minutes(args: argparse.Namespace) -> dict[str, float]:
     # the one-subset controls (moedrive.study.controls): a fit per subset and forced seed (at most the sample cap),
     # driven over its subset's types
     for subset in getattr(args, "subset_control_list", []):
-        types = [t for t in EMBEDDED_SCENARIO_TYPE_SUBSETS if embedded_subset(t) == subset]
+        types = subset_types(subset, list(EMBEDDED_SCENARIO_TYPE_SUBSETS))
         train_cpu += len(forced) * fit(max(candidates))
         drive_cpu += len(forced) * len(types) * args.routes_per_type * ROUTE_CPU_S["planner"]
     return {"train": train_cpu / cores / 60, "closed loop": drive_cpu / cores / 60}
