@@ -127,10 +127,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--forced-seeds",
-        default="0,1",
+        default="0",
         help="seeds whose scenario-routed models are also driven with the router replaced: each route's scene "
-        "expert, and GEMINUS's Global Expert (the forced rows and the expert x subset matrix; default 0,1; "
-        "'' for none)",
+        "expert, and GEMINUS's Global Expert (the forced rows and the expert x subset matrix; default 0, the "
+        "first seed; e.g. 0,1 for two; '' for none)",
     )
     parser.add_argument(
         "--subset-controls",

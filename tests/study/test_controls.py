@@ -39,10 +39,8 @@ def test_the_estimate_counts_the_controls():
     one_fit = plan.estimate_minutes(cli.parse_args(["--epochs", "5", "--seeds", "0", "--variants", "single_expert",
                                                      "--taus", "", "--forced-seeds", ""]))["train"]  # fmt: skip
     a, b = plan.estimate_minutes(base), plan.estimate_minutes(with_control)
-    assert b["train"] - a["train"] == pytest.approx(2 * one_fit)  # a fit per forced seed (0, 1)
-    routes = (
-        2 * len(MERGING_TYPES) * base.routes_per_type
-    )  # 2 forced seeds x the merging types x their routes
+    assert b["train"] - a["train"] == pytest.approx(one_fit)  # a fit per forced seed (the default: 0)
+    routes = len(MERGING_TYPES) * base.routes_per_type  # 1 forced seed x the merging types x their routes
     assert b["closed loop"] - a["closed loop"] == pytest.approx(routes * plan.ROUTE_CPU_S["planner"] / 2 / 60)
 
 
@@ -53,7 +51,9 @@ def test_the_control_fits_train_on_their_subset_only(tmp_path):
         calls.append((args.fit_override, runs_dir, variants, seeds, epochs))
         return {(v, s): runs_dir / f"{v},{s}" for v in variants for s in seeds}
 
-    args = cli.parse_args(["--subset-controls", "merging,give_way", "--fit-override", "x=1"])
+    args = cli.parse_args(
+        ["--subset-controls", "merging,give_way", "--forced-seeds", "0,1", "--fit-override", "x=1"]
+    )
     fits = controls.train_controls(args, tmp_path / "data", tmp_path, 10, fake_train)
     assert [c[0] for c in calls] == [
         ["x=1", "data.dataset.subsets=[merging]"],

@@ -137,13 +137,16 @@ def test_the_estimate_counts_the_forced_routes():
     from moedrive.study.plan import estimate_minutes
 
     without = estimate_minutes(parse_args(["--forced-seeds", "", "--epochs", "5"]))["closed loop"]
-    with_two = estimate_minutes(parse_args(["--epochs", "5"]))["closed loop"]
+    default = estimate_minutes(parse_args(["--epochs", "5"]))["closed loop"]
+    with_two = estimate_minutes(parse_args(["--epochs", "5", "--forced-seeds", "0,1"]))["closed loop"]
     n_runs, n_tau, refs = 20, 2, 0.6 + 0.2  # the default study: 4 x 5 fits, 2 taus on 1 seed, the references
     per_planner = without / (n_runs + n_tau + refs / 0.7)
-    # 2 seeds x (ScenarioMoE scene + GEMINUS x 2), less seed 0's forced global: its tau-0 drive (same_as)
+    # the default forced seed 0: ScenarioMoE scene + GEMINUS scene; its forced global is its tau-0 drive (same_as)
+    assert default == pytest.approx(without + 2 * per_planner)
+    # 2 seeds x (ScenarioMoE scene + GEMINUS x 2), less seed 0's forced global
     assert with_two == pytest.approx(without + 5 * per_planner)
-    no_zero = estimate_minutes(parse_args(["--epochs", "5", "--taus", "1.01"]))["closed loop"]
-    assert no_zero == pytest.approx(without + 6 * per_planner - per_planner)  # one tau fewer, nothing shared
+    no_zero = estimate_minutes(parse_args(["--epochs", "5", "--taus", "1.01", "--forced-seeds", "0,1"]))
+    assert no_zero["closed loop"] == pytest.approx(without + 6 * per_planner - per_planner)  # one tau fewer
 
 
 def test_the_forced_global_row_of_a_seed_driven_at_tau_zero_is_that_drive(tmp_path: Path):

@@ -48,7 +48,7 @@ def test_each_scale_multiplies_the_clips_and_the_sample_cap_and_keeps_the_rest()
     # scale 1 is the study itself (its folder and every stage); the others drop the taus and forced rows
     assert [s.out for s in subs] == ["/o", "/o/scale-3x", "/o/scale-9x"]
     assert [s.no_references for s in subs] == [False, True, True]
-    assert subs[0].tau_list == [0.0, 1.01] and subs[0].forced_seed_list == [0, 1]
+    assert subs[0].tau_list == [0.0, 1.01] and subs[0].forced_seed_list == [0]
     assert vars(subs[0]) == {**vars(args), "scales": None}
     assert all(
         s.tau_list == [] and s.forced_seed_list == [] and s.budget_epoch_list == [5, 10] for s in subs[1:]
