@@ -114,9 +114,16 @@ def fingerprint(task: Mapping[str, Any]) -> dict[str, Any]:
     if task.get("runtime"):
         fp["runtime"] = dict(task["runtime"])  # another memory layout, other float rounding
     if task.get("ckpt"):
-        stat = Path(task["ckpt"]).stat()
-        fp.update(ckpt=str(task["ckpt"]), ckpt_size=stat.st_size, ckpt_mtime_ns=stat.st_mtime_ns)
+        size, mtime_ns = checkpoint_stamp(task["ckpt"])
+        fp.update(ckpt=str(task["ckpt"]), ckpt_size=size, ckpt_mtime_ns=mtime_ns)
     return fp
+
+
+def checkpoint_stamp(ckpt: str | Path) -> tuple[int, int]:
+    """``(size, mtime_ns)`` of a checkpoint file: with its path, which file a results file or a kept planner
+    was built from (a retrained checkpoint at the same path differs)."""
+    stat = Path(ckpt).stat()
+    return stat.st_size, stat.st_mtime_ns
 
 
 def reusable(path: Path, fingerprint: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -194,8 +201,7 @@ def _kept(task: Mapping[str, Any], factory: Any, maker: Any) -> Any:
     maker, :func:`moedrive.sim.policies.policy_factory`) is part of the key: a substituted one builds anew."""
     if task["kind"] != "planner" or not task.get("ckpt"):
         return factory
-    stat = Path(task["ckpt"]).stat()
-    key = (*_model(task), stat.st_size, stat.st_mtime_ns, id(maker))
+    key = (*_model(task), *checkpoint_stamp(task["ckpt"]), id(maker))
     if _KEPT.get("key") != key:
         _KEPT.clear()  # one model at a time: a worker's memory holds one network
         _KEPT.update(key=key, policy=factory())
